@@ -1,0 +1,22 @@
+"""Result codes shared by every jaxego kernel (optimistix style)."""
+
+import optimistix as optx
+
+
+class RESULTS(optx.RESULTS):
+    """Outcome of a jaxego solve; `RESULTS.successful` when nothing went wrong.
+
+    Inherits optimistix's codes (`successful`, `max_steps_reached`, `nonlinear_divergence`, …)
+    and adds one message per degenerate case that jaxego detects inside `jit`. A result that
+    is not `successful` always comes with finite fallback values (never NaN).
+    """
+
+    too_few_points = "Fewer than three valid (unmasked, finite) point correspondences."
+    degenerate_points = (
+        "The valid points are coincident or collinear: the rotation about their line is "
+        "unobservable."
+    )
+    nonfinite_data = "A valid (unmasked) point, pixel or covariance contains NaN or inf."
+    invalid_covariance = "A point covariance is not symmetric positive definite."
+    singular_normal_matrix = "The normal (information) matrix of the solve is singular."
+    invalid_pixels = "A pixel triple has non-positive disparity (u_left - u_right <= 0)."

@@ -1,0 +1,219 @@
+"""A registration problem: boundary checks, sanitising, the cost and the estimate covariance.
+
+Checks come in the three tiers of the house style: shapes and dtypes raise `ValueError` at
+trace time; invalid values (NaN, non-SPD covariances) and degenerate geometry (fewer than three
+points, collinear points) become a `RESULTS` code. A flagged problem is swapped for a small
+well-posed *stand-in* problem before solving, so every solver runs on finite, well-conditioned
+data and the final `jnp.where` fallback has finite values and gradients on both branches.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .._numerics import get_epsilon, masked_mean, psd_solve, symmetrize
+from .._results import RESULTS
+from ..geometry import hat, so3_exp
+from ._objectives import AbstractRegistrationObjective
+
+#: Relative eigenvalue threshold under which the centred point scatter counts as collinear.
+DEGENERACY_RTOL = 1e-8
+#: Fallback covariance (per tangent coordinate) of a flagged solve: finite but uninformative.
+FALLBACK_VARIANCE = 1e12
+
+
+class RegistrationProblem(eqx.Module):
+    """Sanitised, masked correspondences `src[i] ↔ dst[i]` with per-point covariances."""
+
+    src: Float[Array, "n 3"]
+    dst: Float[Array, "n 3"]
+    src_cov: Float[Array, "n 3 3"]
+    dst_cov: Float[Array, "n 3 3"]
+    mask: Bool[Array, "n"]
+    has_covariances: bool = eqx.field(static=True)
+
+
+def check_points(name: str, x, n: int | None = None) -> Array:
+    """Trace-time shape/dtype check of an `(n, 3)` point array."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"{name} must be a floating array, got dtype {x.dtype}")
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (num_points, 3), got {x.shape}")
+    if n is not None and x.shape[0] != n:
+        raise ValueError(f"{name} must have {n} points like src, got {x.shape[0]}")
+    return x
+
+
+def check_mask(mask, n: int) -> Array:
+    """Trace-time check of a boolean `(n,)` mask (`None` means all valid)."""
+    if mask is None:
+        return jnp.ones((n,), dtype=bool)
+    mask = jnp.asarray(mask)
+    if mask.dtype != jnp.bool_ or mask.shape != (n,):
+        raise ValueError(f"mask must be a bool array of shape ({n},), got {mask.dtype}{mask.shape}")
+    return mask
+
+
+def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem, RESULTS]:
+    """Validate inputs and return a sanitised problem plus the result code of the inputs.
+
+    Raises:
+        ValueError: wrong rank/shape/dtype, fewer than 3 points (static), only one of the two
+            covariances given.
+    """
+    src = check_points("src", src)
+    n = src.shape[0]
+    dst = check_points("dst", dst, n)
+    if src.dtype != dst.dtype:
+        raise ValueError(f"src and dst must share a dtype, got {src.dtype} and {dst.dtype}")
+    if n < 3:
+        raise ValueError(f"registration needs at least 3 points, got {n}")
+    mask = check_mask(mask, n)
+    if (src_cov is None) != (dst_cov is None):
+        raise ValueError("give both src_cov and dst_cov, or neither")
+    has_cov = src_cov is not None
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=src.dtype), (n, 3, 3))
+    if has_cov:
+        covs = []
+        for name, c in [("src_cov", src_cov), ("dst_cov", dst_cov)]:
+            c = jnp.asarray(c)
+            if c.shape != (n, 3, 3):
+                raise ValueError(f"{name} must have shape ({n}, 3, 3), got {c.shape}")
+            if c.dtype != src.dtype:
+                raise ValueError(f"{name} must have dtype {src.dtype}, got {c.dtype}")
+            covs.append(c)
+        src_cov, dst_cov = covs
+    else:
+        src_cov, dst_cov = eye, eye
+
+    # --- value checks (traced) -----------------------------------------------------------
+    finite = jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
+    finite &= jnp.all(jnp.isfinite(src_cov), (-1, -2)) & jnp.all(jnp.isfinite(dst_cov), (-1, -2))
+    nonfinite = jnp.any(mask & ~finite)
+    spd = _is_spd(src_cov) & _is_spd(dst_cov) if has_cov else jnp.ones((n,), bool)
+    bad_cov = jnp.any(mask & finite & ~spd)
+    valid = mask & finite & spd
+    src = jnp.where(valid[:, None], src, 0.0)
+    dst = jnp.where(valid[:, None], dst, 0.0)
+    src_cov = jnp.where(valid[:, None, None], symmetrize(src_cov), eye)
+    dst_cov = jnp.where(valid[:, None, None], symmetrize(dst_cov), eye)
+    count = jnp.sum(valid)
+    too_few = count < 3
+    degenerate = ~too_few & (_is_degenerate(src, valid) | _is_degenerate(dst, valid))
+
+    result = RESULTS.where(nonfinite, RESULTS.nonfinite_data, RESULTS.successful)
+    result = RESULTS.where(bad_cov & (result == RESULTS.successful), RESULTS.invalid_covariance, result)
+    result = RESULTS.where(too_few & (result == RESULTS.successful), RESULTS.too_few_points, result)
+    result = RESULTS.where(degenerate & (result == RESULTS.successful), RESULTS.degenerate_points, result)
+
+    # A problem we cannot solve (too few / degenerate points) is replaced by a stand-in.
+    unsolvable = too_few | degenerate
+    stand_src, stand_mask = _stand_in(n, src.dtype)
+    src = jnp.where(unsolvable, stand_src, src)
+    dst = jnp.where(unsolvable, stand_src, dst)
+    src_cov = jnp.where(unsolvable, eye, src_cov)
+    dst_cov = jnp.where(unsolvable, eye, dst_cov)
+    valid = jnp.where(unsolvable, stand_mask, valid)
+    return RegistrationProblem(src, dst, src_cov, dst_cov, valid, has_cov), result
+
+
+def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
+    cov = jax.lax.stop_gradient(symmetrize(jnp.where(jnp.isfinite(cov), cov, 0.0)))
+    eig = jnp.linalg.eigvalsh(cov)
+    scale = jnp.max(jnp.abs(eig), axis=-1)
+    return (eig[:, 0] > 100 * get_epsilon(cov.dtype) * scale) & (scale > 0)
+
+
+def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[Array, ""]:
+    """Coincident or collinear points: the second eigenvalue of the scatter is ~0."""
+    p = jax.lax.stop_gradient(points)
+    centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
+    eig = jnp.linalg.eigvalsh(centred.T @ centred)
+    rtol = jnp.maximum(DEGENERACY_RTOL, 100 * get_epsilon(p.dtype))
+    return eig[1] <= rtol * jnp.maximum(eig[2], jnp.finfo(p.dtype).tiny)
+
+
+def _stand_in(n: int, dtype) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
+    """A well-conditioned identity-motion problem (a right triangle) in the first 3 slots."""
+    pts = jnp.zeros((n, 3), dtype).at[1, 0].set(1.0).at[2, 1].set(1.0).at[0, 2].set(1.0)
+    return pts, jnp.arange(n) < 3
+
+
+# --- cost and uncertainty ----------------------------------------------------------------
+
+
+def innovations(problem: RegistrationProblem, rotation, translation) -> Float[Array, "n 3"]:
+    """$v_i = M_t^i - R M_{t-1}^i - T$ (paper B eq. 4), zero at masked points."""
+    v = problem.dst - problem.src @ rotation.T - translation
+    return jnp.where(problem.mask[:, None], v, 0.0)
+
+
+def objective_cost(
+    objective: AbstractRegistrationObjective, problem: RegistrationProblem, aux, rotation, translation
+) -> Float[Array, ""]:
+    """$E(R, T) = \\sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
+    v = innovations(problem, rotation, translation)
+    s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+    w = jax.vmap(psd_solve)(s, v)
+    return jnp.sum(jnp.where(problem.mask, jnp.sum(v * w, -1), 0.0))
+
+
+def rms_residual(problem: RegistrationProblem, rotation, translation) -> Float[Array, ""]:
+    """RMS of $|v_i|$ over valid points."""
+    v = innovations(problem, rotation, translation)
+    count = jnp.maximum(jnp.sum(problem.mask), 1).astype(v.dtype)
+    return jnp.sqrt(jnp.sum(v * v) / count)
+
+
+def estimate_covariance(
+    objective: AbstractRegistrationObjective, problem: RegistrationProblem, aux, rotation, translation
+) -> Float[Array, "6 6"]:
+    """Sandwich covariance of an M-estimate in the $(\\delta\\omega, \\delta T)$ convention.
+
+    With weights $W_i = S_i^{-1}$ of the objective and the true innovation covariance
+    $C_i = R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i}$, $A = \\sum J_i^T W_i J_i$,
+    $B = \\sum J_i^T W_i C_i W_i J_i$ and $\\mathrm{Cov} = A^{-1} B A^{-1}$, where
+    $J_i = \\partial v_i/\\partial(\\delta\\omega, \\delta T) = [\\,[R M_{t-1}^i]_\\times,\\ -I\\,]$.
+    For the ML objective this is $A^{-1}$ (the inverse Gauss–Newton Hessian). Without point
+    covariances, $C_i = \\hat\\sigma^2 I$ with $\\hat\\sigma^2 = \\sum|v_i|^2 / (3n - 6)$.
+    """
+    dtype = problem.src.dtype
+    rotated = problem.src @ rotation.T
+    jac = jnp.concatenate([hat(rotated), -jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotated.shape[:1] + (3, 3))], -1)
+    jac = jnp.where(problem.mask[:, None, None], jac, 0.0)
+    s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+    w_jac = jax.vmap(psd_solve)(s, jac)  # W_i J_i, (n, 3, 6)
+    info = jnp.einsum("nki,nkj->ij", jac, w_jac)
+    if problem.has_covariances:
+        c = rotation @ problem.src_cov @ rotation.T + problem.dst_cov
+    else:
+        v = innovations(problem, rotation, translation)
+        dof = jnp.maximum(3 * jnp.sum(problem.mask) - 6, 1).astype(dtype)
+        sigma2 = jnp.sum(v * v) / dof
+        c = sigma2 * jnp.broadcast_to(jnp.eye(3, dtype=dtype), s.shape)
+    meat = jnp.einsum("nki,nkl,nlj->ij", w_jac, c, w_jac)
+    a_inv_b = psd_solve(info, meat)
+    return symmetrize(psd_solve(info, a_inv_b.T))
+
+
+def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """Attach implicit-function derivatives to a rotation that minimises `cost_fn`.
+
+    Returns $\\exp(-H^{-1} g)\\,\\bar R$ with $\\bar R$ = `stop_gradient(rotation)` and $g, H$ the
+    gradient and Hessian of $\\omega \\mapsto$ `cost_fn(exp(ω) R̄)` at 0. At a minimum $g = 0$, so
+    the value is unchanged (up to one Newton step of refinement) while its derivative is
+    exactly the implicit-function-theorem derivative $-H^{-1}\\partial g/\\partial\\theta$. This
+    avoids differentiating `eigh`/SVD (NaN for repeated eigenvalues) or an unrolled loop.
+    """
+    r_bar = jax.lax.stop_gradient(rotation)
+    f = lambda omega: cost_fn(so3_exp(omega) @ r_bar)
+    zero = jnp.zeros(3, dtype=rotation.dtype)
+    g = jax.grad(f)(zero)
+    h = symmetrize(jax.hessian(f)(zero))
+    h_sg = jax.lax.stop_gradient(h)
+    ok = jnp.all(jnp.isfinite(h_sg)) & (jnp.linalg.eigvalsh(jnp.where(jnp.isfinite(h_sg), h_sg, 1.0))[0] > 0)
+    h = jnp.where(ok, h, jnp.eye(3, dtype=h.dtype))
+    g = jnp.where(ok, g, 0.0)
+    return so3_exp(-psd_solve(h, g)) @ r_bar

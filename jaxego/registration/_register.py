@@ -1,0 +1,159 @@
+"""`register`: rigid registration of corresponding 3D points, paper B §III–IV and beyond."""
+
+from typing import Literal
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .._results import RESULTS
+from ..geometry import matrix_to_quaternion
+from ._closed_form import solve_closed_form
+from ._joint import solve_joint
+from ._objectives import AbstractRegistrationObjective, Euclidean, get_objective
+from ._paper_gn import solve_paper
+from ._problem import (
+    FALLBACK_VARIANCE,
+    RegistrationProblem,
+    estimate_covariance,
+    make_problem,
+    objective_cost,
+    rms_residual,
+)
+from ._solution import RegistrationSolution
+
+Solver = Literal["auto", "closed_form", "paper", "joint"]
+
+
+def default_tolerances(dtype) -> tuple[float, float]:
+    """(rtol, atol) for the iterative solvers: 1e-10 in float64, 1e-5 in float32."""
+    return (1e-10, 1e-10) if jnp.dtype(dtype) == jnp.float64 else (1e-5, 1e-5)
+
+
+def register(
+    src: Float[Array, "n 3"],
+    dst: Float[Array, "n 3"],
+    src_cov: Float[Array, "n 3 3"] | None = None,
+    dst_cov: Float[Array, "n 3 3"] | None = None,
+    *,
+    objective: "str | AbstractRegistrationObjective" = "euclidean",
+    solver: Solver = "auto",
+    mask: Bool[Array, "n"] | None = None,
+    max_steps: int = 50,
+    rtol: float | None = None,
+    atol: float | None = None,
+    throw: bool = True,
+) -> RegistrationSolution:
+    """Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
+
+    Minimises $E(R, T) = \\sum_i v_i^T S_i^{-1} v_i$, $v_i = M_t^i - R M_{t-1}^i - T$, for one of
+    paper B's objectives (eqs. 2, 7, 9): `"euclidean"` ($S_i = I$), `"ml"`
+    ($S_i = R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i}$) or `"mahalanobis"` (see `Mahalanobis`).
+
+    Solvers (`solver`, static):
+        - `"closed_form"`: Horn's quaternion method; Euclidean objective only.
+        - `"paper"`: paper B's centroid + linearised-quaternion Gauss–Newton (Table 1), started
+          from the closed form.
+        - `"joint"`: exact joint minimisation over $(R, T)$ with optimistix Levenberg–Marquardt.
+        - `"auto"` (default): closed form for Euclidean, joint otherwise.
+
+    Works under `jit` and `vmap` (one problem; batch with `vmap`); padded point sets take a
+    `mask`, so one compiled kernel serves any number of valid points. Gradients with respect to
+    points and covariances are implicit-function derivatives of the optimum.
+
+    Args:
+        src: `(n, 3)` points $M_{t-1}$ (n ≥ 3, static).
+        dst: `(n, 3)` corresponding points $M_t$.
+        src_cov, dst_cov: `(n, 3, 3)` point covariances (required for `"ml"`/`"mahalanobis"`;
+            with `"euclidean"` they make the returned covariance a sandwich estimate).
+        objective: name or `AbstractRegistrationObjective` instance (static).
+        solver: see above (static).
+        mask: `(n,)` bool, points that take part (default all).
+        max_steps: iteration cap of the iterative solvers (static).
+        rtol, atol: convergence tolerances (defaults from the dtype).
+        throw: raise (via `eqx.error_if`) if the result is not successful; use `False` in
+            batches and count `solution.result` instead.
+
+    Returns:
+        A `RegistrationSolution`. Flagged results (too few / collinear points, NaN inputs,
+        non-SPD covariances, iteration cap) carry finite fallbacks: the identity motion and a
+        covariance of `FALLBACK_VARIANCE·I` when the problem could not be solved.
+
+    Raises:
+        ValueError: bad shapes/dtypes, unknown objective or solver, a covariance-weighted
+            objective without covariances, the closed form with a non-Euclidean objective.
+
+    References:
+        Paper B (`shared/seeds/001_…`), §III (objectives) and §IV, Table 1 (solver).
+    """
+    obj = get_objective(objective)
+    if solver not in ("auto", "closed_form", "paper", "joint"):
+        raise ValueError(f"solver must be 'auto', 'closed_form', 'paper' or 'joint', got {solver!r}")
+    if obj.needs_covariances and (src_cov is None or dst_cov is None):
+        raise ValueError(f"objective {obj.name!r} needs src_cov and dst_cov")
+    if solver == "auto":
+        solver = "closed_form" if isinstance(obj, Euclidean) else "joint"
+    if solver == "closed_form" and not isinstance(obj, Euclidean):
+        raise ValueError(
+            f"solver='closed_form' solves only the euclidean objective, got {obj.name!r}; "
+            "use solver='paper' or 'joint'"
+        )
+    problem, result = make_problem(src, dst, src_cov, dst_cov, mask)
+    d_rtol, d_atol = default_tolerances(problem.src.dtype)
+    rtol = d_rtol if rtol is None else rtol
+    atol = d_atol if atol is None else atol
+    aux = obj.precompute(problem.src_cov, problem.dst_cov)
+
+    rotation, translation, num_steps = solve_closed_form(problem)
+    solve_result = RESULTS.successful
+    if solver == "paper":
+        rotation, translation, num_steps, solve_result = solve_paper(
+            obj, problem, aux, max_steps=max_steps, rtol=rtol, atol=atol
+        )
+    elif solver == "joint":
+        rotation, translation, num_steps, solve_result = solve_joint(
+            obj, problem, aux, rotation, translation, max_steps=max_steps, rtol=rtol, atol=atol
+        )
+    result = RESULTS.where(result == RESULTS.successful, solve_result, result)
+    return finalize(obj, problem, aux, rotation, translation, num_steps, result, throw=throw)
+
+
+def finalize(
+    objective: AbstractRegistrationObjective,
+    problem: RegistrationProblem,
+    aux,
+    rotation,
+    translation,
+    num_steps,
+    result: RESULTS,
+    *,
+    covariance=None,
+    cost=None,
+    throw: bool,
+) -> RegistrationSolution:
+    """Assemble a solution; replace unsolvable results by finite fallbacks; maybe throw."""
+    dtype = problem.src.dtype
+    if covariance is None:
+        covariance = estimate_covariance(objective, problem, aux, rotation, translation)
+    if cost is None:
+        cost = objective_cost(objective, problem, aux, rotation, translation)
+    residual = rms_residual(problem, rotation, translation)
+    unsolved = (result != RESULTS.successful) & (result != RESULTS.max_steps_reached)
+    eye3 = jnp.eye(3, dtype=dtype)
+    rotation = jnp.where(unsolved, eye3, rotation)
+    translation = jnp.where(unsolved, 0.0, translation)
+    covariance = jnp.where(unsolved, FALLBACK_VARIANCE * jnp.eye(6, dtype=dtype), covariance)
+    cost = jnp.where(unsolved, 0.0, cost)
+    residual = jnp.where(unsolved, 0.0, residual)
+    sol = RegistrationSolution(
+        rotation=rotation,
+        quaternion=matrix_to_quaternion(rotation),
+        translation=translation,
+        covariance=covariance,
+        cost=cost,
+        residual=residual,
+        num_steps=jnp.asarray(num_steps, dtype=jnp.int32),
+        result=result,
+    )
+    if throw:
+        sol = result.error_if(sol, result != RESULTS.successful)
+    return sol

@@ -1,0 +1,1 @@
+"""Simulators: stereo scenes for paper B (2D worlds come with paper A)."""
