@@ -1,10 +1,9 @@
 """Cramér–Rao lower bound for rigid registration with noisy points in both sets."""
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import psd_inv, psd_solve
+from .._numerics import psd_inv, spd_solve3
 from ..geometry import hat
 from ._problem import check_mask, check_points
 
@@ -48,5 +47,5 @@ def registration_crlb(
     s = rotation @ src_cov @ rotation.T + dst_cov
     jac = jnp.where(mask[:, None, None], jac, 0.0)
     s = jnp.where(mask[:, None, None], s, jnp.eye(3, dtype=dtype))
-    info = jnp.einsum("nki,nkj->ij", jac, jax.vmap(psd_solve)(s, jac))
+    info = jnp.einsum("nki,nkj->ij", jac, spd_solve3(s, jac))
     return psd_inv(info)

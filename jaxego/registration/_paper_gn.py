@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import psd_solve
+from .._numerics import psd_solve, spd_solve3
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion, quaternion_normalize, quaternion_to_matrix
 from ._closed_form import centred, closed_form_rotation
@@ -39,7 +39,7 @@ def solve_paper(objective, problem: RegistrationProblem, aux, *, max_steps: int,
         jac = jax.vmap(jax.jacfwd(rotate), in_axes=(None, 0))(q0, src_c)  # (n, 3, 4)
         g = dst_c - src_c @ r0.T + jnp.einsum("nij,j->ni", jac, q0)
         jac = jnp.where(mask[:, None, None], jac, 0.0)
-        w_jac = jax.vmap(psd_solve)(s, jac)
+        w_jac = spd_solve3(s, jac)
         normal = jnp.einsum("nki,nkj->ij", w_jac, jac)
         rhs = jnp.einsum("nki,nk->i", w_jac, g)
         q = psd_solve(normal, rhs)

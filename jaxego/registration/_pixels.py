@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import psd_inv, psd_solve, symmetrize
+from .._numerics import psd_inv, psd_solve, spd_solve3, symmetrize
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ..sensors import StereoCamera
@@ -79,8 +79,8 @@ def _schur_step(u, w, v, gm, gx, damping):
     eye3 = jnp.eye(3, dtype=u.dtype)
     u_d = u + damping * jnp.diag(jnp.diag(u))
     v_d = v + damping * (jnp.diagonal(v, axis1=-2, axis2=-1)[..., None] * eye3)
-    v_inv_wt = jax.vmap(psd_solve)(v_d, jnp.swapaxes(w, -1, -2))  # (n, 3, 6)
-    v_inv_gx = jax.vmap(psd_solve)(v_d, gx)
+    v_inv_wt = spd_solve3(v_d, jnp.swapaxes(w, -1, -2))  # (n, 3, 6)
+    v_inv_gx = spd_solve3(v_d, gx[..., None])[..., 0]
     reduced = symmetrize(u_d - jnp.einsum("nij,njk->ik", w, v_inv_wt))
     rhs = -gm + jnp.einsum("nij,nj->i", w, v_inv_gx)
     dm = psd_solve(reduced, rhs)

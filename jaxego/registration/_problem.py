@@ -12,7 +12,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import get_epsilon, masked_mean, psd_solve, symmetrize
+from .._numerics import (
+    get_epsilon,
+    is_positive_definite,
+    masked_mean,
+    psd_solve,
+    spd_solve3,
+    symmetrize,
+)
 from .._results import RESULTS
 from ..geometry import hat, so3_exp
 from ._objectives import AbstractRegistrationObjective
@@ -120,19 +127,30 @@ def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem,
 
 
 def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
+    """Cholesky succeeds and the conditioning is not hopeless (min/max diag of L² > 100 eps)."""
     cov = jax.lax.stop_gradient(symmetrize(jnp.where(jnp.isfinite(cov), cov, 0.0)))
-    eig = jnp.linalg.eigvalsh(cov)
-    scale = jnp.max(jnp.abs(eig), axis=-1)
-    return (eig[:, 0] > 100 * get_epsilon(cov.dtype) * scale) & (scale > 0)
+    chol = jnp.linalg.cholesky(cov)
+    d2 = jnp.diagonal(chol, axis1=-2, axis2=-1) ** 2
+    ok = jnp.all(jnp.isfinite(chol), axis=(-1, -2))
+    d2 = jnp.where(ok[:, None], d2, 0.0)
+    return ok & (jnp.min(d2, -1) > 100 * get_epsilon(cov.dtype) * jnp.max(d2, -1))
 
 
 def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[Array, ""]:
-    """Coincident or collinear points: the second eigenvalue of the scatter is ~0."""
+    """Coincident or collinear points: the scatter's second eigenvalue is ~0.
+
+    Uses the invariants of the PSD scatter $C$ (no `eigvalsh`): with eigenvalues
+    $\lambda_1 \ge \lambda_2 \ge \lambda_3 \ge 0$, the sum of principal 2×2 minors
+    $m_2 = \lambda_1\lambda_2 + \lambda_1\lambda_3 + \lambda_2\lambda_3$ lies in
+    $[\lambda_1\lambda_2, 3\lambda_1\lambda_2]$, so $m_2/\mathrm{tr}(C)^2$ measures $\lambda_2/\lambda_1$.
+    """
     p = jax.lax.stop_gradient(points)
     centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
-    eig = jnp.linalg.eigvalsh(centred.T @ centred)
+    c = centred.T @ centred
+    tr = jnp.trace(c)
+    m2 = c[0, 0] * c[1, 1] - c[0, 1] ** 2 + c[0, 0] * c[2, 2] - c[0, 2] ** 2 + c[1, 1] * c[2, 2] - c[1, 2] ** 2
     rtol = jnp.maximum(DEGENERACY_RTOL, 100 * get_epsilon(p.dtype))
-    return eig[1] <= rtol * jnp.maximum(eig[2], jnp.finfo(p.dtype).tiny)
+    return m2 <= rtol * jnp.maximum(tr * tr, jnp.finfo(p.dtype).tiny)
 
 
 def _stand_in(n: int, dtype) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
@@ -156,7 +174,7 @@ def objective_cost(
     """$E(R, T) = \\sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
     v = innovations(problem, rotation, translation)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-    w = jax.vmap(psd_solve)(s, v)
+    w = spd_solve3(s, v[..., None])[..., 0]
     return jnp.sum(jnp.where(problem.mask, jnp.sum(v * w, -1), 0.0))
 
 
@@ -184,7 +202,7 @@ def estimate_covariance(
     jac = jnp.concatenate([hat(rotated), -jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotated.shape[:1] + (3, 3))], -1)
     jac = jnp.where(problem.mask[:, None, None], jac, 0.0)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-    w_jac = jax.vmap(psd_solve)(s, jac)  # W_i J_i, (n, 3, 6)
+    w_jac = spd_solve3(s, jac)  # W_i J_i, (n, 3, 6)
     info = jnp.einsum("nki,nkj->ij", jac, w_jac)
     if problem.has_covariances:
         c = rotation @ problem.src_cov @ rotation.T + problem.dst_cov
@@ -208,12 +226,15 @@ def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[
     avoids differentiating `eigh`/SVD (NaN for repeated eigenvalues) or an unrolled loop.
     """
     r_bar = jax.lax.stop_gradient(rotation)
-    f = lambda omega: cost_fn(so3_exp(omega) @ r_bar)
+    # exp to second order is exact for g and H at 0 and much cheaper to differentiate twice
+    def f(omega):
+        w = hat(omega)
+        return cost_fn((jnp.eye(3, dtype=w.dtype) + w + 0.5 * w @ w) @ r_bar)
+
     zero = jnp.zeros(3, dtype=rotation.dtype)
     g = jax.grad(f)(zero)
     h = symmetrize(jax.hessian(f)(zero))
-    h_sg = jax.lax.stop_gradient(h)
-    ok = jnp.all(jnp.isfinite(h_sg)) & (jnp.linalg.eigvalsh(jnp.where(jnp.isfinite(h_sg), h_sg, 1.0))[0] > 0)
+    ok = is_positive_definite(h)
     h = jnp.where(ok, h, jnp.eye(3, dtype=h.dtype))
     g = jnp.where(ok, g, 0.0)
     return so3_exp(-psd_solve(h, g)) @ r_bar

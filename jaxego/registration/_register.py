@@ -3,6 +3,7 @@
 from typing import Literal
 
 import jax.numpy as jnp
+import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from .._results import RESULTS
@@ -41,6 +42,7 @@ def register(
     max_steps: int = 50,
     rtol: float | None = None,
     atol: float | None = None,
+    least_squares_solver: optx.AbstractLeastSquaresSolver | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
     """Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
@@ -53,7 +55,7 @@ def register(
         - `"closed_form"`: Horn's quaternion method; Euclidean objective only.
         - `"paper"`: paper B's centroid + linearised-quaternion Gauss–Newton (Table 1), started
           from the closed form.
-        - `"joint"`: exact joint minimisation over $(R, T)$ with optimistix Levenberg–Marquardt.
+        - `"joint"`: exact joint minimisation over $(R, T)$ with optimistix (Gauss–Newton).
         - `"auto"` (default): closed form for Euclidean, joint otherwise.
 
     Works under `jit` and `vmap` (one problem; batch with `vmap`); padded point sets take a
@@ -70,6 +72,8 @@ def register(
         mask: `(n,)` bool, points that take part (default all).
         max_steps: iteration cap of the iterative solvers (static).
         rtol, atol: convergence tolerances (defaults from the dtype).
+        least_squares_solver: optimistix solver of the `"joint"` solve (default
+            `optx.GaussNewton(rtol, atol)`; pass `optx.LevenbergMarquardt(...)` for far starts).
         throw: raise (via `eqx.error_if`) if the result is not successful; use `False` in
             batches and count `solution.result` instead.
 
@@ -111,7 +115,8 @@ def register(
         )
     elif solver == "joint":
         rotation, translation, num_steps, solve_result = solve_joint(
-            obj, problem, aux, rotation, translation, max_steps=max_steps, rtol=rtol, atol=atol
+            obj, problem, aux, rotation, translation, max_steps=max_steps, rtol=rtol, atol=atol,
+            least_squares_solver=least_squares_solver,
         )
     result = RESULTS.where(result == RESULTS.successful, solve_result, result)
     return finalize(obj, problem, aux, rotation, translation, num_steps, result, throw=throw)

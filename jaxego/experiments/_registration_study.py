@@ -1,0 +1,251 @@
+"""Paper B's Monte Carlo study (§V.A, Figs. 1–3), one vmapped kernel for all configurations."""
+
+import math
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray
+
+from .._numerics import psd_solve
+from .._results import RESULTS
+from ..geometry import from_euler, so3_log
+from ..registration import register, register_pixels, registration_crlb
+from ..sensors import StereoCamera, bumblebee
+from ..sim import simulate_stereo_pair
+
+#: (label, objective, solver) of every method in the study; "pixels" is the image-space ML.
+REGISTRATION_METHODS: tuple[tuple[str, str, str], ...] = (
+    ("euclidean", "euclidean", "closed_form"),
+    ("mahalanobis (paper GN)", "mahalanobis", "paper"),
+    ("ml (paper GN)", "ml", "paper"),
+    ("mahalanobis (joint)", "mahalanobis", "joint"),
+    ("ml (joint)", "ml", "joint"),
+    ("ml (image space)", "ml", "pixels"),
+)
+
+#: Paper B's simulated motion: translation (100, 120, 500) mm, rotation (1, 1, 5)° Euler.
+PAPER_B_TRANSLATION_MM = (100.0, 120.0, 500.0)
+PAPER_B_EULER_DEG = (1.0, 1.0, 5.0)
+
+
+class TrialMetrics(eqx.Module):
+    """Per-method metrics of one trial (leading axis: method)."""
+
+    translation_error: Float[Array, "num_methods"]  # |T̂ - T|, mm
+    rotation_error: Float[Array, "num_methods"]  # geodesic angle of R̂ Rᵀ, degrees
+    residual: Float[Array, "num_methods"]  # RMS 3D residual, mm
+    squared_error: Float[Array, "num_methods 6"]  # (δω, δT)² per coordinate
+    nees: Float[Array, "num_methods"]  # eᵀ Σ̂⁻¹ e, 6 dof
+    result: Int[Array, "num_methods"]  # RESULTS code index
+    crlb_diagonal: Float[Array, "6"]  # CRLB diagonal at the truth
+    num_valid: Int[Array, ""]
+
+
+def paper_b_motion(dtype=jnp.float64) -> tuple[Float[Array, "3 3"], Float[Array, "3"]]:
+    """Paper B's true motion `(R, T)`."""
+    roll, pitch, yaw = (math.radians(a) for a in PAPER_B_EULER_DEG)
+    return from_euler(roll, pitch, yaw).astype(dtype), jnp.asarray(PAPER_B_TRANSLATION_MM, dtype)
+
+
+def registration_trial(
+    key: PRNGKeyArray,
+    num_points: Int[Array, ""],
+    pixel_variance: Float[Array, ""],
+    *,
+    camera: StereoCamera,
+    rotation: Float[Array, "3 3"],
+    translation: Float[Array, "3"],
+    max_points: int,
+    depth_range: tuple[float, float] = (600.0, 6000.0),
+    methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
+) -> TrialMetrics:
+    """Simulate one frame pair and register it with every method (`throw=False`)."""
+    s = simulate_stereo_pair(
+        key, camera, rotation, translation, num_points, pixel_variance,
+        max_points=max_points, depth_range=depth_range,
+    )
+    metrics = []
+    for _, objective, solver in methods:
+        if solver == "pixels":
+            sol = register_pixels(camera, s.pixels_src, s.pixels_dst, pixel_variance, mask=s.mask, throw=False)
+        else:
+            sol = register(
+                s.src, s.dst, s.src_cov, s.dst_cov, objective=objective, solver=solver,
+                mask=s.mask, throw=False,
+            )
+        err = jnp.concatenate([so3_log(sol.rotation @ s.rotation.T), sol.translation - s.translation])
+        nees = err @ psd_solve(sol.covariance, err)
+        metrics.append(
+            (
+                jnp.linalg.norm(err[3:]),
+                jnp.rad2deg(jnp.linalg.norm(err[:3])),
+                sol.residual,
+                err**2,
+                nees,
+                sol.result._value,
+            )
+        )
+    crlb = registration_crlb(s.points_src, s.true_src_cov, s.true_dst_cov, s.rotation, s.mask)
+    stacked = [jnp.stack(m) for m in zip(*metrics)]
+    return TrialMetrics(*stacked, crlb_diagonal=jnp.diag(crlb), num_valid=jnp.sum(s.mask))
+
+
+class RegistrationStudy(eqx.Module):
+    """Aggregated study: axes `(pixel_variance, point_count, method)`.
+
+    Attributes:
+        methods: method labels.
+        point_counts, pixel_variances: the grid.
+        mean_translation_error, mean_rotation_error, mean_residual: paper B's Figs. 2, 3, 1.
+        rmse_translation, rmse_rotation_deg: root mean squared errors.
+        crlb_translation, crlb_rotation_deg: $\\sqrt{\\mathrm{mean\\ tr\\ CRLB}}$ per block
+            (method-independent; shape `(num_var, num_counts)`).
+        mse_over_crlb_translation, mse_over_crlb_rotation: efficiency ratios (1 = efficient).
+        mean_nees: mean 6-dof NEES of the returned covariances (consistent ≈ 6).
+        failure_rate: fraction of trials whose result was not `successful`.
+        compile_seconds, run_seconds: wall times (compile of the one kernel, then all runs).
+    """
+
+    methods: tuple[str, ...] = eqx.field(static=True)
+    point_counts: np.ndarray
+    pixel_variances: np.ndarray
+    num_trials: int = eqx.field(static=True)
+    mean_translation_error: np.ndarray
+    mean_rotation_error: np.ndarray
+    mean_residual: np.ndarray
+    rmse_translation: np.ndarray
+    rmse_rotation_deg: np.ndarray
+    crlb_translation: np.ndarray
+    crlb_rotation_deg: np.ndarray
+    mse_over_crlb_translation: np.ndarray
+    mse_over_crlb_rotation: np.ndarray
+    mean_nees: np.ndarray
+    failure_rate: np.ndarray
+    compile_seconds: float = eqx.field(static=True)
+    run_seconds: float = eqx.field(static=True)
+
+
+def registration_study(
+    key: PRNGKeyArray,
+    *,
+    num_trials: int = 500,
+    point_counts: Sequence[int] = (10, 20, 30, 50, 75, 100, 150, 200, 250, 300),
+    pixel_variances: Sequence[float] = (0.1, 0.5),
+    camera: StereoCamera | None = None,
+    depth_range: tuple[float, float] = (600.0, 6000.0),
+    methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
+    progress: bool = True,
+) -> RegistrationStudy:
+    """Run paper B's Monte Carlo study: `num_trials` vmapped trials per (σ², n) cell.
+
+    One kernel is compiled (point count and pixel variance are traced, the point set is padded
+    to `max(point_counts)`), then each grid cell is one vmapped call. All trials use
+    `throw=False`; failures are counted in `failure_rate`.
+    """
+    camera = bumblebee() if camera is None else camera
+    rotation, translation = paper_b_motion()
+    max_points = int(max(point_counts))
+    trial = ft_partial(
+        registration_trial, camera=camera, rotation=rotation, translation=translation,
+        max_points=max_points, depth_range=depth_range, methods=tuple(methods),
+    )
+    batched = jax.jit(jax.vmap(trial, in_axes=(0, None, None)))
+    keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
+    t0 = time.perf_counter()
+    compiled = batched.lower(keys[0, 0], jnp.asarray(point_counts[0]), jnp.asarray(pixel_variances[0], float)).compile()
+    compile_seconds = time.perf_counter() - t0
+    cells = [(i, j) for i in range(len(pixel_variances)) for j in range(len(point_counts))]
+    iterator = cells
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(cells, desc="registration study", unit="cell")
+    out: dict[tuple[int, int], TrialMetrics] = {}
+    t0 = time.perf_counter()
+    for i, j in iterator:
+        res = compiled(keys[i, j], jnp.asarray(point_counts[j]), jnp.asarray(pixel_variances[i], float))
+        out[i, j] = jax.tree.map(np.asarray, res)
+    run_seconds = time.perf_counter() - t0
+    return _aggregate(out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds)
+
+
+def ft_partial(f, **kwargs):
+    """`functools.partial` keeping a readable name (used for the jitted trial kernel)."""
+    import functools
+
+    return functools.partial(f, **kwargs)
+
+
+def _aggregate(out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds):
+    nv, nc, nm = len(pixel_variances), len(point_counts), len(methods)
+    shape = (nv, nc, nm)
+    fields = {
+        k: np.zeros(shape)
+        for k in [
+            "mean_translation_error", "mean_rotation_error", "mean_residual", "rmse_translation",
+            "rmse_rotation_deg", "mse_over_crlb_translation", "mse_over_crlb_rotation",
+            "mean_nees", "failure_rate",
+        ]
+    }
+    crlb_t, crlb_r = np.zeros((nv, nc)), np.zeros((nv, nc))
+    ok_code = RESULTS.successful._value
+    for (i, j), m in out.items():
+        ok = m.result == ok_code  # (trials, methods)
+        w = ok.astype(float)
+        denom = np.maximum(w.sum(0), 1)
+        mean = lambda x: (x * w).sum(0) / denom
+        fields["mean_translation_error"][i, j] = mean(m.translation_error)
+        fields["mean_rotation_error"][i, j] = mean(m.rotation_error)
+        fields["mean_residual"][i, j] = mean(m.residual)
+        mse_t = mean(m.squared_error[..., 3:].sum(-1))
+        mse_r = mean(m.squared_error[..., :3].sum(-1))
+        fields["rmse_translation"][i, j] = np.sqrt(mse_t)
+        fields["rmse_rotation_deg"][i, j] = np.rad2deg(np.sqrt(mse_r))
+        bound_t = m.crlb_diagonal[:, 3:].sum(-1).mean()
+        bound_r = m.crlb_diagonal[:, :3].sum(-1).mean()
+        crlb_t[i, j], crlb_r[i, j] = np.sqrt(bound_t), np.rad2deg(np.sqrt(bound_r))
+        fields["mse_over_crlb_translation"][i, j] = mse_t / bound_t
+        fields["mse_over_crlb_rotation"][i, j] = mse_r / bound_r
+        fields["mean_nees"][i, j] = mean(m.nees)
+        fields["failure_rate"][i, j] = 1.0 - ok.mean(0)
+    return RegistrationStudy(
+        methods=tuple(label for label, _, _ in methods),
+        point_counts=np.asarray(point_counts),
+        pixel_variances=np.asarray(pixel_variances),
+        num_trials=num_trials,
+        crlb_translation=crlb_t,
+        crlb_rotation_deg=crlb_r,
+        compile_seconds=compile_seconds,
+        run_seconds=run_seconds,
+        **fields,
+    )
+
+
+def study_table_rows(study: RegistrationStudy) -> list[dict]:
+    """Flat rows (one per σ², n, method) for CSV/Markdown output."""
+    rows = []
+    for i, var in enumerate(study.pixel_variances):
+        for j, n in enumerate(study.point_counts):
+            for k, name in enumerate(study.methods):
+                rows.append(
+                    {
+                        "pixel_variance": float(var),
+                        "num_points": int(n),
+                        "method": name,
+                        "mean_residual_mm": study.mean_residual[i, j, k],
+                        "mean_translation_error_mm": study.mean_translation_error[i, j, k],
+                        "mean_rotation_error_deg": study.mean_rotation_error[i, j, k],
+                        "rmse_translation_mm": study.rmse_translation[i, j, k],
+                        "crlb_translation_mm": study.crlb_translation[i, j],
+                        "mse_over_crlb_translation": study.mse_over_crlb_translation[i, j, k],
+                        "mse_over_crlb_rotation": study.mse_over_crlb_rotation[i, j, k],
+                        "mean_nees_6dof": study.mean_nees[i, j, k],
+                        "failure_rate": study.failure_rate[i, j, k],
+                    }
+                )
+    return rows
