@@ -3,7 +3,9 @@ import jax.random as jr
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_numpy_rank_promotion", "raise")
+# Rank promotion stays "allow": geometry kernels broadcast point sets `(n, 3)` against one pose
+# `(3,)` by design (house style rule 3); dtype promotion is strict.
+jax.config.update("jax_numpy_rank_promotion", "allow")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 

@@ -47,3 +47,24 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 jax_enable = jax.config.update
+
+
+def raises_bad_input(match: str):
+    """`pytest.raises` for boundary errors: our `ValueError` (with `match`), or — when the test
+    run enables jaxtyping's runtime checks (pyproject addopts) — the equivalent
+    `jaxtyping.TypeCheckError` raised first by the annotated signature."""
+    import contextlib
+
+    import jaxtyping
+    import pytest
+
+    @contextlib.contextmanager
+    def ctx():
+        with pytest.raises((ValueError, jaxtyping.TypeCheckError)) as info:
+            yield info
+        if isinstance(info.value, ValueError) and not isinstance(info.value, jaxtyping.TypeCheckError):
+            import re
+
+            assert re.search(match, str(info.value)), f"{match!r} not in {info.value}"
+
+    return ctx()

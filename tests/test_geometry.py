@@ -24,7 +24,7 @@ def _quat(seed):
 def test_quaternion_matrix_round_trip_and_scipy(seed):
     q = g.quaternion_normalize(_quat(seed))
     r = g.quaternion_to_matrix(q)
-    ref = ScipyRotation.from_quat(np.asarray(q)[[1, 2, 3, 0]]).as_matrix()  # scipy is xyzw
+    ref = ScipyRotation.from_quat(np.array(q)[[1, 2, 3, 0]]).as_matrix()  # scipy is xyzw
     np.testing.assert_allclose(r, ref, atol=1e-12)
     np.testing.assert_allclose(g.matrix_to_quaternion(r), q, atol=1e-12)
     assert float(q[0]) >= 0
@@ -51,7 +51,7 @@ def test_so3_exp_log_round_trip(x, y, z):
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(g.so3_log(r), w, atol=1e-9)
     np.testing.assert_allclose(g.rotation_angle(r), jnp.linalg.norm(w), atol=1e-9)
-    np.testing.assert_allclose(r, ScipyRotation.from_rotvec(np.asarray(w)).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(r, ScipyRotation.from_rotvec(np.array(w)).as_matrix(), atol=1e-12)
 
 
 def test_euler_convention_matches_scipy_zyx():
@@ -66,9 +66,11 @@ def test_se3_against_jaxlie():
     rng = np.random.default_rng(0)
     a = g.se3_from_rotation_translation(jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3)))
     b = g.se3_from_rotation_translation(jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3)))
-    ja, jb = jaxlie.SE3.from_matrix(a), jaxlie.SE3.from_matrix(b)
-    np.testing.assert_allclose(g.se3_compose(a, b), (ja @ jb).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(g.se3_inverse(a), ja.inverse().as_matrix(), atol=1e-12)
+    with jax.numpy_dtype_promotion("standard"):  # jaxlie's own code mixes int and float
+        ja, jb = jaxlie.SE3.from_matrix(a), jaxlie.SE3.from_matrix(b)
+        ref_ab, ref_inv = (ja @ jb).as_matrix(), ja.inverse().as_matrix()
+    np.testing.assert_allclose(g.se3_compose(a, b), ref_ab, atol=1e-12)
+    np.testing.assert_allclose(g.se3_inverse(a), ref_inv, atol=1e-12)
     np.testing.assert_allclose(g.se3_inverse(a) @ a, np.eye(4), atol=1e-12)
     xi = jnp.array([0.1, -0.2, 0.3, 0.4, -0.5, 0.6])
     np.testing.assert_allclose(g.se3_log(g.se3_exp(xi)), xi, atol=1e-12)

@@ -54,8 +54,8 @@ def paper_b_motion(dtype=jnp.float64) -> tuple[Float[Array, "3 3"], Float[Array,
 
 def registration_trial(
     key: PRNGKeyArray,
-    num_points: Int[Array, ""],
-    pixel_variance: Float[Array, ""],
+    num_points: Int[Array, ""] | int,
+    pixel_variance: Float[Array, ""] | float,
     *,
     camera: StereoCamera,
     rotation: Float[Array, "3 3"],

@@ -42,19 +42,34 @@ def rotation_angle(rotation: Float[Array, "... 3 3"]) -> Float[Array, "..."]:
     return jnp.arctan2(sin_theta, cos_theta)
 
 
+def _axis_rotation(angle, axis: int):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    o, l = jnp.zeros_like(c), jnp.ones_like(c)
+    if axis == 0:
+        rows = [[l, o, o], [o, c, -s], [o, s, c]]
+    elif axis == 1:
+        rows = [[c, o, s], [o, l, o], [-s, o, c]]
+    else:
+        rows = [[c, -s, o], [s, c, o], [o, o, l]]
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+
+
 def from_euler(
     roll: Float[Array, ""] | float, pitch: Float[Array, ""] | float, yaw: Float[Array, ""] | float
 ) -> Float[Array, "3 3"]:
-    """Rotation $R_z(\\mathrm{yaw})\\,R_y(\\mathrm{pitch})\\,R_x(\\mathrm{roll})$ from radians.
+    r"""Rotation $R_z(\mathrm{yaw})\,R_y(\mathrm{pitch})\,R_x(\mathrm{roll})$ from radians.
 
-    This is the convention used for paper B's "(1, 1, 5) degree in Euler angle".
+    This is the convention used for paper B's "(1, 1, 5) degree in Euler angle" (and jaxlie's
+    `from_rpy_radians`).
     """
-    return jaxlie.SO3.from_rpy_radians(
-        jnp.asarray(roll), jnp.asarray(pitch), jnp.asarray(yaw)
-    ).as_matrix()
+    roll, pitch, yaw = jnp.asarray(roll, float), jnp.asarray(pitch, float), jnp.asarray(yaw, float)
+    return _axis_rotation(yaw, 2) @ _axis_rotation(pitch, 1) @ _axis_rotation(roll, 0)
 
 
 def to_euler(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """(roll, pitch, yaw) radians with $R = R_z R_y R_x$ (inverse of `from_euler`)."""
-    so3 = jaxlie.SO3.from_matrix(rotation)
-    return jnp.stack([so3.compute_roll_radians(), so3.compute_pitch_radians(), so3.compute_yaw_radians()])
+    """(roll, pitch, yaw) radians with $R = R_z R_y R_x$ (inverse of `from_euler`, |pitch| < π/2)."""
+    r = rotation
+    pitch = jnp.arcsin(jnp.clip(-r[2, 0], -1.0, 1.0))
+    roll = jnp.arctan2(r[2, 1], r[2, 2])
+    yaw = jnp.arctan2(r[1, 0], r[0, 0])
+    return jnp.stack([roll, pitch, yaw])

@@ -137,7 +137,7 @@ def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
 
 
 def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[Array, ""]:
-    """Coincident or collinear points: the scatter's second eigenvalue is ~0.
+    r"""Coincident or collinear points: the scatter's second eigenvalue is ~0.
 
     Uses the invariants of the PSD scatter $C$ (no `eigvalsh`): with eigenvalues
     $\lambda_1 \ge \lambda_2 \ge \lambda_3 \ge 0$, the sum of principal 2×2 minors

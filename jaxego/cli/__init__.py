@@ -1,0 +1,54 @@
+"""The `jaxego` command line: paper reproductions and (later) runs on real logs.
+
+Each sub-command lives in its own module with `add_arguments(parser)` and `run(args)`;
+`REPRODUCTIONS` lists those that `jaxego reproduce` runs, in order, with the arguments of a
+reproduction run. New sub-commands register themselves in `COMMANDS`.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import _registration
+
+#: name -> (module with add_arguments/run, help text)
+COMMANDS = {
+    "registration-study": (_registration, "paper B's Monte Carlo registration study (Figs. 1–3)"),
+}
+#: sub-commands that `jaxego reproduce` runs, with extra CLI arguments for a quick run
+REPRODUCTIONS = {
+    "registration-study": ["--trials", "60", "--points", "10,20,50,100,200,300"],
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `jaxego` console script."""
+    parser = argparse.ArgumentParser(prog="jaxego", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (module, help_text) in COMMANDS.items():
+        module.add_arguments(sub.add_parser(name, help=help_text))
+    rep = sub.add_parser("reproduce", help="run every paper reproduction into one folder")
+    rep.add_argument("--out", type=Path, default=Path("reproduce_out"))
+    rep.add_argument("--quick", action="store_true", help="small sizes (smoke run, ~1 min)")
+    rep.add_argument("--only", type=str, default=None, help="comma-separated subset")
+    args = parser.parse_args(argv)
+    if args.command == "reproduce":
+        chosen = args.only.split(",") if args.only else list(REPRODUCTIONS)
+        for name in chosen:
+            if name not in REPRODUCTIONS:
+                parser.error(f"unknown reproduction {name!r}; choose from {sorted(REPRODUCTIONS)}")
+            module, _ = COMMANDS[name]
+            p = argparse.ArgumentParser(prog=f"jaxego {name}")
+            module.add_arguments(p)
+            extra = REPRODUCTIONS[name] if args.quick else []
+            sub_args = p.parse_args(extra + ["--out", str(args.out / name.replace("-", "_"))])
+            print(f"== {name}")
+            module.run(sub_args)
+        return 0
+    module, _ = COMMANDS[args.command]
+    module.run(args)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

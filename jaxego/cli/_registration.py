@@ -1,0 +1,45 @@
+"""`jaxego registration-study`: paper B's Monte Carlo study to figures and tables."""
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, default=500, help="trials per cell (paper: 500)")
+    p.add_argument("--points", type=str, default="10,20,30,50,100,150,200,300",
+                   help="comma-separated point counts")
+    p.add_argument("--variances", type=str, default="0.1,0.5", help="pixel noise variances (px²)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("reproduce_out/registration_study"))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run the study, write figures/tables into `args.out`, return a summary dict."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.random as jr
+
+    from ..experiments import registration_study, write_registration_tables
+    from ..plot import plot_registration_study
+
+    study = registration_study(
+        jr.PRNGKey(args.seed),
+        num_trials=args.trials,
+        point_counts=tuple(int(x) for x in args.points.split(",")),
+        pixel_variances=tuple(float(x) for x in args.variances.split(",")),
+        progress=not args.no_progress,
+    )
+    files = write_registration_tables(study, args.out) + plot_registration_study(study, args.out)
+    summary = {
+        "compile_seconds": study.compile_seconds,
+        "run_seconds": study.run_seconds,
+        "files": [str(f) for f in files],
+    }
+    (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"registration study: compile {study.compile_seconds:.1f} s, run {study.run_seconds:.1f} s")
+    for f in files:
+        print(f"  wrote {f}")
+    return summary

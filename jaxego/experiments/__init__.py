@@ -1,0 +1,18 @@
+"""Reproductions of the papers' experiments, as functions returning arrays and tables."""
+
+from ._registration_study import (
+    PAPER_B_EULER_DEG as PAPER_B_EULER_DEG,
+    PAPER_B_TRANSLATION_MM as PAPER_B_TRANSLATION_MM,
+    REGISTRATION_METHODS as REGISTRATION_METHODS,
+    RegistrationStudy as RegistrationStudy,
+    TrialMetrics as TrialMetrics,
+    paper_b_motion as paper_b_motion,
+    registration_study as registration_study,
+    registration_trial as registration_trial,
+    study_table_rows as study_table_rows,
+)
+from ._report import (
+    check_paper_claims as check_paper_claims,
+    registration_markdown as registration_markdown,
+    write_registration_tables as write_registration_tables,
+)

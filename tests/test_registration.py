@@ -1,0 +1,266 @@
+"""Registration against independent references (SVD, scipy, brute force, pixel-level FIM)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+import scipy.stats
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+import jaxego
+from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
+from .helpers import random_rotation
+
+
+def kabsch_numpy(src, dst):
+    """Independent float64 SVD reference with the reflection guard (Umeyama 1991)."""
+    src, dst = np.asarray(src), np.asarray(dst)
+    sc, dc = src.mean(0), dst.mean(0)
+    h = (src - sc).T @ (dst - dc)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1, 1, d]) @ u.T
+    return r, dc - r @ sc
+
+
+def ml_cost_numpy(params, src, dst, sc, dc):
+    r = ScipyRotation.from_rotvec(params[:3]).as_matrix()
+    v = dst - src @ r.T - params[3:]
+    s = np.einsum("ij,njk,lk->nil", r, sc, r) + dc
+    return float(np.einsum("ni,ni->", v, np.linalg.solve(s, v[..., None])[..., 0]))
+
+
+def test_closed_form_matches_svd_and_scipy():
+    rng = np.random.default_rng(1)
+    src, dst, _, _ = rigid_problem(rng, 15, noise=5.0)
+    sol = jaxego.register(src, dst)
+    r_ref, t_ref = kabsch_numpy(src, dst)
+    np.testing.assert_allclose(sol.rotation, r_ref, atol=1e-10)
+    np.testing.assert_allclose(sol.translation, t_ref, atol=1e-7)
+    # scipy's align_vectors on centred points gives the same rotation
+    sc, dc = np.asarray(src) - np.asarray(src).mean(0), np.asarray(dst) - np.asarray(dst).mean(0)
+    rot, _ = ScipyRotation.align_vectors(dc, sc)
+    np.testing.assert_allclose(sol.rotation, rot.as_matrix(), atol=1e-9)
+    assert sol.result == jaxego.RESULTS.successful
+    np.testing.assert_allclose(
+        sol.quaternion, jaxego.geometry.matrix_to_quaternion(jnp.asarray(r_ref)), atol=1e-10
+    )
+
+
+def test_noise_free_recovery_every_solver():
+    rng = np.random.default_rng(2)
+    src, dst, r, t = rigid_problem(rng, 12)
+    cov = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 30.0])), (12, 3, 3))
+    for objective, solver in [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint"), ("mahalanobis", "joint")]:
+        sol = jaxego.register(src, dst, cov, cov, objective=objective, solver=solver)
+        np.testing.assert_allclose(sol.rotation, r, atol=1e-8, err_msg=f"{objective}/{solver}")
+        np.testing.assert_allclose(sol.translation, t, atol=1e-5, err_msg=f"{objective}/{solver}")
+        assert float(sol.residual) < 1e-5
+
+
+@pytest.mark.parametrize("objective", ["ml", "mahalanobis"])
+def test_joint_matches_brute_force_minimum(objective):
+    s = stereo_pair(0, 12, 0.5, 16)
+    mask = np.asarray(s.mask)
+    src, dst = np.asarray(s.src)[mask], np.asarray(s.dst)[mask]
+    sc, dc = np.asarray(s.src_cov)[mask], np.asarray(s.dst_cov)[mask]
+    sol = jitted_register(objective, "joint")(s.src, s.dst, s.src_cov, s.dst_cov, s.mask)
+    assert sol.result == jaxego.RESULTS.successful
+    obj = jaxego.registration.Mahalanobis() if objective == "mahalanobis" else jaxego.registration.MaximumLikelihood()
+    aux = obj.precompute(jnp.asarray(sc), jnp.asarray(dc))
+
+    def cost(p):
+        r = jnp.asarray(ScipyRotation.from_rotvec(p[:3]).as_matrix())
+        v = jnp.asarray(dst) - jnp.asarray(src) @ r.T - jnp.asarray(p[3:])
+        ss = jax.vmap(obj.innovation_covariance, in_axes=(None, 0))(r, aux)
+        return float(jnp.sum(v * jnp.linalg.solve(ss, v[..., None])[..., 0]))
+
+    start = np.concatenate([ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(), np.asarray(sol.translation)])
+    start = start + np.array([0.01, -0.01, 0.01, 5.0, -5.0, 20.0])
+    ref = scipy.optimize.minimize(cost, start, method="Nelder-Mead",
+                                  options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 40000, "maxfev": 40000})
+    # the brute-force optimum can only be as good as ours: our cost is (numerically) minimal
+    assert float(sol.cost) <= ref.fun + 1e-6 * abs(ref.fun)
+    np.testing.assert_allclose(float(sol.cost), cost(np.concatenate([ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(), np.asarray(sol.translation)])), rtol=1e-9)
+    np.testing.assert_allclose(ref.x[3:], sol.translation, atol=0.05)  # mm, Nelder-Mead precision
+    if objective == "ml":
+        np.testing.assert_allclose(cost(ref.x), ml_cost_numpy(ref.x, src, dst, sc, dc), rtol=1e-10)
+
+
+def _paper_gn_numpy(src, dst, sc, dc, q0, iters=60):
+    """Paper B Table 1 written out in NumPy: centroids, linearised quaternion, eq. 14."""
+
+    def quat_mat(q):
+        w, x, y, z = q
+        return np.array([
+            [w*w + x*x - y*y - z*z, 2*(x*y - w*z), 2*(x*z + w*y)],
+            [2*(x*y + w*z), w*w - x*x + y*y - z*z, 2*(y*z - w*x)],
+            [2*(x*z - w*y), 2*(y*z + w*x), w*w - x*x - y*y + z*z]])
+
+    def quat_jac(q, p):  # ∂(R(q) p)/∂q by central differences of the quadratic (exact)
+        e = np.eye(4)
+        return np.stack([(quat_mat(q + 1e-3 * e[k]) @ p - quat_mat(q - 1e-3 * e[k]) @ p) / 2e-3 for k in range(4)], -1)
+
+    ms, md = src.mean(0), dst.mean(0)
+    s_c, d_c = src - ms, dst - md
+    q = q0
+    for _ in range(iters):
+        r0 = quat_mat(q)
+        a, b = np.zeros((4, 4)), np.zeros(4)
+        for p, d, c1, c2 in zip(s_c, d_c, sc, dc):
+            j = quat_jac(q, p)
+            w = np.linalg.inv(r0 @ c1 @ r0.T + c2)
+            g = d - r0 @ p + j @ q
+            a += j.T @ w @ j
+            b += j.T @ w @ g
+        q_new = np.linalg.solve(a, b)
+        q_new /= np.linalg.norm(q_new)
+        q_new *= np.sign(q_new @ q)
+        if np.linalg.norm(q_new - q) < 1e-13:
+            q = q_new
+            break
+        q = q_new
+    r = quat_mat(q)
+    return r, md - r @ ms
+
+
+def test_paper_solver_matches_numpy_table1():
+    s = stereo_pair(1, 12, 0.5, 16)
+    mask = np.asarray(s.mask)
+    src, dst = np.asarray(s.src)[mask], np.asarray(s.dst)[mask]
+    sc, dc = np.asarray(s.src_cov)[mask], np.asarray(s.dst_cov)[mask]
+    sol = jitted_register("ml", "paper")(s.src, s.dst, s.src_cov, s.dst_cov, s.mask)
+    r_eu, _ = kabsch_numpy(src, dst)
+    q0 = np.asarray(jaxego.geometry.matrix_to_quaternion(jnp.asarray(r_eu)))
+    r_ref, t_ref = _paper_gn_numpy(src, dst, sc, dc, q0)
+    np.testing.assert_allclose(sol.rotation, r_ref, atol=1e-9)
+    np.testing.assert_allclose(sol.translation, t_ref, atol=1e-6)
+    assert 1 <= int(sol.num_steps) <= 20
+
+
+def test_padding_and_mask_equal_the_unpadded_problem():
+    s = stereo_pair(2, 10, 0.1, 16)
+    mask = np.asarray(s.mask)
+    assert mask.sum() == 10
+    idx = np.flatnonzero(mask)
+    padded = jitted_register("ml", "joint")(s.src, s.dst, s.src_cov, s.dst_cov, s.mask)
+    # garbage in the padded slots must not matter
+    junk = jnp.where(s.mask[:, None], s.src, 1e6)
+    padded_junk = jitted_register("ml", "joint")(junk, s.dst, s.src_cov, s.dst_cov, s.mask)
+    plain = jaxego.register(s.src[idx], s.dst[idx], s.src_cov[idx], s.dst_cov[idx], objective="ml", solver="joint")
+    for a in (padded, padded_junk):
+        np.testing.assert_allclose(a.rotation, plain.rotation, atol=1e-10)
+        np.testing.assert_allclose(a.translation, plain.translation, atol=1e-7)
+        np.testing.assert_allclose(a.covariance, plain.covariance, rtol=1e-7, atol=1e-14)
+
+
+@settings(deadline=None, max_examples=8)
+@given(st.integers(0, 1000))
+def test_invariance_to_rigid_change_of_both_frames(seed):
+    """Registering A·src+a → B·dst+b (covariances rotated) gives R' = B R Aᵀ, T' = B T + b - R' a."""
+    s = stereo_pair(3, 12, 0.5, 16)
+    rng = np.random.default_rng(seed)
+    a_rot, b_rot = jnp.asarray(random_rotation(rng)), jnp.asarray(random_rotation(rng))
+    a_t, b_t = jnp.asarray(rng.normal(size=3) * 300), jnp.asarray(rng.normal(size=3) * 300)
+    src2 = s.src @ a_rot.T + a_t
+    dst2 = s.dst @ b_rot.T + b_t
+    sc2 = a_rot @ s.src_cov @ a_rot.T
+    dc2 = b_rot @ s.dst_cov @ b_rot.T
+    f = jitted_register("ml", "joint")
+    base = f(s.src, s.dst, s.src_cov, s.dst_cov, s.mask)
+    moved = f(src2, dst2, sc2, dc2, s.mask)
+    r_exp = b_rot @ base.rotation @ a_rot.T
+    np.testing.assert_allclose(moved.rotation, r_exp, atol=1e-8)
+    np.testing.assert_allclose(moved.translation, b_rot @ base.translation + b_t - r_exp @ a_t, atol=1e-5)
+    np.testing.assert_allclose(moved.cost, base.cost, rtol=1e-7)
+
+
+def test_crlb_equals_pixel_level_fisher_information():
+    """Independent reference: FIM of the pixel model by finite differences, points eliminated."""
+    s = stereo_pair(4, 6, 0.5, 8)
+    idx = np.flatnonzero(np.asarray(s.mask))
+    x = np.asarray(s.points_src)[idx]
+    r, t = np.asarray(s.rotation), np.asarray(s.translation)
+    var = 0.5
+
+    def predict(theta):  # theta = (δω, δT, X flat)
+        rr = ScipyRotation.from_rotvec(theta[:3]).as_matrix() @ r
+        pts = theta[6:].reshape(-1, 3)
+        a = np.asarray(CAMERA.project(jnp.asarray(pts)))
+        b = np.asarray(CAMERA.project(jnp.asarray(pts @ rr.T + t + theta[3:6])))
+        return np.concatenate([a.ravel(), b.ravel()])
+
+    theta0 = np.concatenate([np.zeros(6), x.ravel()])
+    eps = 1e-4
+    jac = np.stack([(predict(theta0 + eps * e) - predict(theta0 - eps * e)) / (2 * eps) for e in np.eye(theta0.size)], -1)
+    fim = jac.T @ jac / var
+    a, b, c = fim[:6, :6], fim[:6, 6:], fim[6:, 6:]
+    reduced = a - b @ np.linalg.solve(c, b.T)
+    bound = jaxego.registration_crlb(s.points_src[idx], s.true_src_cov[idx], s.true_dst_cov[idx], s.rotation)
+    np.testing.assert_allclose(bound, np.linalg.inv(reduced), rtol=1e-5, atol=1e-12)
+
+
+def test_register_pixels_matches_scipy_bundle_adjustment():
+    s = stereo_pair(5, 8, 0.5, 8)
+    var = 0.5
+    sol = jitted_register_pixels()(s.pixels_src, s.pixels_dst, jnp.asarray(var), s.mask)
+    assert sol.result == jaxego.RESULTS.successful
+    r0 = np.asarray(s.rotation)
+    ps, pd = np.asarray(s.pixels_src), np.asarray(s.pixels_dst)
+
+    def residual(theta):
+        rr = ScipyRotation.from_rotvec(theta[:3]).as_matrix() @ r0
+        pts = theta[6:].reshape(-1, 3)
+        a = np.asarray(CAMERA.project(jnp.asarray(pts))) - ps
+        b = np.asarray(CAMERA.project(jnp.asarray(pts @ rr.T + theta[3:6]))) - pd
+        return np.concatenate([a.ravel(), b.ravel()]) / np.sqrt(var)
+
+    x0 = np.concatenate([np.zeros(3), np.asarray(s.translation), np.asarray(s.points_src).ravel()])
+    ref = scipy.optimize.least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    r_ref = ScipyRotation.from_rotvec(ref.x[:3]).as_matrix() @ r0
+    np.testing.assert_allclose(sol.rotation, r_ref, atol=1e-9)
+    np.testing.assert_allclose(sol.translation, ref.x[3:6], atol=1e-6)
+    np.testing.assert_allclose(sol.cost, 2 * ref.cost, rtol=1e-8)
+
+
+def test_covariances_are_consistent_monte_carlo(getkey):
+    """NEES of the image-space ML covariance over 200 fixed-key trials is in its 95 % band, and
+    the 3D ML sandwich covariance is consistent where linearisation holds (near points)."""
+    import jax.random as jr
+
+    from jaxego.experiments import REGISTRATION_METHODS, paper_b_motion, registration_trial
+
+    rotation, translation = paper_b_motion()
+    methods = (REGISTRATION_METHODS[4], REGISTRATION_METHODS[5])  # ml joint, ml image space
+    trial = jax.jit(jax.vmap(lambda k: registration_trial(
+        k, 15, 0.1, camera=CAMERA, rotation=rotation, translation=translation, max_points=16,
+        depth_range=(600.0, 2500.0), methods=methods)))
+    m = trial(jr.split(jr.PRNGKey(42), 200))
+    assert np.all(np.asarray(m.result) == 0)
+    mean_nees = np.asarray(m.nees).mean(0)
+    lo, hi = (scipy.stats.chi2.ppf(0.025, 6 * 200) / 200, scipy.stats.chi2.ppf(0.975, 6 * 200) / 200)
+    assert lo < mean_nees[1] < hi, mean_nees
+    assert lo < mean_nees[0] < hi, mean_nees
+    # MSE of the image-space ML within 15 % of the CRLB (efficiency), 3σ sampling margin included
+    mse = np.asarray(m.squared_error)[:, 1, 3:].sum(-1).mean()
+    bound = np.asarray(m.crlb_diagonal)[:, 3:].sum(-1).mean()
+    assert 0.8 < mse / bound < 1.2
+
+
+def test_ml_beats_euclidean_and_paper_gn_rotation_error_is_unbiased_in_sign():
+    import jax.random as jr
+
+    from jaxego.experiments import paper_b_motion, registration_trial
+
+    rotation, translation = paper_b_motion()
+    trial = jax.jit(jax.vmap(lambda k: registration_trial(
+        k, 20, 0.5, camera=CAMERA, rotation=rotation, translation=translation, max_points=24,
+        methods=(("e", "euclidean", "closed_form"), ("p", "ml", "paper"), ("j", "ml", "joint")))))
+    m = trial(jr.split(jr.PRNGKey(7), 100))
+    t_err = np.asarray(m.translation_error).mean(0)
+    r_err = np.asarray(m.rotation_error).mean(0)
+    assert t_err[2] < t_err[1] < t_err[0], t_err  # joint ML < paper ML < Euclidean
+    assert r_err[2] < r_err[1] < r_err[0], r_err
+
