@@ -1,0 +1,132 @@
+"""Bad input: boundary errors, flagged finite results inside jit/vmap, NaN-free gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxego
+from jaxego import RESULTS
+
+from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
+from .helpers import raises_bad_input
+
+N = 8
+
+
+def _problem():
+    rng = np.random.default_rng(0)
+    src, dst, _, _ = rigid_problem(rng, N, noise=1.0)
+    cov = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 30.0])), (N, 3, 3))
+    return src, dst, cov
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(src=jnp.zeros((N, 2))), r"src must have shape \(num_points, 3\)"),
+        (dict(dst=jnp.zeros((N + 1, 3))), "dst must have 8 points"),
+        (dict(src=jnp.zeros((2, 3)), dst=jnp.zeros((2, 3)), mask=None), "at least 3 points"),
+        (dict(src=jnp.zeros((N, 3), jnp.int32)), "floating"),
+        (dict(dst=jnp.zeros((N, 3), jnp.float32)), "share a dtype"),
+        (dict(mask=jnp.ones((N,), jnp.int32)), "bool array"),
+        (dict(src_cov=jnp.zeros((N, 3))), r"src_cov must have shape"),
+        (dict(dst_cov=None), "give both src_cov and dst_cov"),
+        (dict(objective="huber"), "objective must be one of"),
+        (dict(solver="icp"), "solver must be"),
+        (dict(objective="ml", solver="closed_form"), "closed_form. solves only the euclidean"),
+    ],
+)
+def test_boundary_errors(kwargs, match):
+    src, dst, cov = _problem()
+    args = dict(src=src, dst=dst, src_cov=cov, dst_cov=cov, mask=None)
+    args.update(kwargs)
+    extra = {k: args.pop(k) for k in ("objective", "solver") if k in args}
+    with raises_bad_input(match):
+        jaxego.register(args["src"], args["dst"], args["src_cov"], args["dst_cov"], mask=args["mask"], **extra)
+
+
+def test_ml_without_covariances_is_an_error():
+    src, dst, _ = _problem()
+    with pytest.raises(ValueError, match="needs src_cov and dst_cov"):
+        jaxego.register(src, dst, objective="ml")
+
+
+def _cases():
+    src, dst, cov = _problem()
+    mask = jnp.ones((N,), bool)
+    line = jnp.stack([jnp.arange(N, dtype=float)] * 3, -1) * 10.0
+    bad_cov = cov.at[2].set(-jnp.eye(3))
+    return [
+        ("successful", (src, dst, cov, cov, mask)),
+        ("too_few_points", (src, dst, cov, cov, mask.at[2:].set(False))),
+        ("degenerate_points", (line, line + 1.0, cov, cov, mask)),
+        ("nonfinite_data", (src.at[3, 1].set(jnp.nan), dst, cov, cov, mask)),
+        ("invalid_covariance", (src, dst, bad_cov, cov, mask)),
+    ]
+
+
+def _case(name):
+    return dict(_cases())[name]
+
+
+@pytest.mark.parametrize("solver", [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint")])
+def test_result_codes_are_finite_and_one_bad_trial_never_breaks_a_batch(solver):
+    cases = _cases()
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *[args for _, args in cases])
+    sols = jax.vmap(jitted_register(*solver))(*batch)
+    for i, (name, _) in enumerate(cases):
+        assert sols.result._value[i] == getattr(RESULTS, name)._value, (solver, name, sols.result._value[i])
+    for leaf in jax.tree.leaves(sols):
+        assert np.all(np.isfinite(np.asarray(leaf))), solver
+    # the good trial is unaffected by its neighbours
+    alone = jitted_register(*solver)(*_case("successful"))
+    np.testing.assert_allclose(sols.translation[0], alone.translation, atol=1e-9)
+    # flagged unsolvable trials return the identity fallback
+    np.testing.assert_allclose(sols.rotation[1], np.eye(3))
+
+
+def test_throw_true_raises_with_the_message():
+    src, dst, cov, _, mask = _case("too_few_points")
+    with pytest.raises(Exception, match="Fewer than three valid"):
+        jax.block_until_ready(jaxego.register(src, dst, cov, cov, objective="ml", mask=mask))
+    with pytest.raises(Exception, match="not symmetric positive definite"):
+        args = _case("invalid_covariance")
+        jax.block_until_ready(jaxego.register(*args[:4], objective="ml", mask=args[4]))
+
+
+def test_nonfinite_point_that_is_masked_is_ignored():
+    src, dst, cov = _problem()
+    mask = jnp.ones((N,), bool).at[3].set(False)
+    sol = jitted_register("ml", "joint")(src.at[3].set(jnp.inf), dst, cov, cov, mask)
+    assert sol.result == RESULTS.successful
+    ref = jitted_register("ml", "joint")(src, dst, cov, cov, mask)
+    np.testing.assert_allclose(sol.translation, ref.translation, atol=1e-9)
+
+
+@pytest.mark.parametrize("code", ["degenerate_points", "too_few_points", "nonfinite_data"])
+def test_gradients_are_nan_free_on_degenerate_input(code):
+    src, dst, cov, _, mask = _case(code)
+
+    def loss(dst):
+        sol = jaxego.register(src, dst, cov, cov, objective="ml", mask=mask, throw=False)
+        return jnp.sum(sol.translation) + jnp.sum(sol.rotation) + jnp.trace(sol.covariance)
+
+    g = jax.jit(jax.grad(loss))(dst)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_register_pixels_flags_bad_pixels_and_variance():
+    s = stereo_pair(5, 8, 0.5, 8)
+    f = jitted_register_pixels()
+    bad_disp = s.pixels_src.at[0, 2].set(s.pixels_src[0, 0] + 5.0)  # u_r > u_l
+    sol = f(bad_disp, s.pixels_dst, jnp.asarray(0.5), s.mask)
+    assert sol.result == RESULTS.invalid_pixels
+    sol = f(s.pixels_src, s.pixels_dst, jnp.asarray(-1.0), s.mask)
+    assert sol.result == RESULTS.nonfinite_data
+    sol = f(s.pixels_src.at[1, 0].set(jnp.nan), s.pixels_dst, jnp.asarray(0.5), s.mask)
+    assert sol.result == RESULTS.nonfinite_data
+    for leaf in jax.tree.leaves(sol):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    with raises_bad_input(r"pixel_variance must be a scalar or shape \(3,\)"):
+        jaxego.register_pixels(CAMERA, s.pixels_src, s.pixels_dst, jnp.ones(4))
