@@ -238,3 +238,45 @@ def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[
     h = jnp.where(ok, h, jnp.eye(3, dtype=h.dtype))
     g = jnp.where(ok, g, 0.0)
     return so3_exp(-psd_solve(h, g)) @ r_bar
+
+
+def centred_estimate_covariance(
+    objective: AbstractRegistrationObjective, problem: RegistrationProblem, aux, rotation
+) -> Float[Array, "6 6"]:
+    r"""First-order covariance of paper B's *centroid* estimator (solver `"paper"`).
+
+    That estimator is not the joint optimum, so the joint sandwich does not describe it. With
+    $e_i$ the innovation noise ($\mathrm{Cov}\,e_i = C_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$),
+    the centred rotation step gives $\delta\omega = -A^{-1}\sum_i J_i^T W_i (e_i - \bar e)$ with
+    $J_i = [R M'^i_{t-1}]_\times$ (centred points), $A = \sum J_i^T W_i J_i$, and eq. 15 gives
+    $\delta T = \bar e + [R\bar M_{t-1}]_\times\,\delta\omega$. Both are linear in the $e_i$:
+    $\delta\theta = \sum_i K_i e_i$ and $\mathrm{Cov} = \sum_i K_i C_i K_i^T$.
+    """
+    dtype = problem.src.dtype
+    mask = problem.mask
+    count = jnp.maximum(jnp.sum(mask), 1).astype(dtype)
+    src_bar = masked_mean(problem.src, mask)
+    src_c = jnp.where(mask[:, None], problem.src - src_bar, 0.0)
+    jac = jnp.where(mask[:, None, None], hat(src_c @ rotation.T), 0.0)  # (n, 3, 3)
+    s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+    w_jac = spd_solve3(s, jac)  # W_i J_i
+    info = jnp.einsum("nki,nkj->ij", jac, w_jac)
+    gain = jnp.swapaxes(w_jac, -1, -2)  # J_i^T W_i, (n, 3, 3)
+    gain = gain - jnp.sum(gain, 0) / count  # centring: e_i - ē
+    k_rot = -jnp.einsum("ij,njk->nik", psd_solve(info, jnp.eye(3, dtype=dtype)), gain)
+    eye = jnp.eye(3, dtype=dtype)
+    k_trans = eye / count + jnp.einsum("ij,njk->nik", hat(rotation @ src_bar), k_rot)
+    k = jnp.concatenate([k_rot, k_trans], axis=1)  # (n, 6, 3)
+    k = jnp.where(mask[:, None, None], k, 0.0)
+    if problem.has_covariances:
+        c = rotation @ problem.src_cov @ rotation.T + problem.dst_cov
+    else:
+        v = innovations(problem, rotation, dst_bar_minus(problem, rotation))
+        dof = jnp.maximum(3 * jnp.sum(mask) - 6, 1).astype(dtype)
+        c = jnp.sum(v * v) / dof * jnp.broadcast_to(eye, s.shape)
+    return symmetrize(jnp.einsum("nij,njk,nlk->il", k, c, k))
+
+
+def dst_bar_minus(problem: RegistrationProblem, rotation) -> Float[Array, "3"]:
+    """$T = \\bar M_t - R \\bar M_{t-1}$ (paper B eq. 15)."""
+    return masked_mean(problem.dst, problem.mask) - rotation @ masked_mean(problem.src, problem.mask)

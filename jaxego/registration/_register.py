@@ -15,6 +15,7 @@ from ._paper_gn import solve_paper
 from ._problem import (
     FALLBACK_VARIANCE,
     RegistrationProblem,
+    centred_estimate_covariance,
     estimate_covariance,
     make_problem,
     objective_cost,
@@ -78,7 +79,9 @@ def register(
             batches and count `solution.result` instead.
 
     Returns:
-        A `RegistrationSolution`. Flagged results (too few / collinear points, NaN inputs,
+        A `RegistrationSolution`. Its covariance is the first-order covariance *of the chosen
+        estimator* (sandwich form; for `"paper"` that of the centroid estimator), so that it is
+        consistent also for the misspecified Euclidean and Mahalanobis weights. Flagged results (too few / collinear points, NaN inputs,
         non-SPD covariances, iteration cap) carry finite fallbacks: the identity motion and a
         covariance of `FALLBACK_VARIANCE·I` when the problem could not be solved.
 
@@ -119,7 +122,12 @@ def register(
             least_squares_solver=least_squares_solver,
         )
     result = RESULTS.where(result == RESULTS.successful, solve_result, result)
-    return finalize(obj, problem, aux, rotation, translation, num_steps, result, throw=throw)
+    covariance = None
+    if solver == "paper":
+        covariance = centred_estimate_covariance(obj, problem, aux, rotation)
+    return finalize(
+        obj, problem, aux, rotation, translation, num_steps, result, covariance=covariance, throw=throw
+    )
 
 
 def finalize(
