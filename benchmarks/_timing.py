@@ -34,9 +34,11 @@ def environment() -> str:
     import jax
 
     dev = jax.devices()[0]
-    return (f"jax {jax.__version__}, device {dev.platform}:{dev.device_kind}, "
-            f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
-            f"EQX_ON_ERROR={os.environ.get('EQX_ON_ERROR')}")
+    return (
+        f"jax {jax.__version__}, device {dev.platform}:{dev.device_kind}, "
+        f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+        f"EQX_ON_ERROR={os.environ.get('EQX_ON_ERROR')}"
+    )
 
 
 def report(rows: list[tuple[str, float, str]], baseline: str) -> None:

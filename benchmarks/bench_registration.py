@@ -15,7 +15,6 @@ import _timing
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import scipy.optimize
@@ -56,7 +55,9 @@ def main():
     cam = jaxego.sensors.bumblebee()
     rotation, translation = paper_b_motion()
     n, b = args.points, args.batch
-    pairs = jax.vmap(lambda k: simulate_stereo_pair(k, cam, rotation, translation, n, 0.5, max_points=n))(jr.split(jr.PRNGKey(0), b))
+    pairs = jax.vmap(
+        lambda k: simulate_stereo_pair(k, cam, rotation, translation, n, 0.5, max_points=n)
+    )(jr.split(jr.PRNGKey(0), b))
     src, dst, sc, dc, mask = pairs.src, pairs.dst, pairs.src_cov, pairs.dst_cov, pairs.mask
     np_src, np_dst, np_sc, np_dc = (np.array(x) for x in (src, dst, sc, dc))
 
@@ -65,17 +66,34 @@ def main():
     c_closed = _timing.compile_time(closed, src, dst, mask)
     t_closed = _timing.median_time(lambda: jax.block_until_ready(closed(src, dst, mask))) / b
     loop = min(args.loop, b)
-    t_np = _timing.median_time(lambda: [numpy_svd(np_src[i], np_dst[i]) for i in range(loop)], repeats=5) / loop
-    rows = [("jaxego closed form (vmap)", t_closed, f"compile {c_closed:.2f} s"),
-            ("NumPy SVD loop", t_np, "")]
+    t_np = (
+        _timing.median_time(
+            lambda: [numpy_svd(np_src[i], np_dst[i]) for i in range(loop)], repeats=5
+        )
+        / loop
+    )
+    rows = [
+        ("jaxego closed form (vmap)", t_closed, f"compile {c_closed:.2f} s"),
+        ("NumPy SVD loop", t_np, ""),
+    ]
     try:
         import open3d as o3d
 
         est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
         corr = o3d.utility.Vector2iVector(np.stack([np.arange(n)] * 2, -1))
-        clouds = [(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np_src[i])),
-                   o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np_dst[i]))) for i in range(loop)]
-        t_o3d = _timing.median_time(lambda: [est.compute_transformation(s, d, corr) for s, d in clouds], repeats=5) / loop
+        clouds = [
+            (
+                o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np_src[i])),
+                o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np_dst[i])),
+            )
+            for i in range(loop)
+        ]
+        t_o3d = (
+            _timing.median_time(
+                lambda: [est.compute_transformation(s, d, corr) for s, d in clouds], repeats=5
+            )
+            / loop
+        )
         rows.append((f"Open3D {o3d.__version__} point-to-point loop", t_o3d, ""))
         check = np.asarray(est.compute_transformation(*clouds[0], corr))
         r_ref, _ = numpy_svd(np_src[0], np_dst[0])
@@ -86,23 +104,61 @@ def main():
     _timing.report(rows, baseline=rows[0][0])
 
     # ---- joint ML ----------------------------------------------------------------------
-    ml = jax.jit(jax.vmap(lambda a, c, s_, d_, m: jaxego.register(a, c, s_, d_, objective="ml", mask=m, throw=False)))
+    ml = jax.jit(
+        jax.vmap(
+            lambda a, c, s_, d_, m: jaxego.register(
+                a, c, s_, d_, objective="ml", mask=m, throw=False
+            )
+        )
+    )
     c_ml = _timing.compile_time(ml, src, dst, sc, dc, mask)
     out = ml(src, dst, sc, dc, mask)
     t_ml = _timing.median_time(lambda: jax.block_until_ready(ml(src, dst, sc, dc, mask))) / b
     loop_ml = min(20, b)
     inits = [numpy_svd(np_src[i], np_dst[i]) for i in range(loop_ml)]
-    t_scipy = _timing.median_time(lambda: [scipy_ml(np_src[i], np_dst[i], np_sc[i], np_dc[i], *inits[i]) for i in range(loop_ml)], repeats=3) / loop_ml
+    t_scipy = (
+        _timing.median_time(
+            lambda: [
+                scipy_ml(np_src[i], np_dst[i], np_sc[i], np_dc[i], *inits[i])
+                for i in range(loop_ml)
+            ],
+            repeats=3,
+        )
+        / loop_ml
+    )
     ref = scipy_ml(np_src[0], np_dst[0], np_sc[0], np_dc[0], *inits[0])
     t_ref = inits[0][1] + ref.x[3:]
     agree = np.abs(t_ref - np.asarray(out.translation[0])).max()
-    rows = [("jaxego joint ML (vmap)", t_ml, f"compile {c_ml:.2f} s, median {np.median(out.num_steps):.0f} GN steps"),
-            ("scipy least_squares loop", t_scipy, f"same optimum to {agree:.1e} mm")]
+    rows = [
+        (
+            "jaxego joint ML (vmap)",
+            t_ml,
+            f"compile {c_ml:.2f} s, median {np.median(out.num_steps):.0f} GN steps",
+        ),
+        ("scipy least_squares loop", t_scipy, f"same optimum to {agree:.1e} mm"),
+    ]
     try:
         import small_gicp
 
-        t_gicp = _timing.median_time(lambda: [small_gicp.align(np_dst[i] / 1e3, np_src[i] / 1e3, registration_type="GICP", downsampling_resolution=1e-3, max_correspondence_distance=0.5) for i in range(loop)], repeats=3) / loop
-        rows.append(("small_gicp GICP loop (own correspondences)", t_gicp, "different problem, for scale"))
+        t_gicp = (
+            _timing.median_time(
+                lambda: [
+                    small_gicp.align(
+                        np_dst[i] / 1e3,
+                        np_src[i] / 1e3,
+                        registration_type="GICP",
+                        downsampling_resolution=1e-3,
+                        max_correspondence_distance=0.5,
+                    )
+                    for i in range(loop)
+                ],
+                repeats=3,
+            )
+            / loop
+        )
+        rows.append(
+            ("small_gicp GICP loop (own correspondences)", t_gicp, "different problem, for scale")
+        )
     except ImportError as e:
         print(f"small_gicp skipped: {e}")
     print(f"\nmaximum likelihood, n = {n}, per registration")
@@ -114,9 +170,11 @@ def main():
         t0 = time.perf_counter()
         st = registration_study(jr.PRNGKey(0), progress=False)
         wall = time.perf_counter() - t0
-        print(f"\nregistration-study (500 trials × {len(st.point_counts)} counts × 2 noise levels × "
-              f"{len(st.methods)} methods): wall {wall:.1f} s (compile {st.compile_seconds:.1f} s, "
-              f"run {st.run_seconds:.1f} s)")
+        print(
+            f"\nregistration-study (500 trials × {len(st.point_counts)} counts × 2 noise levels × "
+            f"{len(st.methods)} methods): wall {wall:.1f} s (compile {st.compile_seconds:.1f} s, "
+            f"run {st.run_seconds:.1f} s)"
+        )
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ def safe_norm(x: Float[Array, "... d"], axis: int = -1) -> Float[Array, "..."]:
 
 
 def wrap_angle(theta: Float[Array, "..."]) -> Float[Array, "..."]:
-    """Wrap angles to $[-\\pi, \\pi)$ (differentiable almost everywhere, slope 1)."""
+    r"""Wrap angles to $[-\\pi, \\pi)$ (differentiable almost everywhere, slope 1)."""
     return jnp.mod(theta + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
@@ -39,7 +39,8 @@ def psd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, 
 
 def psd_inv(a: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """Inverse of an SPD matrix via `psd_solve` (used only where the inverse *is* the output,
-    e.g. a covariance from an information matrix)."""
+    e.g. a covariance from an information matrix).
+    """
     return symmetrize(psd_solve(a, jnp.eye(a.shape[-1], dtype=a.dtype)))
 
 
@@ -112,7 +113,9 @@ def cholesky3(a: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
     )
 
 
-def forward_substitute3(l: Float[Array, "... 3 3"], b: Float[Array, "... 3 k"]) -> Float[Array, "... 3 k"]:
+def forward_substitute3(
+    l: Float[Array, "... 3 3"], b: Float[Array, "... 3 k"]
+) -> Float[Array, "... 3 k"]:
     """Solve $L x = b$ for lower-triangular 3×3 $L$ (columns of `b` are right-hand sides)."""
     x0 = b[..., 0, :] / l[..., 0, 0, None]
     x1 = (b[..., 1, :] - l[..., 1, 0, None] * x0) / l[..., 1, 1, None]
@@ -150,15 +153,30 @@ def inv3(a: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
     """Inverse of invertible 3×3 matrices by the adjugate (used inside `sqrtm_spd`)."""
     c = jnp.stack(
         [
-            jnp.stack([a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1],
-                       a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2],
-                       a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]], -1),
-            jnp.stack([a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2],
-                       a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0],
-                       a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]], -1),
-            jnp.stack([a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0],
-                       a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1],
-                       a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]], -1),
+            jnp.stack(
+                [
+                    a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1],
+                    a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2],
+                    a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1],
+                ],
+                -1,
+            ),
+            jnp.stack(
+                [
+                    a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2],
+                    a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0],
+                    a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2],
+                ],
+                -1,
+            ),
+            jnp.stack(
+                [
+                    a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0],
+                    a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1],
+                    a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0],
+                ],
+                -1,
+            ),
         ],
         -2,
     )

@@ -14,17 +14,24 @@ from jaxego.sim import simulate_stereo_pair
 CAMERA = jaxego.sensors.bumblebee()
 
 
-@functools.lru_cache(maxsize=None)
-def stereo_pair(seed: int = 0, num_points: int = 20, pixel_variance: float = 0.1, max_points: int = 24):
+@functools.cache
+def stereo_pair(
+    seed: int = 0, num_points: int = 20, pixel_variance: float = 0.1, max_points: int = 24
+):
     jax.config.update("jax_enable_x64", True)
     rotation, translation = paper_b_motion()
     return simulate_stereo_pair(
-        jr.PRNGKey(seed), CAMERA, rotation, translation, num_points, pixel_variance,
+        jr.PRNGKey(seed),
+        CAMERA,
+        rotation,
+        translation,
+        num_points,
+        pixel_variance,
         max_points=max_points,
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jitted_register(objective: str, solver: str):
     """One compiled `register` per (objective, solver), shared by all tests."""
     return jax.jit(
@@ -34,10 +41,12 @@ def jitted_register(objective: str, solver: str):
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jitted_register_pixels():
     return jax.jit(
-        lambda ps, pd, var, mask: jaxego.register_pixels(CAMERA, ps, pd, var, mask=mask, throw=False)
+        lambda ps, pd, var, mask: jaxego.register_pixels(
+            CAMERA, ps, pd, var, mask=mask, throw=False
+        )
     )
 
 

@@ -62,7 +62,9 @@ def raises_bad_input(match: str):
     def ctx():
         with pytest.raises((ValueError, jaxtyping.TypeCheckError)) as info:
             yield info
-        if isinstance(info.value, ValueError) and not isinstance(info.value, jaxtyping.TypeCheckError):
+        if isinstance(info.value, ValueError) and not isinstance(
+            info.value, jaxtyping.TypeCheckError
+        ):
             import re
 
             assert re.search(match, str(info.value)), f"{match!r} not in {info.value}"

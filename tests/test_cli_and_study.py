@@ -10,9 +10,19 @@ from jaxego.experiments import check_paper_claims, registration_study
 
 
 def test_registration_study_aggregates_and_claims():
-    methods = (("euclidean", "euclidean", "closed_form"), ("ml (paper GN)", "ml", "paper"), ("ml (joint)", "ml", "joint"))
-    st = registration_study(jr.PRNGKey(1), num_trials=40, point_counts=(10, 40), pixel_variances=(0.5,),
-                            methods=methods, progress=False)
+    methods = (
+        ("euclidean", "euclidean", "closed_form"),
+        ("ml (paper GN)", "ml", "paper"),
+        ("ml (joint)", "ml", "joint"),
+    )
+    st = registration_study(
+        jr.PRNGKey(1),
+        num_trials=40,
+        point_counts=(10, 40),
+        pixel_variances=(0.5,),
+        methods=methods,
+        progress=False,
+    )
     assert st.mean_translation_error.shape == (1, 2, 3)
     assert np.all(st.failure_rate == 0)
     # more points → smaller errors, for every method
@@ -28,11 +38,29 @@ def test_registration_study_aggregates_and_claims():
 
 def test_cli_registration_study_writes_figures_and_tables(tmp_path):
     out = tmp_path / "study"
-    rc = main(["registration-study", "--trials", "4", "--points", "10,12", "--variances", "0.5",
-               "--out", str(out), "--no-progress"])
+    rc = main(
+        [
+            "registration-study",
+            "--trials",
+            "4",
+            "--points",
+            "10,12",
+            "--variances",
+            "0.5",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
-    for name in ["registration_study.csv", "registration_study.md", "fig1_residual.png",
-                 "fig2_translation_error.png", "fig3_rotation_error.png", "fig4_mse_over_crlb.png"]:
+    for name in [
+        "registration_study.csv",
+        "registration_study.md",
+        "fig1_residual.png",
+        "fig2_translation_error.png",
+        "fig3_rotation_error.png",
+        "fig4_mse_over_crlb.png",
+    ]:
         assert (out / name).stat().st_size > 0, name
     rows = (out / "registration_study.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 6  # header + (counts × methods)

@@ -64,8 +64,12 @@ def test_euler_convention_matches_scipy_zyx():
 
 def test_se3_against_jaxlie():
     rng = np.random.default_rng(0)
-    a = g.se3_from_rotation_translation(jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3)))
-    b = g.se3_from_rotation_translation(jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3)))
+    a = g.se3_from_rotation_translation(
+        jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3))
+    )
+    b = g.se3_from_rotation_translation(
+        jnp.asarray(random_rotation(rng)), jnp.asarray(rng.normal(size=3))
+    )
     with jax.numpy_dtype_promotion("standard"):  # jaxlie's own code mixes int and float
         ja, jb = jaxlie.SE3.from_matrix(a), jaxlie.SE3.from_matrix(b)
         ref_ab, ref_inv = (ja @ jb).as_matrix(), ja.inverse().as_matrix()
@@ -102,7 +106,9 @@ def test_se2_group_axioms(a, b, c):
 @pytest.mark.parametrize("angle", [0.0, np.pi])
 def test_gradients_nan_free_at_identity_and_pi(angle):
     w0 = jnp.array([angle, 0.0, 0.0])
-    grad_exp = jax.jit(jax.grad(lambda w: jnp.sum(g.so3_exp(w) * jnp.arange(9.0).reshape(3, 3))))(w0)
+    grad_exp = jax.jit(jax.grad(lambda w: jnp.sum(g.so3_exp(w) * jnp.arange(9.0).reshape(3, 3))))(
+        w0
+    )
     assert np.all(np.isfinite(grad_exp))
     r0 = g.so3_exp(w0)
     grad_angle = jax.jit(jax.grad(lambda r: g.rotation_angle(r)))(r0)

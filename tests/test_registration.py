@@ -10,6 +10,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 import jaxego
+
 from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
 from .helpers import random_rotation
 
@@ -53,7 +54,12 @@ def test_noise_free_recovery_every_solver():
     rng = np.random.default_rng(2)
     src, dst, r, t = rigid_problem(rng, 12)
     cov = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 30.0])), (12, 3, 3))
-    for objective, solver in [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint"), ("mahalanobis", "joint")]:
+    for objective, solver in [
+        ("euclidean", "closed_form"),
+        ("ml", "paper"),
+        ("ml", "joint"),
+        ("mahalanobis", "joint"),
+    ]:
         sol = jaxego.register(src, dst, cov, cov, objective=objective, solver=solver)
         np.testing.assert_allclose(sol.rotation, r, atol=1e-8, err_msg=f"{objective}/{solver}")
         np.testing.assert_allclose(sol.translation, t, atol=1e-5, err_msg=f"{objective}/{solver}")
@@ -68,7 +74,11 @@ def test_joint_matches_brute_force_minimum(objective):
     sc, dc = np.asarray(s.src_cov)[mask], np.asarray(s.dst_cov)[mask]
     sol = jitted_register(objective, "joint")(s.src, s.dst, s.src_cov, s.dst_cov, s.mask)
     assert sol.result == jaxego.RESULTS.successful
-    obj = jaxego.registration.Mahalanobis() if objective == "mahalanobis" else jaxego.registration.MaximumLikelihood()
+    obj = (
+        jaxego.registration.Mahalanobis()
+        if objective == "mahalanobis"
+        else jaxego.registration.MaximumLikelihood()
+    )
     aux = obj.precompute(jnp.asarray(sc), jnp.asarray(dc))
 
     def cost(p):
@@ -77,13 +87,33 @@ def test_joint_matches_brute_force_minimum(objective):
         ss = jax.vmap(obj.innovation_covariance, in_axes=(None, 0))(r, aux)
         return float(jnp.sum(v * jnp.linalg.solve(ss, v[..., None])[..., 0]))
 
-    start = np.concatenate([ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(), np.asarray(sol.translation)])
+    start = np.concatenate(
+        [
+            ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(),
+            np.asarray(sol.translation),
+        ]
+    )
     start = start + np.array([0.01, -0.01, 0.01, 5.0, -5.0, 20.0])
-    ref = scipy.optimize.minimize(cost, start, method="Nelder-Mead",
-                                  options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 40000, "maxfev": 40000})
+    ref = scipy.optimize.minimize(
+        cost,
+        start,
+        method="Nelder-Mead",
+        options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 40000, "maxfev": 40000},
+    )
     # the brute-force optimum can only be as good as ours: our cost is (numerically) minimal
     assert float(sol.cost) <= ref.fun + 1e-6 * abs(ref.fun)
-    np.testing.assert_allclose(float(sol.cost), cost(np.concatenate([ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(), np.asarray(sol.translation)])), rtol=1e-9)
+    np.testing.assert_allclose(
+        float(sol.cost),
+        cost(
+            np.concatenate(
+                [
+                    ScipyRotation.from_matrix(np.asarray(sol.rotation)).as_rotvec(),
+                    np.asarray(sol.translation),
+                ]
+            )
+        ),
+        rtol=1e-9,
+    )
     np.testing.assert_allclose(ref.x[3:], sol.translation, atol=0.05)  # mm, Nelder-Mead precision
     if objective == "ml":
         np.testing.assert_allclose(cost(ref.x), ml_cost_numpy(ref.x, src, dst, sc, dc), rtol=1e-10)
@@ -94,14 +124,23 @@ def _paper_gn_numpy(src, dst, sc, dc, q0, iters=60):
 
     def quat_mat(q):
         w, x, y, z = q
-        return np.array([
-            [w*w + x*x - y*y - z*z, 2*(x*y - w*z), 2*(x*z + w*y)],
-            [2*(x*y + w*z), w*w - x*x + y*y - z*z, 2*(y*z - w*x)],
-            [2*(x*z - w*y), 2*(y*z + w*x), w*w - x*x - y*y + z*z]])
+        return np.array(
+            [
+                [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+            ]
+        )
 
     def quat_jac(q, p):  # ∂(R(q) p)/∂q by central differences of the quadratic (exact)
         e = np.eye(4)
-        return np.stack([(quat_mat(q + 1e-3 * e[k]) @ p - quat_mat(q - 1e-3 * e[k]) @ p) / 2e-3 for k in range(4)], -1)
+        return np.stack(
+            [
+                (quat_mat(q + 1e-3 * e[k]) @ p - quat_mat(q - 1e-3 * e[k]) @ p) / 2e-3
+                for k in range(4)
+            ],
+            -1,
+        )
 
     ms, md = src.mean(0), dst.mean(0)
     s_c, d_c = src - ms, dst - md
@@ -149,7 +188,9 @@ def test_padding_and_mask_equal_the_unpadded_problem():
     # garbage in the padded slots must not matter
     junk = jnp.where(s.mask[:, None], s.src, 1e6)
     padded_junk = jitted_register("ml", "joint")(junk, s.dst, s.src_cov, s.dst_cov, s.mask)
-    plain = jaxego.register(s.src[idx], s.dst[idx], s.src_cov[idx], s.dst_cov[idx], objective="ml", solver="joint")
+    plain = jaxego.register(
+        s.src[idx], s.dst[idx], s.src_cov[idx], s.dst_cov[idx], objective="ml", solver="joint"
+    )
     for a in (padded, padded_junk):
         np.testing.assert_allclose(a.rotation, plain.rotation, atol=1e-10)
         np.testing.assert_allclose(a.translation, plain.translation, atol=1e-7)
@@ -173,7 +214,9 @@ def test_invariance_to_rigid_change_of_both_frames(seed):
     moved = f(src2, dst2, sc2, dc2, s.mask)
     r_exp = b_rot @ base.rotation @ a_rot.T
     np.testing.assert_allclose(moved.rotation, r_exp, atol=1e-8)
-    np.testing.assert_allclose(moved.translation, b_rot @ base.translation + b_t - r_exp @ a_t, atol=1e-5)
+    np.testing.assert_allclose(
+        moved.translation, b_rot @ base.translation + b_t - r_exp @ a_t, atol=1e-5
+    )
     np.testing.assert_allclose(moved.cost, base.cost, rtol=1e-7)
 
 
@@ -194,11 +237,19 @@ def test_crlb_equals_pixel_level_fisher_information():
 
     theta0 = np.concatenate([np.zeros(6), x.ravel()])
     eps = 1e-4
-    jac = np.stack([(predict(theta0 + eps * e) - predict(theta0 - eps * e)) / (2 * eps) for e in np.eye(theta0.size)], -1)
+    jac = np.stack(
+        [
+            (predict(theta0 + eps * e) - predict(theta0 - eps * e)) / (2 * eps)
+            for e in np.eye(theta0.size)
+        ],
+        -1,
+    )
     fim = jac.T @ jac / var
     a, b, c = fim[:6, :6], fim[:6, 6:], fim[6:, 6:]
     reduced = a - b @ np.linalg.solve(c, b.T)
-    bound = jaxego.registration_crlb(s.points_src[idx], s.true_src_cov[idx], s.true_dst_cov[idx], s.rotation)
+    bound = jaxego.registration_crlb(
+        s.points_src[idx], s.true_src_cov[idx], s.true_dst_cov[idx], s.rotation
+    )
     np.testing.assert_allclose(bound, np.linalg.inv(reduced), rtol=1e-5, atol=1e-12)
 
 
@@ -234,13 +285,28 @@ def test_covariances_are_consistent_monte_carlo(getkey):
 
     rotation, translation = paper_b_motion()
     methods = (REGISTRATION_METHODS[4], REGISTRATION_METHODS[5])  # ml joint, ml image space
-    trial = jax.jit(jax.vmap(lambda k: registration_trial(
-        k, 15, 0.1, camera=CAMERA, rotation=rotation, translation=translation, max_points=16,
-        depth_range=(600.0, 2500.0), methods=methods)))
+    trial = jax.jit(
+        jax.vmap(
+            lambda k: registration_trial(
+                k,
+                15,
+                0.1,
+                camera=CAMERA,
+                rotation=rotation,
+                translation=translation,
+                max_points=16,
+                depth_range=(600.0, 2500.0),
+                methods=methods,
+            )
+        )
+    )
     m = trial(jr.split(jr.PRNGKey(42), 200))
     assert np.all(np.asarray(m.result) == 0)
     mean_nees = np.asarray(m.nees).mean(0)
-    lo, hi = (scipy.stats.chi2.ppf(0.025, 6 * 200) / 200, scipy.stats.chi2.ppf(0.975, 6 * 200) / 200)
+    lo, hi = (
+        scipy.stats.chi2.ppf(0.025, 6 * 200) / 200,
+        scipy.stats.chi2.ppf(0.975, 6 * 200) / 200,
+    )
     assert lo < mean_nees[1] < hi, mean_nees
     assert lo < mean_nees[0] < hi, mean_nees
     # MSE of the image-space ML within 15 % of the CRLB (efficiency), 3σ sampling margin included
@@ -255,12 +321,26 @@ def test_ml_beats_euclidean_and_paper_gn_rotation_error_is_unbiased_in_sign():
     from jaxego.experiments import paper_b_motion, registration_trial
 
     rotation, translation = paper_b_motion()
-    trial = jax.jit(jax.vmap(lambda k: registration_trial(
-        k, 20, 0.5, camera=CAMERA, rotation=rotation, translation=translation, max_points=24,
-        methods=(("e", "euclidean", "closed_form"), ("p", "ml", "paper"), ("j", "ml", "joint")))))
+    trial = jax.jit(
+        jax.vmap(
+            lambda k: registration_trial(
+                k,
+                20,
+                0.5,
+                camera=CAMERA,
+                rotation=rotation,
+                translation=translation,
+                max_points=24,
+                methods=(
+                    ("e", "euclidean", "closed_form"),
+                    ("p", "ml", "paper"),
+                    ("j", "ml", "joint"),
+                ),
+            )
+        )
+    )
     m = trial(jr.split(jr.PRNGKey(7), 100))
     t_err = np.asarray(m.translation_error).mean(0)
     r_err = np.asarray(m.rotation_error).mean(0)
     assert t_err[2] < t_err[1] < t_err[0], t_err  # joint ML < paper ML < Euclidean
     assert r_err[2] < r_err[1] < r_err[0], r_err
-

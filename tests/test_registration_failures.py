@@ -43,7 +43,9 @@ def test_boundary_errors(kwargs, match):
     args.update(kwargs)
     extra = {k: args.pop(k) for k in ("objective", "solver") if k in args}
     with raises_bad_input(match):
-        jaxego.register(args["src"], args["dst"], args["src_cov"], args["dst_cov"], mask=args["mask"], **extra)
+        jaxego.register(
+            args["src"], args["dst"], args["src_cov"], args["dst_cov"], mask=args["mask"], **extra
+        )
 
 
 def test_ml_without_covariances_is_an_error():
@@ -76,7 +78,11 @@ def test_result_codes_are_finite_and_one_bad_trial_never_breaks_a_batch(solver):
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[args for _, args in cases])
     sols = jax.vmap(jitted_register(*solver))(*batch)
     for i, (name, _) in enumerate(cases):
-        assert sols.result._value[i] == getattr(RESULTS, name)._value, (solver, name, sols.result._value[i])
+        assert sols.result._value[i] == getattr(RESULTS, name)._value, (
+            solver,
+            name,
+            sols.result._value[i],
+        )
     for leaf in jax.tree.leaves(sols):
         assert np.all(np.isfinite(np.asarray(leaf))), solver
     # the good trial is unaffected by its neighbours

@@ -16,10 +16,21 @@ from .helpers import count_compiles, finite_difference_grad
 def test_jit_equals_eager_and_vmap_equals_loop():
     pairs = [stereo_pair(seed, 10, 0.5, 12) for seed in (10, 11, 12)]
     f = jitted_register("ml", "joint")
-    batch = jax.tree.map(lambda *x: jnp.stack(x), *[(p.src, p.dst, p.src_cov, p.dst_cov, p.mask) for p in pairs])
+    batch = jax.tree.map(
+        lambda *x: jnp.stack(x), *[(p.src, p.dst, p.src_cov, p.dst_cov, p.mask) for p in pairs]
+    )
     batched = jax.vmap(f)(*batch)
     for i, p in enumerate(pairs):
-        eager = jaxego.register(p.src, p.dst, p.src_cov, p.dst_cov, objective="ml", solver="joint", mask=p.mask, throw=False)
+        eager = jaxego.register(
+            p.src,
+            p.dst,
+            p.src_cov,
+            p.dst_cov,
+            objective="ml",
+            solver="joint",
+            mask=p.mask,
+            throw=False,
+        )
         jitted = f(p.src, p.dst, p.src_cov, p.dst_cov, p.mask)
         for a, b in [(eager, jitted), (jitted, jax.tree.map(lambda x: x[i], batched))]:
             np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-10)
@@ -29,7 +40,9 @@ def test_jit_equals_eager_and_vmap_equals_loop():
 
 def test_no_recompilation_on_second_call():
     fn, counter = count_compiles(
-        lambda src, dst, sc, dc, m: jaxego.register(src, dst, sc, dc, objective="euclidean", mask=m, throw=False)
+        lambda src, dst, sc, dc, m: jaxego.register(
+            src, dst, sc, dc, objective="euclidean", mask=m, throw=False
+        )
     )
     jf = jax.jit(fn)
     p, q = stereo_pair(13, 10, 0.5, 12), stereo_pair(14, 8, 0.1, 12)
@@ -38,20 +51,34 @@ def test_no_recompilation_on_second_call():
     assert counter["n"] == 1
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _loss(objective, solver):
     p = stereo_pair(15, 10, 0.5, 12)
 
     def loss(dst_flat):
         dst = dst_flat.reshape(p.dst.shape)
-        sol = jaxego.register(p.src, dst, p.src_cov, p.dst_cov, objective=objective, solver=solver, mask=p.mask, throw=False)
+        sol = jaxego.register(
+            p.src,
+            dst,
+            p.src_cov,
+            p.dst_cov,
+            objective=objective,
+            solver=solver,
+            mask=p.mask,
+            throw=False,
+        )
         # a scalar that depends on rotation and translation
-        return jnp.sum(sol.translation * jnp.array([1.0, -2.0, 0.5])) + 1e3 * jnp.sum(sol.rotation * jnp.arange(9.0).reshape(3, 3))
+        return jnp.sum(sol.translation * jnp.array([1.0, -2.0, 0.5])) + 1e3 * jnp.sum(
+            sol.rotation * jnp.arange(9.0).reshape(3, 3)
+        )
 
     return jax.jit(loss), jax.jit(jax.grad(loss)), np.asarray(p.dst).ravel(), np.asarray(p.mask)
 
 
-@pytest.mark.parametrize("objective, solver", [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint"), ("mahalanobis", "joint")])
+@pytest.mark.parametrize(
+    "objective, solver",
+    [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint"), ("mahalanobis", "joint")],
+)
 def test_gradient_matches_finite_differences(objective, solver):
     loss, grad, x0, mask = _loss(objective, solver)
     g = np.asarray(grad(jnp.asarray(x0)))
@@ -72,7 +99,9 @@ def test_register_pixels_gradient_matches_finite_differences():
 
     @jax.jit
     def loss(px_dst_flat):
-        sol = jaxego.register_pixels(CAMERA, p.pixels_src, px_dst_flat.reshape(-1, 3), 0.5, mask=p.mask, throw=False)
+        sol = jaxego.register_pixels(
+            CAMERA, p.pixels_src, px_dst_flat.reshape(-1, 3), 0.5, mask=p.mask, throw=False
+        )
         return jnp.sum(sol.translation * jnp.array([1.0, -2.0, 0.5])) + 1e3 * sol.rotation[0, 1]
 
     x0 = np.asarray(p.pixels_dst).ravel()
@@ -91,7 +120,15 @@ def test_jacfwd_equals_jacrev_closed_form():
 def test_float32_smoke():
     p = stereo_pair(18, 10, 0.1, 12)
     cast = lambda x: jnp.asarray(x, jnp.float32)
-    sol = jaxego.register(cast(p.src), cast(p.dst), cast(p.src_cov), cast(p.dst_cov), objective="ml", mask=p.mask, throw=False)
+    sol = jaxego.register(
+        cast(p.src),
+        cast(p.dst),
+        cast(p.src_cov),
+        cast(p.dst_cov),
+        objective="ml",
+        mask=p.mask,
+        throw=False,
+    )
     ref = jitted_register("ml", "joint")(p.src, p.dst, p.src_cov, p.dst_cov, p.mask)
     assert sol.translation.dtype == jnp.float32
     assert sol.result == jaxego.RESULTS.successful

@@ -7,8 +7,12 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=500, help="trials per cell (paper: 500)")
-    p.add_argument("--points", type=str, default="10,20,30,50,100,150,200,300",
-                   help="comma-separated point counts")
+    p.add_argument(
+        "--points",
+        type=str,
+        default="10,20,30,50,100,150,200,300",
+        help="comma-separated point counts",
+    )
     p.add_argument("--variances", type=str, default="0.1,0.5", help="pixel noise variances (px²)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/registration_study"))
@@ -39,7 +43,9 @@ def run(args: argparse.Namespace) -> dict:
         "files": [str(f) for f in files],
     }
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"registration study: compile {study.compile_seconds:.1f} s, run {study.run_seconds:.1f} s")
+    print(
+        f"registration study: compile {study.compile_seconds:.1f} s, run {study.run_seconds:.1f} s"
+    )
     for f in files:
         print(f"  wrote {f}")
     return summary

@@ -66,19 +66,35 @@ def registration_trial(
 ) -> TrialMetrics:
     """Simulate one frame pair and register it with every method (`throw=False`)."""
     s = simulate_stereo_pair(
-        key, camera, rotation, translation, num_points, pixel_variance,
-        max_points=max_points, depth_range=depth_range,
+        key,
+        camera,
+        rotation,
+        translation,
+        num_points,
+        pixel_variance,
+        max_points=max_points,
+        depth_range=depth_range,
     )
     metrics = []
     for _, objective, solver in methods:
         if solver == "pixels":
-            sol = register_pixels(camera, s.pixels_src, s.pixels_dst, pixel_variance, mask=s.mask, throw=False)
+            sol = register_pixels(
+                camera, s.pixels_src, s.pixels_dst, pixel_variance, mask=s.mask, throw=False
+            )
         else:
             sol = register(
-                s.src, s.dst, s.src_cov, s.dst_cov, objective=objective, solver=solver,
-                mask=s.mask, throw=False,
+                s.src,
+                s.dst,
+                s.src_cov,
+                s.dst_cov,
+                objective=objective,
+                solver=solver,
+                mask=s.mask,
+                throw=False,
             )
-        err = jnp.concatenate([so3_log(sol.rotation @ s.rotation.T), sol.translation - s.translation])
+        err = jnp.concatenate(
+            [so3_log(sol.rotation @ s.rotation.T), sol.translation - s.translation]
+        )
         nees = err @ psd_solve(sol.covariance, err)
         metrics.append(
             (
@@ -96,7 +112,7 @@ def registration_trial(
 
 
 class RegistrationStudy(eqx.Module):
-    """Aggregated study: axes `(pixel_variance, point_count, method)`.
+    r"""Aggregated study: axes `(pixel_variance, point_count, method)`.
 
     Attributes:
         methods: method labels.
@@ -151,13 +167,20 @@ def registration_study(
     rotation, translation = paper_b_motion()
     max_points = int(max(point_counts))
     trial = ft_partial(
-        registration_trial, camera=camera, rotation=rotation, translation=translation,
-        max_points=max_points, depth_range=depth_range, methods=tuple(methods),
+        registration_trial,
+        camera=camera,
+        rotation=rotation,
+        translation=translation,
+        max_points=max_points,
+        depth_range=depth_range,
+        methods=tuple(methods),
     )
     batched = jax.jit(jax.vmap(trial, in_axes=(0, None, None)))
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
     t0 = time.perf_counter()
-    compiled = batched.lower(keys[0, 0], jnp.asarray(point_counts[0]), jnp.asarray(pixel_variances[0], float)).compile()
+    compiled = batched.lower(
+        keys[0, 0], jnp.asarray(point_counts[0]), jnp.asarray(pixel_variances[0], float)
+    ).compile()
     compile_seconds = time.perf_counter() - t0
     cells = [(i, j) for i in range(len(pixel_variances)) for j in range(len(point_counts))]
     iterator = cells
@@ -168,10 +191,14 @@ def registration_study(
     out: dict[tuple[int, int], TrialMetrics] = {}
     t0 = time.perf_counter()
     for i, j in iterator:
-        res = compiled(keys[i, j], jnp.asarray(point_counts[j]), jnp.asarray(pixel_variances[i], float))
+        res = compiled(
+            keys[i, j], jnp.asarray(point_counts[j]), jnp.asarray(pixel_variances[i], float)
+        )
         out[i, j] = jax.tree.map(np.asarray, res)
     run_seconds = time.perf_counter() - t0
-    return _aggregate(out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds)
+    return _aggregate(
+        out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds
+    )
 
 
 def ft_partial(f, **kwargs):
@@ -181,15 +208,23 @@ def ft_partial(f, **kwargs):
     return functools.partial(f, **kwargs)
 
 
-def _aggregate(out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds):
+def _aggregate(
+    out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds
+):
     nv, nc, nm = len(pixel_variances), len(point_counts), len(methods)
     shape = (nv, nc, nm)
     fields = {
         k: np.zeros(shape)
         for k in [
-            "mean_translation_error", "mean_rotation_error", "mean_residual", "rmse_translation",
-            "rmse_rotation_deg", "mse_over_crlb_translation", "mse_over_crlb_rotation",
-            "mean_nees", "failure_rate",
+            "mean_translation_error",
+            "mean_rotation_error",
+            "mean_residual",
+            "rmse_translation",
+            "rmse_rotation_deg",
+            "mse_over_crlb_translation",
+            "mse_over_crlb_rotation",
+            "mean_nees",
+            "failure_rate",
         ]
     }
     crlb_t, crlb_r = np.zeros((nv, nc)), np.zeros((nv, nc))

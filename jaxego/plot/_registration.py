@@ -2,7 +2,6 @@
 
 from pathlib import Path
 
-
 from ..experiments import RegistrationStudy
 
 
@@ -30,19 +29,41 @@ def plot_registration_study(study: RegistrationStudy, out_dir: str | Path) -> li
     def lines(ax, values, crlb=None):
         for i, var in enumerate(study.pixel_variances):
             for k, name in enumerate(study.methods):
-                ax.plot(n, values[i, :, k], styles[i % 2], color=colors[k % len(colors)],
-                        marker=".", label=f"σ²={var:g}, {name}")
+                ax.plot(
+                    n,
+                    values[i, :, k],
+                    styles[i % 2],
+                    color=colors[k % len(colors)],
+                    marker=".",
+                    label=f"σ²={var:g}, {name}",
+                )
             if crlb is not None:
                 ax.plot(n, crlb[i], ":", color="k", label=f"σ²={var:g}, √tr CRLB")
         ax.set_xlabel("number of points")
         ax.grid(alpha=0.3)
 
     specs = [
-        ("fig1_residual.png", study.mean_residual, None, "mean residual (mm)", "Fig. 1: residual error"),
-        ("fig2_translation_error.png", study.mean_translation_error, study.crlb_translation,
-         "mean translation error (mm)", "Fig. 2: translation error"),
-        ("fig3_rotation_error.png", study.mean_rotation_error, study.crlb_rotation_deg,
-         "mean rotation error (deg)", "Fig. 3: rotation error"),
+        (
+            "fig1_residual.png",
+            study.mean_residual,
+            None,
+            "mean residual (mm)",
+            "Fig. 1: residual error",
+        ),
+        (
+            "fig2_translation_error.png",
+            study.mean_translation_error,
+            study.crlb_translation,
+            "mean translation error (mm)",
+            "Fig. 2: translation error",
+        ),
+        (
+            "fig3_rotation_error.png",
+            study.mean_rotation_error,
+            study.crlb_rotation_deg,
+            "mean rotation error (deg)",
+            "Fig. 3: rotation error",
+        ),
     ]
     for fname, values, crlb, ylabel, title in specs:
         fig, ax = plt.subplots(figsize=(8, 5.5))
@@ -73,5 +94,3 @@ def plot_registration_study(study: RegistrationStudy, out_dir: str | Path) -> li
     plt.close(fig)
     paths.append(out / "fig4_mse_over_crlb.png")
     return paths
-
-

@@ -15,7 +15,7 @@ def registration_crlb(
     rotation: Float[Array, "3 3"],
     mask: Bool[Array, "n"] | None = None,
 ) -> Float[Array, "6 6"]:
-    """CRLB of $(\\delta\\omega, \\delta T)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
+    r"""CRLB of $(\\delta\\omega, \\delta T)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
 
     The true points $X_i$ are nuisance parameters. Eliminating them (Schur complement of the
     Fisher information) leaves $\\mathcal I = \\sum_i J_i^T (R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i})^{-1} J_i$

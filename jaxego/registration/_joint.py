@@ -1,4 +1,4 @@
-"""Exact joint minimisation of $E(R, T)$ over SE(3)'s tangent with optimistix (beyond paper B).
+r"""Exact joint minimisation of $E(R, T)$ over SE(3)'s tangent with optimistix (beyond paper B).
 
 The increment $y = (\\delta\\omega, \\delta T)$ parameterises $R = \\exp([\\delta\\omega]_\\times) R_0$,
 $T = T_0 + \\delta T$ around the closed-form start $(R_0, T_0)$. Whitened residuals

@@ -1,4 +1,4 @@
-"""Registration objectives of paper B §III: per-point innovation covariances $S_i(R)$.
+r"""Registration objectives of paper B §III: per-point innovation covariances $S_i(R)$.
 
 Every objective is $E(R, T) = \\sum_i v_i^T S_i^{-1} v_i$ with innovation
 $v_i = M_t^i - R M_{t-1}^i - T$ (paper B eq. 4); they differ only in $S_i$.
@@ -47,7 +47,7 @@ class Euclidean(AbstractRegistrationObjective):
 
 
 class MaximumLikelihood(AbstractRegistrationObjective):
-    """$S_i = R \\Sigma_{t-1,i} R^T + \\Sigma_{t,i}$ (paper B eqs. 5 and 7)."""
+    r"""$S_i = R \\Sigma_{t-1,i} R^T + \\Sigma_{t,i}$ (paper B eqs. 5 and 7)."""
 
     name = "ml"
     needs_covariances = True
@@ -61,7 +61,7 @@ class MaximumLikelihood(AbstractRegistrationObjective):
 
 
 class Mahalanobis(AbstractRegistrationObjective):
-    """Paper B eq. 9 in a positive-definite matrix form.
+    r"""Paper B eq. 9 in a positive-definite matrix form.
 
     Eq. 9 assumes the two measurements are almost perfectly correlated, so that — as for
     scalars, $\\mathrm{Var}(a - b) = (\\sigma_a - \\sigma_b)^2$ at correlation 1 — the innovation
@@ -99,7 +99,9 @@ class Mahalanobis(AbstractRegistrationObjective):
 _OBJECTIVES = {"euclidean": Euclidean, "ml": MaximumLikelihood, "mahalanobis": Mahalanobis}
 
 
-def get_objective(objective: "str | AbstractRegistrationObjective") -> AbstractRegistrationObjective:
+def get_objective(
+    objective: "str | AbstractRegistrationObjective",
+) -> AbstractRegistrationObjective:
     """Objective instance from a name (`"euclidean"`, `"mahalanobis"`, `"ml"`) or instance."""
     if isinstance(objective, AbstractRegistrationObjective):
         return objective

@@ -1,4 +1,4 @@
-"""Paper B's iterative solver: centroids + linearised-quaternion Gauss–Newton (eqs. 10–15).
+r"""Paper B's iterative solver: centroids + linearised-quaternion Gauss–Newton (eqs. 10–15).
 
 Each step linearises $R(q) M'_{t-1}$ to first order in the quaternion around the current $q^0$,
 $J_i = \\partial (R(q) M'^i_{t-1})/\\partial q$ (3×4), $G_i = M'^i_t - R_0 M'^i_{t-1} + J_i q^0$,
@@ -26,7 +26,9 @@ from ._closed_form import centred, closed_form_rotation
 from ._problem import RegistrationProblem
 
 
-def solve_paper(objective, problem: RegistrationProblem, aux, *, max_steps: int, rtol: float, atol: float):
+def solve_paper(
+    objective, problem: RegistrationProblem, aux, *, max_steps: int, rtol: float, atol: float
+):
     """Run eqs. 12–15; returns `(rotation, translation, num_steps, result)`."""
     src_bar, dst_bar, src_c, dst_c = centred(problem)
     q_init = matrix_to_quaternion(closed_form_rotation(problem))

@@ -1,4 +1,4 @@
-"""Image-space maximum likelihood: motion and points from pixel measurements (beyond paper B).
+r"""Image-space maximum likelihood: motion and points from pixel measurements (beyond paper B).
 
 Unknowns: the motion $(R, T)$ and the points $X_i$ in the source frame. Measurements: the pixel
 triples $p_i = \\pi(X_i) + e_i$ at $t-1$ and $p'_i = \\pi(R X_i + T) + f_i$ at $t$, with
@@ -99,7 +99,7 @@ def register_pixels(
     rtol: float | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
-    """Image-space ML registration from stereo pixel triples `(u_left, v, u_right)`.
+    r"""Image-space ML registration from stereo pixel triples `(u_left, v, u_right)`.
 
     Starts from the 3D ML joint registration of the triangulated points, then minimises the
     reprojection error over motion and points (see module docstring). Same conventions as
@@ -143,10 +143,14 @@ def register_pixels(
 
     src_pts, src_cov = camera.triangulate(src_pixels, var)
     dst_pts, dst_cov = camera.triangulate(dst_pixels, var)
-    init = register(src_pts, dst_pts, src_cov, dst_cov, objective="ml", solver="joint", mask=use, throw=False)
+    init = register(
+        src_pts, dst_pts, src_cov, dst_cov, objective="ml", solver="joint", mask=use, throw=False
+    )
     problem, result = make_problem(src_pts, dst_pts, src_cov, dst_cov, use)
     result = RESULTS.where(jnp.any(mask & ~finite) | bad_var, RESULTS.nonfinite_data, result)
-    result = RESULTS.where(invalid_pixels & (result == RESULTS.successful), RESULTS.invalid_pixels, result)
+    result = RESULTS.where(
+        invalid_pixels & (result == RESULTS.successful), RESULTS.invalid_pixels, result
+    )
     use = problem.mask  # stand-in mask when unsolvable
     unsolvable = result != RESULTS.successful
     stand_px = camera.project(problem.src)
@@ -161,7 +165,9 @@ def register_pixels(
 
     def total_cost(r, t, x):
         res = jax.vmap(
-            lambda ps, pd, xi: _point_residual(camera, consts[2], r, t, ps, pd, jnp.zeros(6, dtype), xi)
+            lambda ps, pd, xi: _point_residual(
+                camera, consts[2], r, t, ps, pd, jnp.zeros(6, dtype), xi
+            )
         )(consts[0], consts[1], x)
         return jnp.sum(jnp.where(use[:, None], res, 0.0) ** 2)
 
@@ -169,7 +175,17 @@ def register_pixels(
         return ~s.done & (s.step < max_steps)
 
     def body(s):
-        u, w, v, gm, gx, _ = _blocks(camera, consts[2], s.rotation, s.translation, consts[0], consts[1], s.points, use, exact=False)
+        u, w, v, gm, gx, _ = _blocks(
+            camera,
+            consts[2],
+            s.rotation,
+            s.translation,
+            consts[0],
+            consts[1],
+            s.points,
+            use,
+            exact=False,
+        )
         dm, dx, _ = _schur_step(u, w, v, gm, gx, s.damping)
         r_new = so3_exp(dm[:3]) @ s.rotation
         t_new = s.translation + dm[3:]
@@ -188,7 +204,15 @@ def register_pixels(
         )
 
     r0s, t0s, x0s = jax.lax.stop_gradient((r0, t0, x0))
-    state = _LMState(r0s, t0s, x0s, total_cost(r0s, t0s, x0s), jnp.asarray(1e-3, dtype), jnp.array(0), jnp.array(False))
+    state = _LMState(
+        r0s,
+        t0s,
+        x0s,
+        total_cost(r0s, t0s, x0s),
+        jnp.asarray(1e-3, dtype),
+        jnp.array(0),
+        jnp.array(False),
+    )
     state = jax.lax.while_loop(cond, body, state)
     lm_result = RESULTS.where(state.done, RESULTS.successful, RESULTS.max_steps_reached)
     result = RESULTS.where(result == RESULTS.successful, lm_result, result)
@@ -197,7 +221,9 @@ def register_pixels(
     r_bar, t_bar, x_bar = jax.lax.stop_gradient((state.rotation, state.translation, state.points))
     pix_src_live = jnp.where(unsolvable, stand_px, src_pixels)
     pix_dst_live = jnp.where(unsolvable, stand_px, dst_pixels)
-    exact = _blocks(camera, w_sqrt, r_bar, t_bar, pix_src_live, pix_dst_live, x_bar, use, exact=True)
+    exact = _blocks(
+        camera, w_sqrt, r_bar, t_bar, pix_src_live, pix_dst_live, x_bar, use, exact=True
+    )
     gn = _blocks(camera, w_sqrt, r_bar, t_bar, pix_src_live, pix_dst_live, x_bar, use, exact=False)
     # exact curvature where it is positive definite (it is at a well-posed optimum), else GN
     dm_try, _, _ = _schur_step(*jax.lax.stop_gradient(exact[:5]), 0.0)

@@ -111,9 +111,13 @@ def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem,
     degenerate = ~too_few & (_is_degenerate(src, valid) | _is_degenerate(dst, valid))
 
     result = RESULTS.where(nonfinite, RESULTS.nonfinite_data, RESULTS.successful)
-    result = RESULTS.where(bad_cov & (result == RESULTS.successful), RESULTS.invalid_covariance, result)
+    result = RESULTS.where(
+        bad_cov & (result == RESULTS.successful), RESULTS.invalid_covariance, result
+    )
     result = RESULTS.where(too_few & (result == RESULTS.successful), RESULTS.too_few_points, result)
-    result = RESULTS.where(degenerate & (result == RESULTS.successful), RESULTS.degenerate_points, result)
+    result = RESULTS.where(
+        degenerate & (result == RESULTS.successful), RESULTS.degenerate_points, result
+    )
 
     # A problem we cannot solve (too few / degenerate points) is replaced by a stand-in.
     unsolvable = too_few | degenerate
@@ -148,7 +152,14 @@ def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[
     centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
     c = centred.T @ centred
     tr = jnp.trace(c)
-    m2 = c[0, 0] * c[1, 1] - c[0, 1] ** 2 + c[0, 0] * c[2, 2] - c[0, 2] ** 2 + c[1, 1] * c[2, 2] - c[1, 2] ** 2
+    m2 = (
+        c[0, 0] * c[1, 1]
+        - c[0, 1] ** 2
+        + c[0, 0] * c[2, 2]
+        - c[0, 2] ** 2
+        + c[1, 1] * c[2, 2]
+        - c[1, 2] ** 2
+    )
     rtol = jnp.maximum(DEGENERACY_RTOL, 100 * get_epsilon(p.dtype))
     return m2 <= rtol * jnp.maximum(tr * tr, jnp.finfo(p.dtype).tiny)
 
@@ -169,9 +180,13 @@ def innovations(problem: RegistrationProblem, rotation, translation) -> Float[Ar
 
 
 def objective_cost(
-    objective: AbstractRegistrationObjective, problem: RegistrationProblem, aux, rotation, translation
+    objective: AbstractRegistrationObjective,
+    problem: RegistrationProblem,
+    aux,
+    rotation,
+    translation,
 ) -> Float[Array, ""]:
-    """$E(R, T) = \\sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
+    r"""$E(R, T) = \\sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
     v = innovations(problem, rotation, translation)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
     w = spd_solve3(s, v[..., None])[..., 0]
@@ -186,9 +201,13 @@ def rms_residual(problem: RegistrationProblem, rotation, translation) -> Float[A
 
 
 def estimate_covariance(
-    objective: AbstractRegistrationObjective, problem: RegistrationProblem, aux, rotation, translation
+    objective: AbstractRegistrationObjective,
+    problem: RegistrationProblem,
+    aux,
+    rotation,
+    translation,
 ) -> Float[Array, "6 6"]:
-    """Sandwich covariance of an M-estimate in the $(\\delta\\omega, \\delta T)$ convention.
+    r"""Sandwich covariance of an M-estimate in the $(\\delta\\omega, \\delta T)$ convention.
 
     With weights $W_i = S_i^{-1}$ of the objective and the true innovation covariance
     $C_i = R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i}$, $A = \\sum J_i^T W_i J_i$,
@@ -199,7 +218,9 @@ def estimate_covariance(
     """
     dtype = problem.src.dtype
     rotated = problem.src @ rotation.T
-    jac = jnp.concatenate([hat(rotated), -jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotated.shape[:1] + (3, 3))], -1)
+    jac = jnp.concatenate(
+        [hat(rotated), -jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotated.shape[:1] + (3, 3))], -1
+    )
     jac = jnp.where(problem.mask[:, None, None], jac, 0.0)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
     w_jac = spd_solve3(s, jac)  # W_i J_i, (n, 3, 6)
@@ -217,7 +238,7 @@ def estimate_covariance(
 
 
 def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """Attach implicit-function derivatives to a rotation that minimises `cost_fn`.
+    r"""Attach implicit-function derivatives to a rotation that minimises `cost_fn`.
 
     Returns $\\exp(-H^{-1} g)\\,\\bar R$ with $\\bar R$ = `stop_gradient(rotation)` and $g, H$ the
     gradient and Hessian of $\\omega \\mapsto$ `cost_fn(exp(ω) R̄)` at 0. At a minimum $g = 0$, so
@@ -226,6 +247,7 @@ def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[
     avoids differentiating `eigh`/SVD (NaN for repeated eigenvalues) or an unrolled loop.
     """
     r_bar = jax.lax.stop_gradient(rotation)
+
     # exp to second order is exact for g and H at 0 and much cheaper to differentiate twice
     def f(omega):
         w = hat(omega)
@@ -278,5 +300,7 @@ def centred_estimate_covariance(
 
 
 def dst_bar_minus(problem: RegistrationProblem, rotation) -> Float[Array, "3"]:
-    """$T = \\bar M_t - R \\bar M_{t-1}$ (paper B eq. 15)."""
-    return masked_mean(problem.dst, problem.mask) - rotation @ masked_mean(problem.src, problem.mask)
+    r"""$T = \\bar M_t - R \\bar M_{t-1}$ (paper B eq. 15)."""
+    return masked_mean(problem.dst, problem.mask) - rotation @ masked_mean(
+        problem.src, problem.mask
+    )

@@ -46,7 +46,7 @@ def register(
     least_squares_solver: optx.AbstractLeastSquaresSolver | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
-    """Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
+    r"""Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
 
     Minimises $E(R, T) = \\sum_i v_i^T S_i^{-1} v_i$, $v_i = M_t^i - R M_{t-1}^i - T$, for one of
     paper B's objectives (eqs. 2, 7, 9): `"euclidean"` ($S_i = I$), `"ml"`
@@ -94,7 +94,9 @@ def register(
     """
     obj = get_objective(objective)
     if solver not in ("auto", "closed_form", "paper", "joint"):
-        raise ValueError(f"solver must be 'auto', 'closed_form', 'paper' or 'joint', got {solver!r}")
+        raise ValueError(
+            f"solver must be 'auto', 'closed_form', 'paper' or 'joint', got {solver!r}"
+        )
     if obj.needs_covariances and (src_cov is None or dst_cov is None):
         raise ValueError(f"objective {obj.name!r} needs src_cov and dst_cov")
     if solver == "auto":
@@ -118,7 +120,14 @@ def register(
         )
     elif solver == "joint":
         rotation, translation, num_steps, solve_result = solve_joint(
-            obj, problem, aux, rotation, translation, max_steps=max_steps, rtol=rtol, atol=atol,
+            obj,
+            problem,
+            aux,
+            rotation,
+            translation,
+            max_steps=max_steps,
+            rtol=rtol,
+            atol=atol,
             least_squares_solver=least_squares_solver,
         )
     result = RESULTS.where(result == RESULTS.successful, solve_result, result)
@@ -126,7 +135,15 @@ def register(
     if solver == "paper":
         covariance = centred_estimate_covariance(obj, problem, aux, rotation)
     return finalize(
-        obj, problem, aux, rotation, translation, num_steps, result, covariance=covariance, throw=throw
+        obj,
+        problem,
+        aux,
+        rotation,
+        translation,
+        num_steps,
+        result,
+        covariance=covariance,
+        throw=throw,
     )
 
 

@@ -7,7 +7,7 @@ from .._results import RESULTS
 
 
 class RegistrationSolution(eqx.Module):
-    """Rigid motion `dst ≈ rotation @ src + translation` and its uncertainty.
+    r"""Rigid motion `dst ≈ rotation @ src + translation` and its uncertainty.
 
     Attributes:
         rotation: `(3, 3)` rotation matrix $R$.

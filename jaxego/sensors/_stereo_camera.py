@@ -55,7 +55,7 @@ class StereoCamera(eqx.Module):
         self.height = height
 
     def project(self, points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-        """Pixels $(u_l, v, u_r) = (c_x + fX/Z,\\ c_y + fY/Z,\\ c_x + f(X-b)/Z)$.
+        r"""Pixels $(u_l, v, u_r) = (c_x + fX/Z,\\ c_y + fY/Z,\\ c_x + f(X-b)/Z)$.
 
         Points with $Z \\le 0$ are projected as if at a tiny positive depth (finite values);
         use `in_view` to mask them.
@@ -77,7 +77,8 @@ class StereoCamera(eqx.Module):
         max_depth: float | ArrayLike = jnp.inf,
     ) -> Bool[Array, "..."]:
         """True where a point has depth in `[min_depth, max_depth]` and projects inside both
-        images (when `width`/`height` are set)."""
+        images (when `width`/`height` are set).
+        """
         points = jnp.asarray(points)
         z = points[..., 2]
         ok = (z > 0) & (z >= min_depth) & (z <= max_depth)
@@ -103,7 +104,7 @@ class StereoCamera(eqx.Module):
         pixels: Float[Array, "... 3"],
         pixel_variance: float | ArrayLike = 0.0,
     ) -> tuple[Float[Array, "... 3"], Float[Array, "... 3 3"]]:
-        """3D points from pixel triples and their first-order covariances.
+        r"""3D points from pixel triples and their first-order covariances.
 
         $Z = f b/d$, $X = (u_l - c_x) Z / f$, $Y = (v - c_y) Z / f$ with $d = u_l - u_r$, and
         $\\Sigma = J\\,\\mathrm{diag}(\\sigma^2)\\,J^T$ with $J = \\partial X/\\partial(u_l, v, u_r)$
@@ -140,7 +141,7 @@ class StereoCamera(eqx.Module):
 
 
 def bumblebee(*, view_angle_deg: float = 45.0) -> StereoCamera:
-    """Paper B's camera: Point Grey BumbleBee, baseline 120 mm, 320×240 px, ~45° view angle.
+    r"""Paper B's camera: Point Grey BumbleBee, baseline 120 mm, 320×240 px, ~45° view angle.
 
     The focal length in pixels follows from the horizontal view angle:
     $f = (w/2)/\\tan(\\alpha/2) \\approx 386.3$ px. Usable range 0.6–6 m (paper B §V).

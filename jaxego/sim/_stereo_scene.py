@@ -1,7 +1,6 @@
 """Simulated stereo frame pairs for paper B's Monte Carlo study (§V.A)."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
