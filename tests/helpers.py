@@ -1,7 +1,6 @@
 import functools
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -45,8 +44,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
         ]
     )
 
-
-jax_enable = jax.config.update
 
 
 def raises_bad_input(match: str):

@@ -1,5 +1,6 @@
 """Paper B's Monte Carlo study (§V.A, Figs. 1–3), one vmapped kernel for all configurations."""
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -166,7 +167,7 @@ def registration_study(
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()
     max_points = int(max(point_counts))
-    trial = ft_partial(
+    trial = functools.partial(
         registration_trial,
         camera=camera,
         rotation=rotation,
@@ -200,12 +201,6 @@ def registration_study(
         out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds
     )
 
-
-def ft_partial(f, **kwargs):
-    """`functools.partial` keeping a readable name (used for the jitted trial kernel)."""
-    import functools
-
-    return functools.partial(f, **kwargs)
 
 
 def _aggregate(
