@@ -17,6 +17,9 @@ class RESULTS(optx.RESULTS):
         "unobservable."
     )
     nonfinite_data = "A valid (unmasked) point, pixel or covariance contains NaN or inf."
-    invalid_covariance = "A point covariance is not symmetric positive definite."
+    invalid_covariance = (
+        "A point covariance is not symmetric positive definite (or the pixel variance is not "
+        "positive)."
+    )
     singular_normal_matrix = "The normal (information) matrix of the solve is singular."
     invalid_pixels = "A pixel triple has non-positive disparity (u_left - u_right <= 0)."

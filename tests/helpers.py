@@ -45,7 +45,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     )
 
 
-
 def raises_bad_input(match: str):
     """`pytest.raises` for boundary errors: our `ValueError` (with `match`), or — when the test
     run enables jaxtyping's runtime checks (pyproject addopts) — the equivalent

@@ -65,11 +65,12 @@ def _cases():
         ("degenerate_points", (line, line + 1.0, cov, cov, mask)),
         ("nonfinite_data", (src.at[3, 1].set(jnp.nan), dst, cov, cov, mask)),
         ("invalid_covariance", (src, dst, bad_cov, cov, mask)),
+        ("invalid_covariance", (src, dst, cov, cov.at[4, 0, 2].add(5.0), mask)),  # asymmetric
     ]
 
 
 def _case(name):
-    return dict(_cases())[name]
+    return next(args for n, args in _cases() if n == name)
 
 
 @pytest.mark.parametrize("solver", [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint")])
@@ -129,6 +130,8 @@ def test_register_pixels_flags_bad_pixels_and_variance():
     sol = f(bad_disp, s.pixels_dst, jnp.asarray(0.5), s.mask)
     assert sol.result == RESULTS.invalid_pixels
     sol = f(s.pixels_src, s.pixels_dst, jnp.asarray(-1.0), s.mask)
+    assert sol.result == RESULTS.invalid_covariance
+    sol = f(s.pixels_src, s.pixels_dst, jnp.asarray(jnp.nan), s.mask)
     assert sol.result == RESULTS.nonfinite_data
     sol = f(s.pixels_src.at[1, 0].set(jnp.nan), s.pixels_dst, jnp.asarray(0.5), s.mask)
     assert sol.result == RESULTS.nonfinite_data

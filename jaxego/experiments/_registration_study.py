@@ -202,7 +202,6 @@ def registration_study(
     )
 
 
-
 def _aggregate(
     out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds
 ):

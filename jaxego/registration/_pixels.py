@@ -22,7 +22,9 @@ from ..geometry import so3_exp
 from ..sensors import StereoCamera
 from ._objectives import MaximumLikelihood
 from ._problem import RegistrationProblem, check_mask, check_points, make_problem
-from ._register import default_tolerances, finalize, register
+from ._closed_form import solve_closed_form
+from ._joint import solve_joint
+from ._register import default_tolerances, finalize
 from ._solution import RegistrationSolution
 
 
@@ -132,7 +134,8 @@ def register_pixels(
     mask = check_mask(mask, n)
     rtol = default_tolerances(dtype)[0] if rtol is None else rtol
 
-    bad_var = ~jnp.all(jnp.isfinite(var) & (var > 0))
+    nonfinite_var = ~jnp.all(jnp.isfinite(var))
+    bad_var = nonfinite_var | ~jnp.all(var > 0)
     var = jnp.where(bad_var, 1.0, var)
     disparity_ok = camera.valid_disparity(src_pixels) & camera.valid_disparity(dst_pixels)
     finite = jnp.all(jnp.isfinite(src_pixels), -1) & jnp.all(jnp.isfinite(dst_pixels), -1)
@@ -143,11 +146,21 @@ def register_pixels(
 
     src_pts, src_cov = camera.triangulate(src_pixels, var)
     dst_pts, dst_cov = camera.triangulate(dst_pixels, var)
-    init = register(
-        src_pts, dst_pts, src_cov, dst_cov, objective="ml", solver="joint", mask=use, throw=False
-    )
     problem, result = make_problem(src_pts, dst_pts, src_cov, dst_cov, use)
-    result = RESULTS.where(jnp.any(mask & ~finite) | bad_var, RESULTS.nonfinite_data, result)
+    # start: 3D ML joint registration of the triangulated points (same problem, no re-validation)
+    objective = MaximumLikelihood()
+    aux = objective.precompute(problem.src_cov, problem.dst_cov)
+    r_cf, t_cf, _ = solve_closed_form(problem)
+    d_rtol, d_atol = default_tolerances(dtype)
+    r_init, t_init, _, _ = solve_joint(
+        objective, problem, aux, r_cf, t_cf, max_steps=50, rtol=d_rtol, atol=d_atol
+    )
+    result = RESULTS.where(
+        bad_var & ~nonfinite_var & (result == RESULTS.successful),
+        RESULTS.invalid_covariance,
+        result,
+    )
+    result = RESULTS.where(jnp.any(mask & ~finite) | nonfinite_var, RESULTS.nonfinite_data, result)
     result = RESULTS.where(
         invalid_pixels & (result == RESULTS.successful), RESULTS.invalid_pixels, result
     )
@@ -158,8 +171,8 @@ def register_pixels(
     dst_pixels = jnp.where(unsolvable, stand_px, dst_pixels)
     w_sqrt = 1.0 / jnp.sqrt(var)
 
-    r0 = jnp.where(unsolvable, jnp.eye(3, dtype=dtype), init.rotation)
-    t0 = jnp.where(unsolvable, 0.0, init.translation)
+    r0 = jnp.where(unsolvable, jnp.eye(3, dtype=dtype), r_init)
+    t0 = jnp.where(unsolvable, 0.0, t_init)
     x0 = jnp.where(unsolvable, problem.src, src_pts)
     consts = jax.lax.stop_gradient((src_pixels, dst_pixels, w_sqrt))
 
@@ -236,9 +249,9 @@ def register_pixels(
     covariance = psd_inv(reduced_gn)
     cost = jax.lax.stop_gradient(state.cost)
     return finalize(
-        MaximumLikelihood(),
+        objective,
         RegistrationProblem(x_bar, problem.dst, problem.src_cov, problem.dst_cov, use, True),
-        MaximumLikelihood().precompute(problem.src_cov, problem.dst_cov),
+        aux,
         rotation,
         translation,
         state.step,

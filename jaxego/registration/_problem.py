@@ -131,13 +131,17 @@ def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem,
 
 
 def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
-    """Cholesky succeeds and the conditioning is not hopeless (min/max diag of L² > 100 eps)."""
-    cov = jax.lax.stop_gradient(symmetrize(jnp.where(jnp.isfinite(cov), cov, 0.0)))
-    chol = jnp.linalg.cholesky(cov)
+    """Symmetric (to $\\sqrt{\\epsilon}$ relative), Cholesky succeeds, and the conditioning is not
+    hopeless (min/max diagonal of $L^2$ > 100 eps)."""
+    cov = jax.lax.stop_gradient(jnp.where(jnp.isfinite(cov), cov, 0.0))
+    scale = jnp.max(jnp.abs(cov), axis=(-1, -2))
+    asym = jnp.max(jnp.abs(cov - jnp.swapaxes(cov, -1, -2)), axis=(-1, -2))
+    symmetric = asym <= jnp.sqrt(get_epsilon(cov.dtype)) * scale
+    chol = jnp.linalg.cholesky(symmetrize(cov))
     d2 = jnp.diagonal(chol, axis1=-2, axis2=-1) ** 2
     ok = jnp.all(jnp.isfinite(chol), axis=(-1, -2))
     d2 = jnp.where(ok[:, None], d2, 0.0)
-    return ok & (jnp.min(d2, -1) > 100 * get_epsilon(cov.dtype) * jnp.max(d2, -1))
+    return symmetric & ok & (jnp.min(d2, -1) > 100 * get_epsilon(cov.dtype) * jnp.max(d2, -1))
 
 
 def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[Array, ""]:
