@@ -24,7 +24,7 @@ def safe_norm(x: Float[Array, "... d"], axis: int = -1) -> Float[Array, "..."]:
 
 
 def wrap_angle(theta: Float[Array, "..."]) -> Float[Array, "..."]:
-    r"""Wrap angles to $[-\\pi, \\pi)$ (differentiable almost everywhere, slope 1)."""
+    r"""Wrap angles to $[-\pi, \pi)$ (differentiable almost everywhere, slope 1)."""
     return jnp.mod(theta + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 

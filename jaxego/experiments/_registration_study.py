@@ -120,7 +120,7 @@ class RegistrationStudy(eqx.Module):
         point_counts, pixel_variances: the grid.
         mean_translation_error, mean_rotation_error, mean_residual: paper B's Figs. 2, 3, 1.
         rmse_translation, rmse_rotation_deg: root mean squared errors.
-        crlb_translation, crlb_rotation_deg: $\\sqrt{\\mathrm{mean\\ tr\\ CRLB}}$ per block
+        crlb_translation, crlb_rotation_deg: $\sqrt{\mathrm{mean\ tr\ CRLB}}$ per block
             (method-independent; shape `(num_var, num_counts)`).
         mse_over_crlb_translation, mse_over_crlb_rotation: efficiency ratios (1 = efficient).
         mean_nees: mean 6-dof NEES of the returned covariances (consistent ≈ 6).

@@ -12,7 +12,7 @@ from .._numerics import safe_norm
 def quaternion_multiply(
     p: Float[Array, "... 4"], q: Float[Array, "... 4"]
 ) -> Float[Array, "... 4"]:
-    r"""Hamilton product $p \\otimes q$ (wxyz)."""
+    r"""Hamilton product $p \otimes q$ (wxyz)."""
     pw, px, py, pz = jnp.moveaxis(p, -1, 0)
     qw, qx, qy, qz = jnp.moveaxis(q, -1, 0)
     return jnp.stack(
@@ -43,7 +43,7 @@ def quaternion_to_matrix(q: Float[Array, "... 4"]) -> Float[Array, "... 3 3"]:
     r"""Rotation matrix of a quaternion (wxyz).
 
     Uses the homogeneous quadratic form $R(q)$ of paper B §IV (exact rotation for unit $q$,
-    $|q|^2 R$ otherwise), so that $\\partial (R(q) M)/\\partial q$ is the paper's Jacobian.
+    $|q|^2 R$ otherwise), so that $\partial (R(q) M)/\partial q$ is the paper's Jacobian.
     """
     w, x, y, z = jnp.moveaxis(q, -1, 0)
     rows = [
@@ -79,5 +79,5 @@ def matrix_to_quaternion(rotation: Float[Array, "3 3"]) -> Float[Array, "4"]:
 
 
 def quaternion_rotate(q: Float[Array, "4"], points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    r"""Rotate points by a unit quaternion: $R(q)\\,p$."""
+    r"""Rotate points by a unit quaternion: $R(q)\,p$."""
     return points @ quaternion_to_matrix(q).T

@@ -1,7 +1,7 @@
-r"""SE(2) pose vectors $X = (x, y, \\theta)$ with composition ⊕, inverse ⊖ and `between`.
+r"""SE(2) pose vectors $X = (x, y, \theta)$ with composition ⊕, inverse ⊖ and `between`.
 
-`compose(a, b)` is $a \\oplus b$: the pose $b$, given in frame $a$, expressed in $a$'s parent
-frame. Angles are wrapped to $[-\\pi, \\pi)$. All functions broadcast over leading axes.
+`compose(a, b)` is $a \oplus b$: the pose $b$, given in frame $a$, expressed in $a$'s parent
+frame. Angles are wrapped to $[-\pi, \pi)$. All functions broadcast over leading axes.
 """
 
 import jax.numpy as jnp
@@ -11,7 +11,7 @@ from .._numerics import wrap_angle
 
 
 def se2_compose(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    r"""$a \\oplus b = (x_a + c x_b - s y_b,\\; y_a + s x_b + c y_b,\\; \\theta_a + \\theta_b)$."""
+    r"""$a \oplus b = (x_a + c x_b - s y_b,\; y_a + s x_b + c y_b,\; \theta_a + \theta_b)$."""
     c, s = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
     x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
     y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
@@ -19,7 +19,7 @@ def se2_compose(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Arr
 
 
 def se2_inverse(a: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    r"""$\\ominus a$, so that $\\ominus a \\oplus a = 0$."""
+    r"""$\ominus a$, so that $\ominus a \oplus a = 0$."""
     c, s = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
     x = -c * a[..., 0] - s * a[..., 1]
     y = s * a[..., 0] - c * a[..., 1]
@@ -27,7 +27,7 @@ def se2_inverse(a: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
 
 
 def se2_between(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    r"""$\\ominus a \\oplus b$: pose $b$ expressed in the frame of pose $a$."""
+    r"""$\ominus a \oplus b$: pose $b$ expressed in the frame of pose $a$."""
     return se2_compose(se2_inverse(a), b)
 
 

@@ -1,6 +1,6 @@
 r"""SO(3): exp/log, hat, Euler angles, rotation distance (wrapping jaxlie where it fits).
 
-Tangent vectors are axis-angle $\\omega \\in R^3$ with $R = \\exp([\\omega]_\\times)$.
+Tangent vectors are axis-angle $\omega \in R^3$ with $R = \exp([\omega]_\times)$.
 """
 
 import jax.numpy as jnp
@@ -11,7 +11,7 @@ from .._numerics import safe_norm
 
 
 def hat(omega: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
-    r"""Skew-symmetric matrix $[\\omega]_\\times$ with $[\\omega]_\\times v = \\omega \\times v$."""
+    r"""Skew-symmetric matrix $[\omega]_\times$ with $[\omega]_\times v = \omega \times v$."""
     x, y, z = jnp.moveaxis(omega, -1, 0)
     o = jnp.zeros_like(x)
     return jnp.stack(
@@ -20,20 +20,20 @@ def hat(omega: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
 
 
 def so3_exp(omega: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    r"""Rotation matrix $\\exp([\\omega]_\\times)$ (jaxlie; NaN-free gradient at 0)."""
+    r"""Rotation matrix $\exp([\omega]_\times)$ (jaxlie; NaN-free gradient at 0)."""
     return jaxlie.SO3.exp(omega).as_matrix()
 
 
 def so3_log(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    r"""Axis-angle vector of a rotation matrix, angle in $[0, \\pi]$ (jaxlie)."""
+    r"""Axis-angle vector of a rotation matrix, angle in $[0, \pi]$ (jaxlie)."""
     return jaxlie.SO3.from_matrix(rotation).log()
 
 
 def rotation_angle(rotation: Float[Array, "... 3 3"]) -> Float[Array, "..."]:
     r"""Geodesic angle (radians) of a rotation, robust near 0 and π.
 
-    Computed as $2\\,\\mathrm{atan2}(|\\mathrm{vee}(R - R^T)|/2\\ldots)$ via the quaternion, which
-    keeps full precision for tiny angles (unlike $\\arccos((\\mathrm{tr} R - 1)/2)$).
+    Computed as $2\,\mathrm{atan2}(|\mathrm{vee}(R - R^T)|/2\ldots)$ via the quaternion, which
+    keeps full precision for tiny angles (unlike $\arccos((\mathrm{tr} R - 1)/2)$).
     """
     r = rotation
     s = jnp.stack(

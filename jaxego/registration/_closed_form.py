@@ -23,10 +23,10 @@ def centred(problem: RegistrationProblem):
 
 
 def horn_rotation(src_c: Float[Array, "n 3"], dst_c: Float[Array, "n 3"]) -> Float[Array, "3 3"]:
-    r"""Rotation maximising $\\sum_i d_i^T R s_i$ for centred points (Horn 1987).
+    r"""Rotation maximising $\sum_i d_i^T R s_i$ for centred points (Horn 1987).
 
     The optimal unit quaternion is the eigenvector of the largest eigenvalue of Horn's
-    symmetric 4×4 matrix $N(M)$, $M = \\sum_i s_i d_i^T$. Always a proper rotation (no reflection
+    symmetric 4×4 matrix $N(M)$, $M = \sum_i s_i d_i^T$. Always a proper rotation (no reflection
     case, unlike a plain SVD). Not differentiated directly: see `closed_form_rotation`.
 
     References:
@@ -59,7 +59,7 @@ def closed_form_rotation(problem: RegistrationProblem) -> Float[Array, "3 3"]:
 
 
 def solve_closed_form(problem: RegistrationProblem):
-    r"""Euclidean optimum: Horn's rotation and $T = \\bar M_t - R \\bar M_{t-1}$."""
+    r"""Euclidean optimum: Horn's rotation and $T = \bar M_t - R \bar M_{t-1}$."""
     src_bar, dst_bar, _, _ = centred(problem)
     rotation = closed_form_rotation(problem)
     return rotation, dst_bar - rotation @ src_bar, jnp.array(0)

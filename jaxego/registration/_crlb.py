@@ -15,11 +15,11 @@ def registration_crlb(
     rotation: Float[Array, "3 3"],
     mask: Bool[Array, "n"] | None = None,
 ) -> Float[Array, "6 6"]:
-    r"""CRLB of $(\\delta\\omega, \\delta T)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
+    r"""CRLB of $(\delta\omega, \delta T)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
 
     The true points $X_i$ are nuisance parameters. Eliminating them (Schur complement of the
-    Fisher information) leaves $\\mathcal I = \\sum_i J_i^T (R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i})^{-1} J_i$
-    with $J_i = [-[R X_i]_\\times,\\ I]$, and the bound is $\\mathcal I^{-1}$ in the same tangent
+    Fisher information) leaves $\mathcal I = \sum_i J_i^T (R\Sigma_{t-1,i}R^T + \Sigma_{t,i})^{-1} J_i$
+    with $J_i = [-[R X_i]_\times,\ I]$, and the bound is $\mathcal I^{-1}$ in the same tangent
     convention as `RegistrationSolution.covariance`. With the covariances of the *true* points
     (pixel noise propagated at the truth) this equals the bound of the pixel-level model, since
     stereo triangulation is locally a bijection of 3 pixels onto 3 coordinates.

@@ -1,8 +1,8 @@
 r"""Exact joint minimisation of $E(R, T)$ over SE(3)'s tangent with optimistix (beyond paper B).
 
-The increment $y = (\\delta\\omega, \\delta T)$ parameterises $R = \\exp([\\delta\\omega]_\\times) R_0$,
-$T = T_0 + \\delta T$ around the closed-form start $(R_0, T_0)$. Whitened residuals
-$r_i = L_i(R)^{-1} v_i$ with $S_i(R) = L_i L_i^T$ make $\\sum_i |r_i|^2 = E(R, T)$ exactly, also
+The increment $y = (\delta\omega, \delta T)$ parameterises $R = \exp([\delta\omega]_\times) R_0$,
+$T = T_0 + \delta T$ around the closed-form start $(R_0, T_0)$. Whitened residuals
+$r_i = L_i(R)^{-1} v_i$ with $S_i(R) = L_i L_i^T$ make $\sum_i |r_i|^2 = E(R, T)$ exactly, also
 when $S_i$ depends on $R$ (ML, Mahalanobis). Solved by `optx.least_squares` with
 Gauss–Newton by default (from the closed-form start it converges in a handful of steps; in
 our tests optimistix's Levenberg–Marquardt needed ~3× more steps for the same optimum) or any

@@ -1,6 +1,6 @@
 r"""Registration objectives of paper B §III: per-point innovation covariances $S_i(R)$.
 
-Every objective is $E(R, T) = \\sum_i v_i^T S_i^{-1} v_i$ with innovation
+Every objective is $E(R, T) = \sum_i v_i^T S_i^{-1} v_i$ with innovation
 $v_i = M_t^i - R M_{t-1}^i - T$ (paper B eq. 4); they differ only in $S_i$.
 """
 
@@ -47,7 +47,7 @@ class Euclidean(AbstractRegistrationObjective):
 
 
 class MaximumLikelihood(AbstractRegistrationObjective):
-    r"""$S_i = R \\Sigma_{t-1,i} R^T + \\Sigma_{t,i}$ (paper B eqs. 5 and 7)."""
+    r"""$S_i = R \Sigma_{t-1,i} R^T + \Sigma_{t,i}$ (paper B eqs. 5 and 7)."""
 
     name = "ml"
     needs_covariances = True
@@ -64,17 +64,17 @@ class Mahalanobis(AbstractRegistrationObjective):
     r"""Paper B eq. 9 in a positive-definite matrix form.
 
     Eq. 9 assumes the two measurements are almost perfectly correlated, so that — as for
-    scalars, $\\mathrm{Var}(a - b) = (\\sigma_a - \\sigma_b)^2$ at correlation 1 — the innovation
-    covariance is "$\\sigma_{M_t} + R\\sigma_{M_{t-1}}R^T - 2\\sqrt{\\sigma_{M_t}}\\sqrt{R\\sigma_{M_{t-1}}R^T}$".
+    scalars, $\mathrm{Var}(a - b) = (\sigma_a - \sigma_b)^2$ at correlation 1 — the innovation
+    covariance is "$\sigma_{M_t} + R\sigma_{M_{t-1}}R^T - 2\sqrt{\sigma_{M_t}}\sqrt{R\sigma_{M_{t-1}}R^T}$".
     Its literal matrix reading is neither symmetric nor PSD in general. We use the
-    correlation-1 covariance of $a - b$ with $a = \\Sigma_t^{1/2} z$, $b = R\\Sigma_{t-1}^{1/2}R^T z$:
+    correlation-1 covariance of $a - b$ with $a = \Sigma_t^{1/2} z$, $b = R\Sigma_{t-1}^{1/2}R^T z$:
 
-    $$S_i = D_i D_i^T + \\epsilon\\,\\bar\\sigma_i^2 I,\\qquad
-      D_i = \\Sigma_{t,i}^{1/2} - R\\,\\Sigma_{t-1,i}^{1/2} R^T,\\qquad
-      \\bar\\sigma_i^2 = \\tfrac{1}{6}\\mathrm{tr}(\\Sigma_{t,i} + \\Sigma_{t-1,i}),$$
+    $$S_i = D_i D_i^T + \epsilon\,\bar\sigma_i^2 I,\qquad
+      D_i = \Sigma_{t,i}^{1/2} - R\,\Sigma_{t-1,i}^{1/2} R^T,\qquad
+      \bar\sigma_i^2 = \tfrac{1}{6}\mathrm{tr}(\Sigma_{t,i} + \Sigma_{t-1,i}),$$
 
     with symmetric square roots (`sqrtm_spd`, NaN-free gradients) and the floor
-    $\\epsilon$ (`floor`, default 0.05) that keeps $S_i$ positive definite when the two
+    $\epsilon$ (`floor`, default 0.05) that keeps $S_i$ positive definite when the two
     covariances nearly cancel (a camera at rest). $S_i$ depends on $R$ like the ML form.
 
     References:

@@ -1,12 +1,12 @@
 r"""Paper B's iterative solver: centroids + linearised-quaternion Gauss–Newton (eqs. 10–15).
 
 Each step linearises $R(q) M'_{t-1}$ to first order in the quaternion around the current $q^0$,
-$J_i = \\partial (R(q) M'^i_{t-1})/\\partial q$ (3×4), $G_i = M'^i_t - R_0 M'^i_{t-1} + J_i q^0$,
-solves the 4×4 normal equations $q = (\\sum J_i^T S_i^{-1} J_i)^{-1} \\sum J_i^T S_i^{-1} G_i$
+$J_i = \partial (R(q) M'^i_{t-1})/\partial q$ (3×4), $G_i = M'^i_t - R_0 M'^i_{t-1} + J_i q^0$,
+solves the 4×4 normal equations $q = (\sum J_i^T S_i^{-1} J_i)^{-1} \sum J_i^T S_i^{-1} G_i$
 (eq. 14) with $S_i$ re-evaluated at $R_0$, and normalises $q$. The iteration is run as
 `optimistix.fixed_point` (so it stops on tolerance or `max_steps`, reports a result code, and
 is differentiated implicitly), started from Horn's closed form. Afterwards
-$T = \\bar M_t - R \\bar M_{t-1}$ (eq. 15).
+$T = \bar M_t - R \bar M_{t-1}$ (eq. 15).
 
 Two properties of the paper's scheme worth knowing (both documented, both kept for fidelity):
 the centroid subtraction is exact only for the Euclidean cost, and because $q$ is solved

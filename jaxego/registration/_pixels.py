@@ -1,9 +1,9 @@
 r"""Image-space maximum likelihood: motion and points from pixel measurements (beyond paper B).
 
 Unknowns: the motion $(R, T)$ and the points $X_i$ in the source frame. Measurements: the pixel
-triples $p_i = \\pi(X_i) + e_i$ at $t-1$ and $p'_i = \\pi(R X_i + T) + f_i$ at $t$, with
+triples $p_i = \pi(X_i) + e_i$ at $t-1$ and $p'_i = \pi(R X_i + T) + f_i$ at $t$, with
 independent Gaussian pixel noise. The negative log-likelihood is the reprojection error
-$\\sum_i |W^{1/2}(p_i - \\pi(X_i))|^2 + |W^{1/2}(p'_i - \\pi(RX_i + T))|^2$ — two-view bundle
+$\sum_i |W^{1/2}(p_i - \pi(X_i))|^2 + |W^{1/2}(p'_i - \pi(RX_i + T))|^2$ — two-view bundle
 adjustment with a known stereo rig. It is minimised by Levenberg–Marquardt in which the 3×3 point
 blocks are eliminated (Schur complement), so each step solves a 6×6 system: $O(n)$ per step. The
 covariance is the inverse of the reduced (Schur) information, i.e. the pixel-level CRLB evaluated
@@ -105,7 +105,7 @@ def register_pixels(
 
     Starts from the 3D ML joint registration of the triangulated points, then minimises the
     reprojection error over motion and points (see module docstring). Same conventions as
-    `register`: `dst ≈ R @ src + T`, covariance in $(\\delta\\omega, \\delta T)$.
+    `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
 
     Args:
         camera: the rectified stereo camera.

@@ -190,7 +190,7 @@ def objective_cost(
     rotation,
     translation,
 ) -> Float[Array, ""]:
-    r"""$E(R, T) = \\sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
+    r"""$E(R, T) = \sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
     v = innovations(problem, rotation, translation)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
     w = spd_solve3(s, v[..., None])[..., 0]
@@ -211,14 +211,14 @@ def estimate_covariance(
     rotation,
     translation,
 ) -> Float[Array, "6 6"]:
-    r"""Sandwich covariance of an M-estimate in the $(\\delta\\omega, \\delta T)$ convention.
+    r"""Sandwich covariance of an M-estimate in the $(\delta\omega, \delta T)$ convention.
 
     With weights $W_i = S_i^{-1}$ of the objective and the true innovation covariance
-    $C_i = R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i}$, $A = \\sum J_i^T W_i J_i$,
-    $B = \\sum J_i^T W_i C_i W_i J_i$ and $\\mathrm{Cov} = A^{-1} B A^{-1}$, where
-    $J_i = \\partial v_i/\\partial(\\delta\\omega, \\delta T) = [\\,[R M_{t-1}^i]_\\times,\\ -I\\,]$.
+    $C_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$, $A = \sum J_i^T W_i J_i$,
+    $B = \sum J_i^T W_i C_i W_i J_i$ and $\mathrm{Cov} = A^{-1} B A^{-1}$, where
+    $J_i = \partial v_i/\partial(\delta\omega, \delta T) = [\,[R M_{t-1}^i]_\times,\ -I\,]$.
     For the ML objective this is $A^{-1}$ (the inverse Gauss–Newton Hessian). Without point
-    covariances, $C_i = \\hat\\sigma^2 I$ with $\\hat\\sigma^2 = \\sum|v_i|^2 / (3n - 6)$.
+    covariances, $C_i = \hat\sigma^2 I$ with $\hat\sigma^2 = \sum|v_i|^2 / (3n - 6)$.
     """
     dtype = problem.src.dtype
     rotated = problem.src @ rotation.T
@@ -244,10 +244,10 @@ def estimate_covariance(
 def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     r"""Attach implicit-function derivatives to a rotation that minimises `cost_fn`.
 
-    Returns $\\exp(-H^{-1} g)\\,\\bar R$ with $\\bar R$ = `stop_gradient(rotation)` and $g, H$ the
-    gradient and Hessian of $\\omega \\mapsto$ `cost_fn(exp(ω) R̄)` at 0. At a minimum $g = 0$, so
+    Returns $\exp(-H^{-1} g)\,\bar R$ with $\bar R$ = `stop_gradient(rotation)` and $g, H$ the
+    gradient and Hessian of $\omega \mapsto$ `cost_fn(exp(ω) R̄)` at 0. At a minimum $g = 0$, so
     the value is unchanged (up to one Newton step of refinement) while its derivative is
-    exactly the implicit-function-theorem derivative $-H^{-1}\\partial g/\\partial\\theta$. This
+    exactly the implicit-function-theorem derivative $-H^{-1}\partial g/\partial\theta$. This
     avoids differentiating `eigh`/SVD (NaN for repeated eigenvalues) or an unrolled loop.
     """
     r_bar = jax.lax.stop_gradient(rotation)
@@ -304,7 +304,7 @@ def centred_estimate_covariance(
 
 
 def dst_bar_minus(problem: RegistrationProblem, rotation) -> Float[Array, "3"]:
-    r"""$T = \\bar M_t - R \\bar M_{t-1}$ (paper B eq. 15)."""
+    r"""$T = \bar M_t - R \bar M_{t-1}$ (paper B eq. 15)."""
     return masked_mean(problem.dst, problem.mask) - rotation @ masked_mean(
         problem.src, problem.mask
     )

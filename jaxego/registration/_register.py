@@ -48,9 +48,9 @@ def register(
 ) -> RegistrationSolution:
     r"""Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
 
-    Minimises $E(R, T) = \\sum_i v_i^T S_i^{-1} v_i$, $v_i = M_t^i - R M_{t-1}^i - T$, for one of
+    Minimises $E(R, T) = \sum_i v_i^T S_i^{-1} v_i$, $v_i = M_t^i - R M_{t-1}^i - T$, for one of
     paper B's objectives (eqs. 2, 7, 9): `"euclidean"` ($S_i = I$), `"ml"`
-    ($S_i = R\\Sigma_{t-1,i}R^T + \\Sigma_{t,i}$) or `"mahalanobis"` (see `Mahalanobis`).
+    ($S_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$) or `"mahalanobis"` (see `Mahalanobis`).
 
     Solvers (`solver`, static):
         - `"closed_form"`: Horn's quaternion method; Euclidean objective only.

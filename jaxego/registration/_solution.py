@@ -11,13 +11,13 @@ class RegistrationSolution(eqx.Module):
 
     Attributes:
         rotation: `(3, 3)` rotation matrix $R$.
-        quaternion: `(4,)` unit quaternion of $R$, wxyz, $w \\ge 0$.
+        quaternion: `(4,)` unit quaternion of $R$, wxyz, $w \ge 0$.
         translation: `(3,)` translation $T$ (same unit as the points).
         covariance: `(6, 6)` covariance of the estimate in the tangent convention
-            $R = \\exp([\\delta\\omega]_\\times)\\hat R$, $T = \\hat T + \\delta T$, ordered
-            $(\\delta\\omega, \\delta T)$ — rotation first, radians² then unit².
+            $R = \exp([\delta\omega]_\times)\hat R$, $T = \hat T + \delta T$, ordered
+            $(\delta\omega, \delta T)$ — rotation first, radians² then unit².
         cost: value of the solver's objective at the solution.
-        residual: RMS Euclidean residual $\\sqrt{\\mathrm{mean}_i |M_t^i - R M_{t-1}^i - T|^2}$
+        residual: RMS Euclidean residual $\sqrt{\mathrm{mean}_i |M_t^i - R M_{t-1}^i - T|^2}$
             over the valid points (the quantity of paper B's Fig. 1).
         num_steps: iterations taken (0 for the closed form).
         result: a `RESULTS` code; not `successful` ⇒ values are finite fallbacks.

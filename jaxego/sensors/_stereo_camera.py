@@ -55,9 +55,9 @@ class StereoCamera(eqx.Module):
         self.height = height
 
     def project(self, points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-        r"""Pixels $(u_l, v, u_r) = (c_x + fX/Z,\\ c_y + fY/Z,\\ c_x + f(X-b)/Z)$.
+        r"""Pixels $(u_l, v, u_r) = (c_x + fX/Z,\ c_y + fY/Z,\ c_x + f(X-b)/Z)$.
 
-        Points with $Z \\le 0$ are projected as if at a tiny positive depth (finite values);
+        Points with $Z \le 0$ are projected as if at a tiny positive depth (finite values);
         use `in_view` to mask them.
         """
         points = jnp.asarray(points)
@@ -107,7 +107,7 @@ class StereoCamera(eqx.Module):
         r"""3D points from pixel triples and their first-order covariances.
 
         $Z = f b/d$, $X = (u_l - c_x) Z / f$, $Y = (v - c_y) Z / f$ with $d = u_l - u_r$, and
-        $\\Sigma = J\\,\\mathrm{diag}(\\sigma^2)\\,J^T$ with $J = \\partial X/\\partial(u_l, v, u_r)$
+        $\Sigma = J\,\mathrm{diag}(\sigma^2)\,J^T$ with $J = \partial X/\partial(u_l, v, u_r)$
         from `jax.jacfwd` (paper B's error model, first-order propagation).
 
         Args:
@@ -144,7 +144,7 @@ def bumblebee(*, view_angle_deg: float = 45.0) -> StereoCamera:
     r"""Paper B's camera: Point Grey BumbleBee, baseline 120 mm, 320×240 px, ~45° view angle.
 
     The focal length in pixels follows from the horizontal view angle:
-    $f = (w/2)/\\tan(\\alpha/2) \\approx 386.3$ px. Usable range 0.6–6 m (paper B §V).
+    $f = (w/2)/\tan(\alpha/2) \approx 386.3$ px. Usable range 0.6–6 m (paper B §V).
 
     References:
         Paper B, §V ("baseline 12 cm and focal length 6 mm … view angle 45 degree and
