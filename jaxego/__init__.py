@@ -2,7 +2,13 @@
 
 import importlib.metadata
 
-from . import geometry as geometry, registration as registration, sensors as sensors, sim as sim
+from . import (
+    geometry as geometry,
+    registration as registration,
+    scan_matching as scan_matching,
+    sensors as sensors,
+    sim as sim,
+)
 from ._results import RESULTS as RESULTS
 from .registration import (
     RegistrationSolution as RegistrationSolution,
@@ -10,7 +16,21 @@ from .registration import (
     register_pixels as register_pixels,
     registration_crlb as registration_crlb,
 )
-from .sensors import StereoCamera as StereoCamera
+from .scan_matching import (
+    LatticeShape as LatticeShape,
+    MatchParameters as MatchParameters,
+    MatchResult as MatchResult,
+    match_without_kalman_filter as match_without_kalman_filter,
+    match_without_uncertainty as match_without_uncertainty,
+    plan_lattice as plan_lattice,
+    scan_match as scan_match,
+)
+from .sensors import (
+    LaserSensor as LaserSensor,
+    OmniStereoSensor as OmniStereoSensor,
+    RangeProfile as RangeProfile,
+    StereoCamera as StereoCamera,
+)
 
 try:
     __version__ = importlib.metadata.version("jaxego")

@@ -23,3 +23,13 @@ class RESULTS(optx.RESULTS):
     )
     singular_normal_matrix = "The normal (information) matrix of the solve is singular."
     invalid_pixels = "A pixel triple has non-positive disparity (u_left - u_right <= 0)."
+    too_few_bearings = (
+        "A range profile has fewer valid bearings than `min_common_bearings` (empty or "
+        "all-missing profile)."
+    )
+    no_valid_candidate = (
+        "No lattice candidate has `min_common_bearings` bearings in common with the predicted "
+        "view."
+    )
+    invalid_prior = "The prior pose or covariance is not finite, not symmetric or not PSD."
+    invalid_measurement = "A valid range-profile reading is not finite or not positive."

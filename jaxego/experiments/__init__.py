@@ -16,3 +16,15 @@ from ._report import (
     registration_markdown as registration_markdown,
     write_registration_tables as write_registration_tables,
 )
+from ._scan_match_study import (
+    CHI2_3_95 as CHI2_3_95,
+    MatchTrials as MatchTrials,
+    calibrate_kappa as calibrate_kappa,
+    recommended_parameters as recommended_parameters,
+    match_trials as match_trials,
+    nees_band as nees_band,
+    plan_for_scene as plan_for_scene,
+    scan_match_markdown as scan_match_markdown,
+    scan_match_study as scan_match_study,
+    summarize_trials as summarize_trials,
+)

@@ -1,5 +1,14 @@
-"""Sensors: the rectified stereo camera (range-profile sensors come with paper A)."""
+"""Sensors: range-profile sensor models and range profiles (paper A), the rectified stereo
+camera (paper B).
+"""
 
+from ._models import (
+    AbstractSensorModel as AbstractSensorModel,
+    LaserSensor as LaserSensor,
+    OmniStereoSensor as OmniStereoSensor,
+    paper_a_omnistereo as paper_a_omnistereo,
+)
+from ._range_profile import RangeProfile as RangeProfile
 from ._stereo_camera import (
     BUMBLEBEE_RANGE_MM as BUMBLEBEE_RANGE_MM,
     UNKNOWN_POINT_VARIANCE as UNKNOWN_POINT_VARIANCE,

@@ -1,0 +1,226 @@
+r"""Accuracy and consistency of the range-profile scan matcher (paper A §III, SPEC §A2).
+
+One vmapped kernel runs many simulated scan pairs of a `ScanScene` and reports the error, the
+estimated standard deviations and the NEES $e^T\Sigma_p^{-1}e$ (3 dof) of `scan_match`.
+
+**Choosing κ.** The paper fixes $\kappa = 1$ on the *mean* Diff, which makes the response
+(and so the covariance) depend on the number of bearings rather than on the data's
+information. jaxego's documented rule is the `"likelihood"` scaling
+$\kappa_{eff} = \kappa N / 2$ — with $\kappa = 1$ the response is the likelihood of
+independent $\chi^2(1)$ differences — and κ is then *calibrated* per environment: the value
+for which the average NEES over an independent calibration set equals 3 (bisection on
+$\log\kappa$; `calibrate_kappa`). κ < 1 absorbs what the independence assumption misses
+(correlated bearings, prediction and quantisation errors). Studies report both the paper's
+choice and the calibrated one.
+"""
+
+import functools
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray
+
+from .._numerics import wrap_angle
+from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
+from ..sim import ScanScene, simulate_scan_pair
+
+#: χ²(3) 95 % quantile (coverage of the 3D error ellipsoid)
+CHI2_3_95 = 7.814727903251178
+
+
+class MatchTrials(eqx.Module):
+    """Per-trial results (leading axis: trial)."""
+
+    error: Float[Array, "num_trials 3"]  # estimate - truth (θ wrapped)
+    std: Float[Array, "num_trials 3"]  # sqrt(diag(covariance))
+    nees: Float[Array, "num_trials"]
+    result: Int[Array, "num_trials"]  # RESULTS code index
+
+
+def _solve3(a, b):
+    return jnp.linalg.solve(a, b)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def match_trials(
+    keys: PRNGKeyArray, scene: ScanScene, shape: LatticeShape, params: MatchParameters
+) -> MatchTrials:
+    """Run `scan_match` on one simulated pair per key (one vmapped, compiled call).
+
+    Args:
+        keys: `(N,)` PRNG keys.
+        scene: the scene (traced).
+        shape: static lattice shape.
+        params: matcher parameters (traced fields may differ between calls without
+            recompiling).
+
+    Returns:
+        `MatchTrials`.
+    """
+
+    def one(key):
+        pair = simulate_scan_pair(key, scene)
+        r = scan_match(
+            pair.current,
+            pair.previous,
+            pair.prior_mean,
+            pair.prior_cov,
+            sensor=scene.sensor,
+            lattice_shape=shape,
+            params=params,
+            throw=False,
+        )
+        e = r.mean - pair.truth
+        e = e.at[2].set(wrap_angle(e[2]))
+        nees = e @ _solve3(r.covariance, e)
+        return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
+
+    return jax.vmap(one)(keys)
+
+
+def plan_for_scene(scene: ScanScene, *, n_sigma: float, spacing: float = 50.0) -> LatticeShape:
+    """The lattice shape of a scene's prior (host-side)."""
+    return plan_lattice(
+        np.asarray(scene.prior_cov),
+        bearing_step=2 * math.pi / scene.num_bearings,
+        spacing=spacing,
+        n_sigma=n_sigma,
+    )
+
+
+def calibrate_kappa(
+    keys: PRNGKeyArray,
+    scene: ScanScene,
+    shape: LatticeShape,
+    params: MatchParameters,
+    *,
+    target: float = 3.0,
+    bounds: tuple[float, float] = (1e-3, 10.0),
+    num_iterations: int = 12,
+) -> float:
+    """κ for which the mean NEES over `keys` equals `target` (bisection on log κ).
+
+    The mean NEES decreases with κ decreasing (a softer response, a larger covariance), so
+    bisection is safe; the result is clipped to `bounds`. One compiled kernel is reused for
+    every κ.
+    """
+    lo, hi = math.log(bounds[0]), math.log(bounds[1])
+
+    def mean_nees(log_kappa):
+        p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(math.exp(log_kappa)))
+        return float(jnp.mean(match_trials(keys, scene, shape, p).nees))
+
+    for _ in range(num_iterations):
+        mid = 0.5 * (lo + hi)
+        if mean_nees(mid) > target:
+            hi = mid
+        else:
+            lo = mid
+    return math.exp(0.5 * (lo + hi))
+
+
+def recommended_parameters(kappa: float = 1.0) -> MatchParameters:
+    """Jaxego's recommended matcher settings: likelihood κ rule, cell variance, 3σ lattice."""
+    return MatchParameters(kappa=kappa, n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+
+
+def summarize_trials(trials: MatchTrials) -> dict:
+    """RMSE and mean σ per axis, mean/median NEES, coverage at 95 %, failures."""
+    ok = np.asarray(trials.result) == 0
+    e, s, n = (np.asarray(x)[ok] for x in (trials.error, trials.std, trials.nees))
+    return {
+        "trials": int(ok.size),
+        "failures": int((~ok).sum()),
+        "rmse": np.sqrt(np.mean(e**2, axis=0)).tolist(),
+        "mean_std": np.mean(s, axis=0).tolist(),
+        "mean_nees": float(np.mean(n)),
+        "median_nees": float(np.median(n)),
+        "coverage_95": float(np.mean(n <= CHI2_3_95)),
+    }
+
+
+def nees_band(num_trials: int, dof: int = 3, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided band of the mean of `num_trials` χ²(dof) NEES values (Wilson–Hilferty)."""
+    k = num_trials * dof
+    z = {0.95: 1.959963984540054, 0.99: 2.5758293035489004}[level]
+
+    def q(zz):
+        return k * (1 - 2 / (9 * k) + zz * math.sqrt(2 / (9 * k))) ** 3 / num_trials
+
+    return q(-z), q(z)
+
+
+def scan_match_study(
+    key: PRNGKeyArray,
+    scenes: dict[str, ScanScene],
+    *,
+    num_trials: int = 200,
+    num_calibration: int = 200,
+) -> list[dict]:
+    """Accuracy and NEES of the matcher in each scene, for four configurations.
+
+    Configurations: the paper's (κ = 1 on the mean Diff, 1σ lattice), the paper's κ on a
+    3σ lattice, and `recommended_parameters` (likelihood rule, cell variance, 3σ lattice)
+    with κ = 1 and with κ calibrated on a separate set of trials.
+
+    Returns:
+        One row (dict) per scene × configuration, with `summarize_trials` fields, κ,
+        the lattice shape and the seconds taken.
+    """
+    LIKELIHOOD = recommended_parameters()
+    rows = []
+    for name, scene in scenes.items():
+        k_cal, k_test = jr.split(jr.fold_in(key, hash(name) % 2**31))
+        cal_keys = jr.split(k_cal, num_calibration)
+        test_keys = jr.split(k_test, num_trials)
+        configs = [
+            ("paper (κ=1, 1σ lattice)", 1.0, MatchParameters(n_sigma=1.0)),
+            ("paper κ=1, 3σ lattice", 3.0, MatchParameters(n_sigma=3.0)),
+            ("likelihood κ=1, 3σ", 3.0, LIKELIHOOD),
+        ]
+        for label, n_sigma, params in configs:
+            shape = plan_for_scene(scene, n_sigma=n_sigma)
+            t0 = time.perf_counter()
+            trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
+            rows.append(
+                dict(scene=name, method=label, kappa=float(params.kappa), shape=tuple(shape),
+                     seconds=time.perf_counter() - t0, **summarize_trials(trials))
+            )  # fmt: skip
+        shape = plan_for_scene(scene, n_sigma=3.0)
+        params = LIKELIHOOD
+        t0 = time.perf_counter()
+        kappa = calibrate_kappa(cal_keys, scene, shape, params)
+        params = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
+        trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
+        rows.append(
+            dict(scene=name, method="likelihood, calibrated κ, 3σ", kappa=kappa,
+                 shape=tuple(shape), seconds=time.perf_counter() - t0,
+                 **summarize_trials(trials))
+        )  # fmt: skip
+    return rows
+
+
+def scan_match_markdown(rows: list[dict], num_trials: int) -> str:
+    """Markdown table of `scan_match_study` rows."""
+    lo, hi = nees_band(num_trials)
+    out = [
+        f"Mean NEES 95 % band for {num_trials} trials (3 dof): [{lo:.2f}, {hi:.2f}]",
+        "",
+        "| scene | method | κ | lattice | RMSE x, y (mm), θ (mrad) | mean σ x, y, θ "
+        "| mean NEES | median | 95 % coverage | failures |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        e, s = r["rmse"], r["mean_std"]
+        out.append(
+            f"| {r['scene']} | {r['method']} | {r['kappa']:.3g} | "
+            f"{'×'.join(map(str, r['shape']))} | {e[0]:.1f}, {e[1]:.1f}, {1e3 * e[2]:.1f} | "
+            f"{s[0]:.1f}, {s[1]:.1f}, {1e3 * s[2]:.1f} | {r['mean_nees']:.2f} | "
+            f"{r['median_nees']:.2f} | {100 * r['coverage_95']:.0f} % | {r['failures']} |"
+        )
+    return "\n".join(out) + "\n"

@@ -1,0 +1,22 @@
+"""Range-profile scan matching with uncertainty (paper A §III, SPEC §A2)."""
+
+from ._baselines import (
+    match_without_kalman_filter as match_without_kalman_filter,
+    match_without_uncertainty as match_without_uncertainty,
+)
+from ._lattice import (
+    MAX_LATTICE_CELLS as MAX_LATTICE_CELLS,
+    Lattice as Lattice,
+    LatticeShape as LatticeShape,
+    lattice_positions as lattice_positions,
+    plan_lattice as plan_lattice,
+)
+from ._match import MatchResult as MatchResult, scan_match as scan_match
+from ._parameters import MatchParameters as MatchParameters
+from ._predicted_view import PredictedView as PredictedView, predicted_view as predicted_view
+from ._response import (
+    chi2_threshold as chi2_threshold,
+    clip_difference as clip_difference,
+    response_moments as response_moments,
+    response_weights as response_weights,
+)

@@ -1,0 +1,221 @@
+r"""The comparison methods of paper A (SPEC §A2, "Baselines"), on the same kernel.
+
+Both match the current profile against the last $K$ profiles at once, on one lattice placed
+around the prior pose of the current scan in the frame of the *latest* previous scan
+(index 0 of the stack). Previous scan $k$ sits at `previous_poses[k]` in that frame, so a
+candidate $X$ is compared with it from $\ominus X_k \oplus X$ — positions rotate and shift,
+θ offsets stay whole-bin shifts. The per-scan Diff are summed over the active scans; a
+candidate is valid when it is valid against every active scan.
+
+- `match_without_uncertainty` (paper A ref. [7]): the lattice pose minimising the summed Diff
+  over the last 5 RPs. It estimates no covariance; the result carries the prior's (+ floor).
+- `match_without_kalman_filter` (ref. [8]): pose and covariance from the response of the
+  *summed* differences, $\exp(-\kappa_{eff}\sum_k\mathrm{Diff}_k)$, every match weighted alike.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from ..sensors import AbstractSensorModel, RangeProfile
+from ._lattice import LatticeShape, lattice_positions
+from ._match import MatchResult, diff_sums, finish_match, prepare
+from ._parameters import MatchParameters
+from ._response import lattice_floor
+
+
+def _summed_diff(
+    current: RangeProfile,
+    previous: RangeProfile,
+    previous_poses: Float[Array, "num_previous 3"],
+    previous_mask: Bool[Array, "num_previous"],
+    prior_mean,
+    prior_cov,
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None,
+):
+    previous_poses = jnp.asarray(previous_poses)
+    k = previous.values.shape[0] if previous.values.ndim == 2 else -1
+    if previous_poses.shape != (k, 3):
+        raise ValueError(
+            f"previous_poses must have shape ({k}, 3) (one pose per previous profile), got "
+            f"{previous_poses.shape}"
+        )
+    if previous_mask is None:
+        previous_mask = jnp.ones((k,), dtype=bool)
+    previous_mask = jnp.asarray(previous_mask)
+    if previous_mask.shape != (k,) or previous_mask.dtype != jnp.bool_:
+        raise ValueError(f"previous_mask must be bool of shape ({k},), got {previous_mask.shape}")
+    current, previous, mean, cov, params, chunk, code = prepare(
+        current,
+        previous,
+        prior_mean,
+        prior_cov,
+        lattice_shape,
+        params,
+        num_scans=k,
+        previous_mask=previous_mask,
+    )
+    dtype = mean.dtype
+    previous_poses = jnp.where(jnp.isfinite(previous_poses), previous_poses, 0.0).astype(dtype)
+    lattice = lattice_positions(
+        mean,
+        cov,
+        lattice_shape,
+        bearing_step=current.bearing_step,
+        spacing=params.spacing,
+        n_sigma=params.n_sigma,
+        rule=params.lattice_rule,
+    )
+    positions = lattice.positions.reshape(-1, 2)
+    floor = lattice_floor(lattice)
+
+    def cell_cov(pose):  # the floor rotated into previous scan k's frame
+        c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+        rot = (
+            jnp.eye(3, dtype=dtype)
+            .at[:2, :2]
+            .set(jnp.stack([jnp.stack([c, s]), jnp.stack([-s, c])]))
+        )
+        return rot @ floor @ rot.T
+
+    def per_scan(values, valid, pose):
+        prev = RangeProfile(values, valid, previous.bearing_min, previous.bearing_step)
+        c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+        rot = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+        local = (positions - pose[:2]) @ rot  # R(θ_k)^T (p - t_k), row vectors
+        return diff_sums(
+            current,
+            prev,
+            local,
+            lattice.theta_centre - pose[2],
+            n_theta=lattice_shape.n_theta,
+            sensor=sensor,
+            params=params,
+            chunk_size=chunk,
+            cell_covariance=cell_cov(pose) if params.cell_variance else None,
+        )
+
+    sums, counts = jax.vmap(per_scan)(previous.values, previous.valid, previous_poses)
+    shape = tuple(lattice_shape)
+    valid_k = counts >= params.min_common_bearings
+    diff_k = sums / jnp.maximum(counts, 1).astype(sums.dtype)
+    active = previous_mask[:, None, None]
+    valid = jnp.all(valid_k | ~active, axis=0) & jnp.any(previous_mask)
+    diff = jnp.sum(jnp.where(active & valid_k, diff_k, 0.0), axis=0).reshape(shape)
+    total_sums = jnp.sum(jnp.where(active, sums, 0.0), axis=0).reshape(shape)
+    total = jnp.sum(jnp.where(active, counts, 0), axis=0).reshape(shape)
+    num_reference = jnp.sum(current.valid, dtype=jnp.int32) * jnp.sum(
+        previous_mask, dtype=jnp.int32
+    )
+    return (
+        diff,
+        total_sums,
+        total,
+        valid.reshape(shape),
+        num_reference,
+        lattice,
+        mean,
+        cov,
+        code,
+        params,
+    )
+
+
+def match_without_uncertainty(
+    current: RangeProfile,
+    previous: RangeProfile,
+    previous_poses: Float[Array, "num_previous 3"],
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+    previous_mask: Bool[Array, "num_previous"] | None = None,
+    throw: bool = True,
+) -> MatchResult:
+    """Paper A's ref. [7]: the lattice pose minimising the sum of Diff over the last RPs.
+
+    Args:
+        current: profile $D_t$ `(M,)`.
+        previous: stacked previous profiles `(K, M)`, index 0 the latest (paper: K = 5).
+        previous_poses: `(K, 3)` pose of each previous scan in the latest one's frame
+            (row 0 is the identity).
+        prior_mean: dead-reckoning pose of the current scan in the latest previous frame.
+        prior_cov: its covariance (sets the lattice).
+        sensor: sensor model.
+        lattice_shape: static lattice shape.
+        params: matcher parameters (κ unused here).
+        previous_mask: `(K,)` bool, inactive slots (a window not yet full) are skipped.
+        throw: raise on a flagged result.
+
+    Returns:
+        `MatchResult` whose `mean` is the minimising lattice pose, `diff` the summed Diff and
+        `covariance` the prior's plus the lattice floor (the method has none of its own).
+    """
+    diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
+        current,
+        previous,
+        previous_poses,
+        previous_mask,
+        prior_mean,
+        prior_cov,
+        sensor=sensor,
+        lattice_shape=lattice_shape,
+        params=params,
+    )
+    return finish_match(
+        diff,
+        sums,
+        counts,
+        valid,
+        n_ref,
+        lattice,
+        mean,
+        cov,
+        code,
+        params,
+        moments=False,
+        throw=throw,
+    )
+
+
+def match_without_kalman_filter(
+    current: RangeProfile,
+    previous: RangeProfile,
+    previous_poses: Float[Array, "num_previous 3"],
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+    previous_mask: Bool[Array, "num_previous"] | None = None,
+    throw: bool = True,
+) -> MatchResult:
+    r"""Paper A's ref. [8]: pose and covariance from the response of the summed Diff.
+
+    Arguments as `match_without_uncertainty`. With the `"likelihood"` κ rule, $N$ is the total
+    number of bearings compared over all scans at the best cell.
+
+    Returns:
+        `MatchResult` with the response-weighted mean and covariance of
+        $\exp(-\kappa_{eff}\sum_k \mathrm{Diff}_k)$.
+    """
+    diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
+        current,
+        previous,
+        previous_poses,
+        previous_mask,
+        prior_mean,
+        prior_cov,
+        sensor=sensor,
+        lattice_shape=lattice_shape,
+        params=params,
+    )
+    return finish_match(
+        diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params, throw=throw
+    )

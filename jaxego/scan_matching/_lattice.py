@@ -1,0 +1,226 @@
+r"""The candidate (x, y, θ) lattice of paper A's scan matcher (SPEC §A2.1).
+
+The x-y part of the prior covariance $\Sigma$ is projected to its 2×2 marginal, whose
+principal axes at `n_sigma` standard deviations have full lengths
+$L_a = 2\,n_\sigma\sqrt{\lambda_a}$. Along each axis the number of lattice points is the
+smallest odd $n_a \ge 3$ with $L_a / n_a <$ `spacing` (paper: 50 mm; axes of 200 mm and
+140 mm give 5 × 3). Orientation candidates are $\mu_\theta + m\,\Delta\phi$,
+$|m| \le \lceil n_\sigma\sigma_\theta/\Delta\phi\rceil$ (at least 3), so that a change of θ
+is a whole-bin shift of the bearing index.
+
+Shapes are static, positions are traced: `plan_lattice` picks the shape $(n_u, n_v, n_\theta)$
+on the host; `lattice_positions` places the points for a traced $(\mu, \Sigma)$, so one
+compiled kernel serves a `vmap` over trials with different priors. Two placement rules
+(static `MatchParameters.lattice_rule`):
+
+- `"scaled"` (default, the paper's): step $h_a = L_a / n_a$ — the lattice covers the
+  `n_sigma` ellipse for whatever $\Sigma$ is traced; gradients flow to `n_sigma`.
+- `"fixed"`: step $h_a$ = `spacing` on both axes — the lattice resolution is the traced
+  parameter `spacing` (gradients flow to it), the count stays the planned one.
+
+A step is never below $10^{-3}$ `spacing` (a degenerate prior yields a tiny but finite
+lattice, not a collapsed one).
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+#: default upper bound on the number of lattice cells (n_u · n_v · n_θ) `plan_lattice` allows
+MAX_LATTICE_CELLS = 2_000_000
+
+
+class LatticeShape(eqx.Module):
+    """Static shape of the candidate lattice: `(n_u, n_v, n_theta)`, all odd and ≥ 1.
+
+    `n_u` counts points along the major principal axis of the x-y prior, `n_v` along the
+    minor one, `n_theta` orientation candidates.
+    """
+
+    n_u: int = eqx.field(static=True)
+    n_v: int = eqx.field(static=True)
+    n_theta: int = eqx.field(static=True)
+
+    def __check_init__(self):
+        for name in ("n_u", "n_v", "n_theta"):
+            n = getattr(self, name)
+            if not isinstance(n, int) or n < 1 or n % 2 == 0:
+                raise ValueError(f"LatticeShape.{name} must be a positive odd int, got {n!r}")
+
+    @property
+    def num_positions(self) -> int:
+        """Number of (x, y) candidates."""
+        return self.n_u * self.n_v
+
+    @property
+    def num_cells(self) -> int:
+        """Number of (x, y, θ) candidates."""
+        return self.n_u * self.n_v * self.n_theta
+
+    def __iter__(self):
+        return iter((self.n_u, self.n_v, self.n_theta))
+
+
+class Lattice(eqx.Module):
+    r"""Traced lattice geometry (returned by the matcher for inspection and plotting).
+
+    Attributes:
+        positions: `(n_u, n_v, 2)` candidate (x, y) in the previous scan's frame.
+        theta_centre: the orientation the θ offsets are relative to (the prior's θ).
+        theta_offsets: `(n_theta,)` offsets $m\Delta\phi$ (rad).
+        axes: `(2, 2)` rotation whose columns are the major and minor principal axes.
+        steps: `(2,)` lattice steps $h_u, h_v$ along those axes.
+    """
+
+    positions: Float[Array, "n_u n_v 2"]
+    theta_centre: Float[Array, ""]
+    theta_offsets: Float[Array, "n_theta"]
+    axes: Float[Array, "2 2"]
+    steps: Float[Array, "2"]
+
+
+def _odd_count(length: float, spacing: float) -> int:
+    """Smallest odd n ≥ 3 with length / n < spacing."""
+    n = math.floor(length / spacing) + 1
+    if n % 2 == 0:
+        n += 1
+    return max(3, n)
+
+
+def plan_lattice(
+    prior_cov: Float[ArrayLike, "*batch 3 3"],
+    *,
+    bearing_step: float,
+    spacing: float = 50.0,
+    n_sigma: float = 1.0,
+    max_cells: int = MAX_LATTICE_CELLS,
+) -> LatticeShape:
+    r"""Static lattice shape from the prior covariance by paper A's rule (host-side).
+
+    Args:
+        prior_cov: concrete prior covariance(s) `(..., 3, 3)` of $(x, y, \theta)$; with a
+            batch the shape is the largest over it (one shape for a whole study).
+        bearing_step: the range profiles' $\Delta\phi$ (rad).
+        spacing: the rule's maximum cell size (paper: 50, in the length unit of $\Sigma$).
+        n_sigma: ellipse size in standard deviations (paper: 1).
+        max_cells: refuse lattices with more cells than this (memory budget).
+
+    Returns:
+        `LatticeShape(n_u, n_v, n_theta)`.
+
+    Raises:
+        ValueError: traced or non-finite covariance, wrong shape, non-positive parameters, or
+            a lattice larger than `max_cells`.
+
+    References:
+        Paper A, §III-B (the 200 mm × 140 mm → 5 × 3 example).
+    """
+    if isinstance(prior_cov, jax.core.Tracer):
+        raise ValueError("plan_lattice runs on the host: pass a concrete covariance, not a tracer")
+    cov = np.asarray(prior_cov, dtype=np.float64)
+    if cov.ndim < 2 or cov.shape[-2:] != (3, 3):
+        raise ValueError(f"prior_cov must have shape (..., 3, 3), got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise ValueError("prior_cov contains NaN or inf")
+    if not (bearing_step > 0 and spacing > 0 and n_sigma > 0):
+        raise ValueError(
+            f"bearing_step, spacing and n_sigma must be positive, got {bearing_step}, "
+            f"{spacing}, {n_sigma}"
+        )
+    cov = cov.reshape(-1, 3, 3)
+    xy = 0.5 * (cov[:, :2, :2] + np.swapaxes(cov[:, :2, :2], -1, -2))
+    eig = np.clip(np.linalg.eigvalsh(xy), 0.0, None)  # ascending
+    major = 2 * n_sigma * np.sqrt(eig[:, 1].max())
+    minor = 2 * n_sigma * np.sqrt(eig[:, 0].max())
+    sigma_theta = np.sqrt(np.clip(cov[:, 2, 2], 0.0, None).max())
+    m = math.ceil(n_sigma * sigma_theta / bearing_step - 1e-9)
+    shape = LatticeShape(
+        n_u=_odd_count(major, spacing),
+        n_v=_odd_count(minor, spacing),
+        n_theta=max(3, 2 * m + 1),
+    )
+    if shape.num_cells > max_cells:
+        raise ValueError(
+            f"lattice {shape.n_u}×{shape.n_v}×{shape.n_theta} = {shape.num_cells} cells exceeds "
+            f"max_cells={max_cells}; use a coarser spacing or a smaller n_sigma"
+        )
+    return shape
+
+
+def _principal_axes(cov_xy: Float[Array, "2 2"]) -> tuple[Float[Array, "2"], Float[Array, "2 2"]]:
+    """Eigenvalues (major, minor) and axes (columns) of a symmetric 2×2, closed form.
+
+    NaN-free gradients also for an isotropic matrix, where the axes are arbitrary (taken as
+    x and y).
+    """
+    a, b, c = cov_xy[0, 0], 0.5 * (cov_xy[0, 1] + cov_xy[1, 0]), cov_xy[1, 1]
+    half_diff = 0.5 * (a - c)
+    rad_sq = half_diff**2 + b**2
+    tiny = jnp.finfo(cov_xy.dtype).tiny
+    isotropic = rad_sq <= tiny
+    rad = jnp.where(isotropic, 0.0, jnp.sqrt(jnp.where(isotropic, 1.0, rad_sq)))
+    mean = 0.5 * (a + c)
+    eigvals = jnp.stack([mean + rad, mean - rad])
+    angle = 0.5 * jnp.arctan2(jnp.where(isotropic, 0.0, b), jnp.where(isotropic, 1.0, half_diff))
+    ca, sa = jnp.cos(angle), jnp.sin(angle)
+    axes = jnp.stack([jnp.stack([ca, -sa]), jnp.stack([sa, ca])])
+    return eigvals, axes
+
+
+def _safe_sqrt(x: Float[Array, "..."]) -> Float[Array, "..."]:
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def lattice_positions(
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    shape: LatticeShape,
+    *,
+    bearing_step: float,
+    spacing: Float[Array, ""],
+    n_sigma: Float[Array, ""],
+    rule: str = "scaled",
+) -> Lattice:
+    r"""Place the lattice for a traced prior (see the module docstring for the rules).
+
+    Args:
+        prior_mean: $\mu = (x, y, \theta)$.
+        prior_cov: $\Sigma$ (only its x-y block sets the positions).
+        shape: static `LatticeShape`.
+        bearing_step: static $\Delta\phi$ (the θ step).
+        spacing: traced cell-size parameter.
+        n_sigma: traced ellipse size.
+        rule: static, `"scaled"` or `"fixed"`.
+
+    Returns:
+        The `Lattice`; positions are $\mu_{xy} + i h_u \mathbf u + j h_v \mathbf v$ with
+        centred integer offsets $i, j$.
+    """
+    if rule not in ("scaled", "fixed"):
+        raise ValueError(f"lattice rule must be 'scaled' or 'fixed', got {rule!r}")
+    dtype = prior_mean.dtype
+    eigvals, axes = _principal_axes(prior_cov[:2, :2])
+    counts = jnp.asarray([shape.n_u, shape.n_v], dtype=dtype)
+    if rule == "scaled":
+        raw = 2 * n_sigma * _safe_sqrt(eigvals) / counts
+    else:
+        raw = jnp.broadcast_to(spacing, (2,)).astype(dtype)
+    floor = 1e-3 * spacing
+    steps = jnp.sqrt(raw**2 + floor**2)
+    iu = jnp.arange(shape.n_u, dtype=dtype) - (shape.n_u - 1) / 2
+    iv = jnp.arange(shape.n_v, dtype=dtype) - (shape.n_v - 1) / 2
+    offsets = jnp.stack(jnp.meshgrid(iu * steps[0], iv * steps[1], indexing="ij"), axis=-1)
+    positions = prior_mean[:2] + offsets @ axes.T
+    m = jnp.arange(shape.n_theta, dtype=dtype) - (shape.n_theta - 1) / 2
+    return Lattice(
+        positions=positions,
+        theta_centre=prior_mean[2],
+        theta_offsets=m * bearing_step,
+        axes=axes,
+        steps=steps,
+    )

@@ -1,0 +1,433 @@
+r"""`scan_match`: one range-profile scan match with uncertainty (paper A §III, SPEC §A2).
+
+Convention: `prior_mean` and the result are the pose $X_t^{(t-i)} = (x, y, \theta)$ of the
+*current* scan's frame in the *previous* scan's frame; bearings are in the robot frame,
+counter-clockwise. The whole lattice is evaluated in one jit-compiled pass: for each (x, y)
+candidate the predicted view of the previous profile is built once (O(M)) and compared with
+the current profile under every θ shift (O(n_θ M)); positions are processed in chunks with
+`lax.map` so that memory stays bounded.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .._results import RESULTS
+from ..sensors import AbstractSensorModel, RangeProfile
+from ._lattice import Lattice, LatticeShape, lattice_positions
+from ._parameters import MatchParameters
+from ._predicted_view import predicted_view
+from ._response import (
+    chi2_threshold,
+    lattice_floor,
+    response_moments,
+    response_weights,
+    shifted_differences,
+)
+
+
+class MatchResult(eqx.Module):
+    r"""Result of a scan match.
+
+    Attributes:
+        mean: `(3,)` response-weighted pose $p_{t,t-i}$ of the current frame in the previous
+            frame (θ not wrapped: it is the prior's θ plus a lattice offset).
+        covariance: `(3, 3)` its covariance $\Sigma_p$ (moments + quantisation floor).
+        best_pose: `(3,)` the lattice pose with the smallest Diff.
+        diff: `(n_u, n_v, n_theta)` Diff per candidate (τ, the largest possible value, where a
+            candidate is invalid).
+        response: `(n_u, n_v, n_theta)` normalised response weights (sum 1).
+        num_common_bearings: `(n_u, n_v, n_theta)` bearings compared per candidate.
+        candidate_valid: `(n_u, n_v, n_theta)` bool, enough common bearings.
+        num_valid_bearings: common bearings at the best candidate.
+        lattice: the traced `Lattice` (positions, θ offsets, axes, steps).
+        result: `RESULTS.successful`, or why the match fell back to the prior.
+    """
+
+    mean: Float[Array, "3"]
+    covariance: Float[Array, "3 3"]
+    best_pose: Float[Array, "3"]
+    diff: Float[Array, "n_u n_v n_theta"]
+    response: Float[Array, "n_u n_v n_theta"]
+    num_common_bearings: Int[Array, "n_u n_v n_theta"]
+    candidate_valid: Bool[Array, "n_u n_v n_theta"]
+    num_valid_bearings: Int[Array, ""]
+    lattice: Lattice
+    result: RESULTS
+
+
+# ---------------------------------------------------------------------------------------------
+# boundary checks (static) and input hygiene (traced, flagged)
+
+
+def check_profiles(current: RangeProfile, previous: RangeProfile, *, batched: bool) -> None:
+    """Static checks: one current profile, previous profile(s) on the same bearing grid."""
+    if not isinstance(current, RangeProfile) or not isinstance(previous, RangeProfile):
+        raise ValueError("current and previous must be RangeProfile instances")
+    if current.values.ndim != 1:
+        raise ValueError(
+            f"current profile must have shape (num_bearings,), got {current.values.shape}; "
+            "batch with jax.vmap"
+        )
+    want = 2 if batched else 1
+    if previous.values.ndim != want:
+        shape = "(num_previous, num_bearings)" if batched else "(num_bearings,)"
+        raise ValueError(f"previous profile must have shape {shape}, got {previous.values.shape}")
+    if not current.same_grid(previous):
+        raise ValueError(
+            "current and previous range profiles have different bearing grids: "
+            f"(M={current.num_bearings}, φ_min={current.bearing_min}, Δφ={current.bearing_step}) "
+            f"vs (M={previous.num_bearings}, φ_min={previous.bearing_min}, "
+            f"Δφ={previous.bearing_step})"
+        )
+
+
+def check_prior(prior_mean, prior_cov) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """Static shape/dtype checks of the prior; returns them as float arrays."""
+    prior_mean, prior_cov = jnp.asarray(prior_mean), jnp.asarray(prior_cov)
+    if prior_mean.shape != (3,):
+        raise ValueError(f"prior_mean must have shape (3,), got {prior_mean.shape}")
+    if prior_cov.shape != (3, 3):
+        raise ValueError(f"prior_cov must have shape (3, 3), got {prior_cov.shape}")
+    for name, x in (("prior_mean", prior_mean), ("prior_cov", prior_cov)):
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise ValueError(f"{name} must be floating point, got {x.dtype}")
+    return prior_mean, prior_cov
+
+
+def check_lattice(
+    shape: LatticeShape, num_bearings: int, params: MatchParameters, itemsize: int, num_scans=1
+) -> int:
+    """Static checks of the lattice against the grid and the memory budget; returns the
+    number of positions per `lax.map` chunk.
+    """
+    if not isinstance(shape, LatticeShape):
+        raise ValueError(f"lattice_shape must be a LatticeShape (see plan_lattice), got {shape!r}")
+    if shape.n_theta > num_bearings:
+        raise ValueError(
+            f"n_theta={shape.n_theta} exceeds the {num_bearings} bearings of the profiles"
+        )
+    # outputs: diff, response (float), counts (int32), mask, per scan during the reduction
+    out_bytes = shape.num_cells * (2 * itemsize + 5) * num_scans
+    per_position = shape.n_theta * num_bearings * itemsize * 8 + num_bearings * itemsize * 40
+    budget = params.memory_budget_bytes
+    if out_bytes + per_position > budget:
+        raise ValueError(
+            f"a {shape.n_u}×{shape.n_v}×{shape.n_theta} lattice over {num_bearings} bearings needs "
+            f"≥ {(out_bytes + per_position) / 2**20:.1f} MiB, over memory_budget_bytes="
+            f"{budget / 2**20:.1f} MiB"
+        )
+    if params.chunk_size is not None:
+        return min(params.chunk_size, shape.num_positions)
+    return max(1, min(shape.num_positions, (budget - out_bytes) // (per_position * num_scans)))
+
+
+def sanitize_profile(
+    profile: RangeProfile, min_bearings: int, active: Bool[Array, "*batch"] | None = None
+) -> tuple[RangeProfile, RESULTS]:
+    """Mask readings that are not finite or not positive; flag them and too-sparse profiles
+    (among the `active` ones of a stack).
+    """
+    v = profile.values
+    good = jnp.isfinite(v) & (v > 0)
+    bad = profile.valid & ~good
+    valid = profile.valid & good
+    values = jnp.where(valid, v, 1.0)
+    count = jnp.sum(valid, axis=-1)
+    if active is None:
+        active = jnp.ones(count.shape, dtype=bool)
+    result = RESULTS.where(
+        jnp.any(bad & active[..., None]), RESULTS.invalid_measurement, RESULTS.successful
+    )
+    few = jnp.any((count < min_bearings) & active)
+    result = RESULTS.where((result == RESULTS.successful) & few, RESULTS.too_few_bearings, result)
+    clean = RangeProfile(values, valid, profile.bearing_min, profile.bearing_step)
+    return clean, result
+
+
+def _is_psd3(cov: Float[Array, "3 3"]) -> Bool[Array, ""]:
+    cov = jax.lax.stop_gradient(cov)
+    scale = jnp.max(jnp.abs(cov))
+    symmetric = jnp.all(jnp.abs(cov - cov.T) <= 1e-8 * scale)
+    a = 0.5 * (cov + cov.T) + (1e-9 * jnp.trace(cov) + jnp.finfo(cov.dtype).tiny) * jnp.eye(
+        3, dtype=cov.dtype
+    )
+    m1 = a[0, 0]
+    m2 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    m3 = (  # cofactor expansion (no LAPACK under vmap)
+        a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+        - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+        + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
+    )
+    return symmetric & (m1 > 0) & (m2 > 0) & (m3 > 0)
+
+
+def sanitize_prior(
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    spacing: Float[Array, ""],
+    bearing_step: float,
+) -> tuple[Float[Array, "3"], Float[Array, "3 3"], RESULTS]:
+    """Replace a non-finite / non-PSD prior by a harmless stand-in and flag it."""
+    finite = jnp.all(jnp.isfinite(prior_mean)) & jnp.all(jnp.isfinite(prior_cov))
+    safe_cov = jnp.where(jnp.isfinite(prior_cov), prior_cov, 0.0)
+    ok = finite & _is_psd3(safe_cov)
+    dtype = prior_cov.dtype
+    stand_in = jnp.diag(jnp.stack([spacing**2, spacing**2, jnp.asarray(bearing_step**2, dtype)]))
+    mean = jnp.where(ok, prior_mean, jnp.where(jnp.isfinite(prior_mean), prior_mean, 0.0))
+    cov = jnp.where(ok, 0.5 * (safe_cov + safe_cov.T), stand_in)
+    return mean, cov, RESULTS.where(ok, RESULTS.successful, RESULTS.invalid_prior)
+
+
+def _first_failure(*codes: RESULTS) -> RESULTS:
+    out = codes[0]
+    for c in codes[1:]:
+        out = RESULTS.where(out == RESULTS.successful, c, out)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the kernel
+
+
+def diff_sums(
+    current: RangeProfile,
+    previous: RangeProfile,
+    positions: Float[Array, "num_positions 2"],
+    theta_centre: Float[Array, ""],
+    *,
+    n_theta: int,
+    sensor: AbstractSensorModel,
+    params: MatchParameters,
+    chunk_size: int,
+    cell_covariance: Float[Array, "3 3"] | None = None,
+) -> tuple[Float[Array, "num_positions n_theta"], Int[Array, "num_positions n_theta"]]:
+    """Clipped-difference sums and common-bearing counts over a lattice (one previous RP).
+
+    `positions`, `theta_centre` and `cell_covariance` are in the previous profile's frame.
+    """
+    tau = chi2_threshold(params.chi2_level)
+    cur_var = sensor.measurement_variance(current.values)
+
+    def one_position(pos):
+        view = predicted_view(
+            previous,
+            pos,
+            theta_centre,
+            sensor=sensor,
+            max_gap=params.max_gap,
+            gap_ratio=params.gap_ratio,
+            cell_covariance=cell_covariance,
+            max_hole_bins=params.max_hole_bins,
+        )
+        return shifted_differences(
+            current.values,
+            cur_var,
+            current.valid,
+            view.values,
+            view.variance,
+            view.valid,
+            n_theta=n_theta,
+            circular=current.is_full_circle,
+            tau=tau,
+            softness=params.clip_softness,
+        )
+
+    return jax.lax.map(one_position, positions, batch_size=chunk_size)
+
+
+def clipped_chi2_mean(tau: Float[Array, ""]) -> Float[Array, ""]:
+    r"""$\bar e = E[\min(\chi^2_1, \tau)] = F_3(\tau) + \tau(1 - F_1(\tau))$ (uses
+    $x f_1(x) = f_3(x)$), the expected clipped difference of a correctly predicted bearing.
+    """
+    half = 0.5 * tau
+    f1 = jax.scipy.special.erf(jnp.sqrt(half))
+    f3 = f1 - jnp.sqrt(2.0 * tau / jnp.pi) * jnp.exp(-half)
+    return f3 + tau * (1.0 - f1)
+
+
+def response_energy(
+    diff: Float[Array, "..."],
+    sums: Float[Array, "..."],
+    counts: Int[Array, "..."],
+    num_reference: Int[Array, ""],
+    params: MatchParameters,
+) -> Float[Array, "..."]:
+    r"""$-\log r$ of every cell.
+
+    - `"paper"`: $\kappa\,\mathrm{Diff}$ (eq. 9).
+    - `"likelihood"`: $\frac\kappa2\left[\sum_\phi \min(d, \tau) + (N_{ref} - N)\bar e\right]$,
+      the negative log-likelihood of independent clipped $\chi^2(1)$ differences, where a
+      bearing the candidate cannot compare ($N_{ref}$ = valid current bearings, $N$ those
+      compared) costs the expected clipped difference $\bar e$ — so a candidate is not
+      rewarded for losing bearings (with the mean Diff it is).
+    """
+    if params.kappa_rule == "likelihood":
+        tau = chi2_threshold(params.chi2_level)
+        missing = (num_reference - counts).astype(sums.dtype)
+        return 0.5 * params.kappa * (sums + missing * clipped_chi2_mean(tau))
+    return params.kappa * diff
+
+
+def finish_match(
+    diff: Float[Array, "n_u n_v n_theta"],
+    sums: Float[Array, "n_u n_v n_theta"],
+    counts: Int[Array, "n_u n_v n_theta"],
+    valid: Bool[Array, "n_u n_v n_theta"],
+    num_reference: Int[Array, ""],
+    lattice: Lattice,
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    code: RESULTS,
+    params: MatchParameters,
+    *,
+    moments: bool = True,
+    throw: bool,
+) -> MatchResult:
+    """Response, moments, best cell, flags and fallbacks (shared with the baselines)."""
+    tau = chi2_threshold(params.chi2_level)
+    any_valid = jnp.any(valid)
+    code = _first_failure(
+        code, RESULTS.where(any_valid, RESULTS.successful, RESULTS.no_valid_candidate)
+    )
+    ok = code == RESULTS.successful
+    energy = response_energy(diff, sums, counts, num_reference, params)
+    flat_best = jnp.argmin(jnp.where(valid, energy, jnp.inf).reshape(-1))
+    diff = jnp.where(valid, diff, jnp.maximum(tau, jnp.max(jnp.where(valid, diff, 0.0))))
+    iu, iv, it = jnp.unravel_index(flat_best, diff.shape)
+    best_pose = jnp.concatenate(
+        [lattice.positions[iu, iv], (lattice.theta_centre + lattice.theta_offsets[it])[None]]
+    )
+    num_best = counts.reshape(-1)[flat_best]
+    weights = response_weights(energy, valid & ok, jnp.ones((), energy.dtype))
+    mean, cov = response_moments(weights, lattice)
+    if not moments:  # "without uncertainty": the minimum, no covariance of its own
+        mean, cov = best_pose, prior_cov + lattice_floor(lattice)
+    fallback_cov = prior_cov + lattice_floor(lattice)
+    sol = MatchResult(
+        mean=jnp.where(ok, mean, prior_mean),
+        covariance=jnp.where(ok, cov, fallback_cov),
+        best_pose=jnp.where(ok, best_pose, prior_mean),
+        diff=diff,
+        response=weights,
+        num_common_bearings=counts,
+        candidate_valid=valid,
+        num_valid_bearings=jnp.where(ok, num_best, 0),
+        lattice=lattice,
+        result=code,
+    )
+    if throw:
+        sol = code.error_if(sol, code != RESULTS.successful)
+    return sol
+
+
+def prepare(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean,
+    prior_cov,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None,
+    *,
+    num_scans: int = 1,
+    previous_mask: Bool[Array, "num_previous"] | None = None,
+):
+    """Boundary checks + hygiene shared by `scan_match` and the baselines."""
+    check_profiles(current, previous, batched=num_scans > 1 or previous.values.ndim == 2)
+    prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
+    dtype = jnp.result_type(current.values.dtype, prior_mean.dtype)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"range profiles must be floating point, got {dtype}")
+    params = (MatchParameters() if params is None else params).astype(dtype)
+    chunk = check_lattice(
+        lattice_shape, current.num_bearings, params, jnp.dtype(dtype).itemsize, num_scans
+    )
+    cast = lambda p: RangeProfile(p.values.astype(dtype), p.valid, p.bearing_min, p.bearing_step)
+    current, code_c = sanitize_profile(cast(current), params.min_common_bearings)
+    previous, code_p = sanitize_profile(cast(previous), params.min_common_bearings, previous_mask)
+    mean, cov, code_prior = sanitize_prior(
+        prior_mean.astype(dtype),
+        prior_cov.astype(dtype),
+        spacing=params.spacing,
+        bearing_step=current.bearing_step,
+    )
+    code = _first_failure(code_prior, code_c, code_p)
+    return current, previous, mean, cov, params, chunk, code
+
+
+def scan_match(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+    throw: bool = True,
+) -> MatchResult:
+    r"""Match the current range profile against a previous one, with uncertainty.
+
+    Builds the candidate lattice around the prior $(\mu, \Sigma)$ (`lattice_shape` static,
+    from `plan_lattice`; positions traced), evaluates
+    $\mathrm{Diff}(x, y, \theta) = \frac1N\sum_\phi \min(d, \tau)$ on every cell
+    (paper A eqs. 7–8), turns it into the response $\exp(-\kappa_{eff}\mathrm{Diff})$ (eq. 9)
+    and returns its weighted mean and covariance (eq. 10) plus the quantisation floor.
+
+    Args:
+        current: profile $D_t$ `(M,)`.
+        previous: profile $D_{t-i}$ `(M,)`, same bearing grid.
+        prior_mean: $\mu = X_t^{(t-i)}$ from odometry or a filter `(3,)`.
+        prior_cov: its covariance $\Sigma$ `(3, 3)`, symmetric PSD.
+        sensor: the sensor model (measurement ↔ range, variance); traced.
+        lattice_shape: static lattice shape.
+        params: `MatchParameters` (κ, χ² level, clip softness, spacing, n_sigma, max_gap
+            traced; rules, minimum bearings and chunking static).
+        throw: raise on a flagged result (use `False` under `vmap` studies and count
+            `result`).
+
+    Returns:
+        `MatchResult`. Flagged results (`too_few_bearings`, `no_valid_candidate`,
+        `invalid_prior`, `invalid_measurement`) carry the prior (sanitised) as mean and
+        prior + floor as covariance: finite values and gradients.
+
+    Raises:
+        ValueError: wrong shapes or dtypes, different bearing grids, `n_theta > M`, or a
+            lattice over the memory budget.
+
+    References:
+        Paper A, §III-B–D, eqs. 6–10.
+    """
+    current, previous, mean, cov, params, chunk, code = prepare(
+        current, previous, prior_mean, prior_cov, lattice_shape, params
+    )
+    lattice = lattice_positions(
+        mean,
+        cov,
+        lattice_shape,
+        bearing_step=current.bearing_step,
+        spacing=params.spacing,
+        n_sigma=params.n_sigma,
+        rule=params.lattice_rule,
+    )
+    sums, counts = diff_sums(
+        current,
+        previous,
+        lattice.positions.reshape(-1, 2),
+        lattice.theta_centre,
+        n_theta=lattice_shape.n_theta,
+        sensor=sensor,
+        params=params,
+        chunk_size=chunk,
+        cell_covariance=lattice_floor(lattice) if params.cell_variance else None,
+    )
+    shape = tuple(lattice_shape)
+    diff = (sums / jnp.maximum(counts, 1).astype(sums.dtype)).reshape(shape)
+    sums, counts = sums.reshape(shape), counts.reshape(shape)
+    valid = counts >= params.min_common_bearings
+    num_reference = jnp.sum(current.valid, dtype=jnp.int32)
+    return finish_match(
+        diff, sums, counts, valid, num_reference, lattice, mean, cov, code, params, throw=throw
+    )

@@ -1,0 +1,247 @@
+r"""The predicted view of a previous range profile from a candidate position (SPEC §A2.2).
+
+Every valid reading $j$ of the previous profile is an obstacle point
+$o_j = r_j(\cos\phi_j, \sin\phi_j)$ in the previous scan's frame. Seen from a candidate
+position $c = (x, y)$ with a reference orientation $\theta_c$, the point has range
+$\rho_j = |o_j - c|$ and bearing $\alpha_j = \angle(o_j - c) - \theta_c$, which falls into the
+bin $b = \mathrm{round}((\alpha_j - \phi_{min})/\Delta\phi)$ of the same bearing grid. Then:
+
+1. **Occlusion.** In each bin the nearest point wins (a scatter-min, O(M)).
+2. **Surface interpolation.** The predicted range of a bin is where the bin-centre ray meets
+   the surface: the segment from the winning point to its neighbour on the other side of the
+   ray, when both belong to the same obstacle (their gap is below a threshold); otherwise the
+   winning point's own range (the paper's plain binning). A bin left *empty* by the fixed
+   angular resolution (paper A Fig. 9) is filled the same way from the nearest filled bins
+   on both sides (within `max_hole_bins`), when their points belong to the same obstacle.
+   Everything is a scatter, a gather or a static shift: O(M) per candidate.
+3. **Variance.** The predicted measurement $\hat D_b = D(\hat\rho_b)$ is a function of (at
+   most) the two previous measurements it was built from; its variance is
+   $\sum_k (\partial\hat D_b/\partial D_k)^2 \sigma^2_{D_k}$, the derivatives taken with
+   `jax.linearize` (first-order error propagation, paper A eq. 6 and below). Optionally
+   the spread of the prediction over the candidate's lattice cell is added the same way.
+
+The view depends on $(x, y)$ only; the scan matcher realises each θ candidate
+$\theta_c + m\Delta\phi$ as a shift of the bin index by $m$.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .._numerics import safe_norm
+from ..sensors import AbstractSensorModel, RangeProfile
+
+
+class PredictedView(eqx.Module):
+    r"""Predicted measurements of a previous profile on the bearing grid, from one position.
+
+    Attributes:
+        values: `(M,)` predicted measurements $\hat D$ (finite filler where invalid).
+        variance: `(M,)` their first-order variances.
+        valid: `(M,)` bool, `True` where a prediction exists.
+        interpolated: `(M,)` bool, `True` where a surface segment (not a single point) set it.
+    """
+
+    values: Float[Array, "num_bearings"]
+    variance: Float[Array, "num_bearings"]
+    valid: Bool[Array, "num_bearings"]
+    interpolated: Bool[Array, "num_bearings"]
+
+
+def _cross(a: Float[Array, "... 2"], b: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _ray_segment_range(ux, uy, px, py, qx, qy):
+    r"""Range $\rho$ where the unit ray $\rho u$ meets segment $p + s(q - p)$, $s \in [0, 1]$.
+
+    $\rho = (p \times e)/(u \times e)$, $s = (p \times u)/(u \times e)$ with $e = q - p$.
+    Coordinates are separate arrays (structure of arrays vectorises far better on CPU than
+    trailing axes of size 2). Returns the range (1 where there is no hit) and the hit mask.
+    """
+    ex, ey = qx - px, qy - py
+    den = ux * ey - uy * ex
+    scale = jnp.abs(ex) + jnp.abs(ey) + jnp.abs(px) + jnp.abs(py)
+    ok = jnp.abs(den) > 1e-9 * scale
+    den_safe = jnp.where(ok, den, 1.0)
+    rho = (px * ey - py * ex) / den_safe
+    s = (px * uy - py * ux) / den_safe
+    tol = 1e-9
+    hit = ok & (s >= -tol) & (s <= 1 + tol) & (rho > 0)
+    return jnp.where(hit, rho, 1.0), hit
+
+
+def _nearest_filled(
+    filled: Bool[Array, "m"], circular: bool, max_hole: int
+) -> tuple[Int[Array, "m"], Int[Array, "m"]]:
+    """For each bin, the nearest filled bin at most `max_hole` bins below it and above it
+    (indices, or -1 / m when there is none within reach). Circular grids look across the
+    wrap. O(M · max_hole) in static shifts — on CPU much cheaper than a cumulative max.
+    """
+    m = filled.shape[0]
+    idx = jnp.arange(m)
+    below = jnp.full((m,), -1, dtype=idx.dtype)
+    above = jnp.full((m,), m, dtype=idx.dtype)
+    for s in range(max_hole, 0, -1):  # nearer shifts overwrite farther ones
+        if circular:
+            from_below, from_above = jnp.roll(filled, s), jnp.roll(filled, -s)
+            below = jnp.where(from_below, jnp.mod(idx - s, m), below)
+            above = jnp.where(from_above, jnp.mod(idx + s, m), above)
+        else:
+            pad = jnp.zeros((s,), dtype=bool)
+            from_below = jnp.concatenate([pad, filled[: m - s]])
+            from_above = jnp.concatenate([filled[s:], pad])
+            below = jnp.where(from_below, idx - s, below)
+            above = jnp.where(from_above, idx + s, above)
+    return below, above
+
+
+def predicted_view(
+    previous: RangeProfile,
+    position: Float[Array, "2"],
+    theta_centre: Float[Array, ""],
+    *,
+    sensor: AbstractSensorModel,
+    max_gap: Float[Array, ""],
+    gap_ratio: Float[Array, ""] | float = 0.0,
+    max_hole_bins: int = 8,
+    cell_covariance: Float[Array, "3 3"] | None = None,
+) -> PredictedView:
+    r"""Predict the previous profile as seen from `position`, on the rotated bearing grid.
+
+    Args:
+        previous: the previous range profile `(M,)` (its own frame).
+        position: candidate $(x, y)$ in the previous frame.
+        theta_centre: reference orientation $\theta_c$; bin $b$ of the result looks along
+            $\phi_{min} + b\Delta\phi + \theta_c$ in the previous frame.
+        sensor: measurement model (range ↔ measurement, variance).
+        max_gap: two obstacle points $o_i, o_j$ are one surface when
+            $|o_i - o_j| <$ `max_gap` + `gap_ratio` $\max(r_i, r_j)$ (length unit) — the
+            relative part admits the wide point spacing of far, grazing walls.
+        gap_ratio: relative part of the same-surface threshold.
+        cell_covariance: optional covariance of the candidate pose within its lattice cell
+            (the quantisation floor); its first-order effect on each prediction is added to
+            the predicted variance (see `MatchParameters.cell_variance`).
+        max_hole_bins: static; empty bins are filled from filled bins at most this many bins
+            away on each side (holes from the fixed angular resolution span a few bins;
+            wider gaps stay empty).
+
+    Returns:
+        `PredictedView` with `(M,)` values, variances, validity and interpolation flags.
+
+    References:
+        Paper A, §III-C, eq. 6 and Fig. 9.
+    """
+    m = previous.num_bearings
+    dtype = previous.values.dtype
+    step, phi_min = previous.bearing_step, previous.bearing_min
+    circular = previous.is_full_circle
+    valid = previous.valid
+    d_prev = jnp.where(valid, previous.values, 1.0)
+    r = previous.ranges(sensor)
+    phi = previous.bearings
+    cos, sin = jnp.cos(phi), jnp.sin(phi)
+    points = r[:, None] * jnp.stack([cos, sin], axis=-1)
+    # which consecutive previous points are one surface (independent of the candidate)
+    same_next = valid & jnp.roll(valid, -1)
+    r_ng = jax.lax.stop_gradient(r)
+    threshold = max_gap + gap_ratio * jnp.maximum(r_ng, jnp.roll(r_ng, -1))
+    gap_next = safe_norm(jax.lax.stop_gradient(jnp.roll(points, -1, axis=0) - points))
+    same_next = same_next & (gap_next < threshold)
+    if not circular:
+        same_next = same_next.at[-1].set(False)
+    same_prev = jnp.roll(same_next, 1)
+    # bearing of every obstacle point from the candidate, as a fractional bin index
+    rel_x, rel_y = r * cos - position[0], r * sin - position[1]
+    rho_sq = rel_x**2 + rel_y**2
+    seen = valid & (rho_sq > (1e-9 * (1.0 + jnp.abs(r))) ** 2)
+    rho = jnp.sqrt(jnp.where(seen, rho_sq, 1.0))
+    alpha = jnp.arctan2(jnp.where(seen, rel_y, 0.0), jnp.where(seen, rel_x, 1.0))
+    k = (jnp.mod(alpha - theta_centre - phi_min + 0.5 * step, 2 * jnp.pi) - 0.5 * step) / step
+    k = jax.lax.stop_gradient(k)
+    bins = jnp.clip(jnp.floor(k + 0.5).astype(jnp.int32), 0, None)
+    if circular:
+        bins = jnp.mod(bins, m)
+    in_grid = seen & (bins < m)
+    bins = jnp.where(in_grid, bins, m)  # bin m is a dump slot
+    # 1. occlusion: the nearest point wins each bin
+    rho_ng = jax.lax.stop_gradient(rho)
+    best = jnp.full(m + 1, jnp.inf, dtype=dtype).at[bins].min(jnp.where(in_grid, rho_ng, jnp.inf))
+    is_winner = in_grid & (rho_ng <= best[bins])
+    index = jnp.arange(m, dtype=jnp.int32)
+    winner = jnp.full(m + 1, -1, dtype=jnp.int32).at[jnp.where(is_winner, bins, m)].max(index)
+    winner = winner[:m]
+    filled = winner >= 0
+    w = jnp.where(filled, winner, 0)
+    b_f = jnp.arange(m).astype(dtype)
+
+    def offset(j):  # signed offset of point j's bearing from each bin centre, in bins
+        d = k[j] - b_f
+        if circular:
+            d = jnp.mod(d + 0.5 * m, m) - 0.5 * m
+        return d
+
+    # filled bins: the neighbour on the other side of the bin-centre ray — j-1 when the
+    # winner lies counter-clockwise of the centre, j+1 otherwise (checked, not assumed)
+    off_w = offset(w)
+    use_prev = off_w >= 0
+    cand = jnp.where(use_prev, w - 1, w + 1)
+    cand = jnp.mod(cand, m) if circular else jnp.clip(cand, 0, m - 1)
+    same = jnp.where(use_prev, same_prev[w], same_next[w])  # in-range and one surface
+    straddles = same & in_grid[cand] & (offset(cand) * off_w <= 0)
+    # 2. empty bins: the nearest filled bins on both sides
+    below, above = _nearest_filled(filled, circular, max_hole_bins)
+    has_both = (below >= 0) & (above < m)
+    j_lo = winner[jnp.clip(below, 0, m - 1)]
+    j_hi = winner[jnp.clip(above, 0, m - 1)]
+    gap = safe_norm(jax.lax.stop_gradient(points[j_hi] - points[j_lo]))
+    hole_threshold = max_gap + gap_ratio * jnp.maximum(r_ng[j_lo], r_ng[j_hi])
+    hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
+    # the two source readings of every bin: (P, Q) = (winner, neighbour) or (lo, hi)
+    p_idx = jnp.where(filled, w, jnp.where(has_both, j_lo, 0))
+    q_idx = jnp.where(filled, cand, jnp.where(has_both, j_hi, 0))
+    pair_ok = jnp.where(filled, straddles, hole_ok)
+    cp, sp, cq, sq = cos[p_idx], sin[p_idx], cos[q_idx], sin[q_idx]
+    d_p, d_q = d_prev[p_idx], d_prev[q_idx]
+
+    def predict(d_p, d_q, pos, th):
+        # measurement predicted in each bin, as a function of the two source measurements
+        # and of the candidate pose (the bin assignment above is held fixed)
+        ray_dir = phi_min + b_f * step + th
+        ux, uy = jnp.cos(ray_dir), jnp.sin(ray_dir)
+        r_p, r_q = sensor.measurement_to_range(d_p), sensor.measurement_to_range(d_q)
+        px, py = r_p * cp - pos[0], r_p * sp - pos[1]
+        qx, qy = r_q * cq - pos[0], r_q * sq - pos[1]
+        rho_seg, hit = _ray_segment_range(ux, uy, px, py, qx, qy)
+        use_seg = pair_ok & hit
+        pt_sq = px**2 + py**2
+        pt_ok = filled & (pt_sq > 0)
+        rho_pt = jnp.sqrt(jnp.where(pt_ok, pt_sq, 1.0))
+        rho_hat = jnp.where(use_seg, rho_seg, jnp.where(pt_ok, rho_pt, 1.0))
+        rho_hat = jnp.where(rho_hat > 0, rho_hat, 1.0)
+        return sensor.range_to_measurement(rho_hat), use_seg
+
+    ones, zeros = jnp.ones_like(d_p), jnp.zeros_like(d_p)
+    no_pos, no_th = jnp.zeros_like(position), jnp.zeros_like(theta_centre)
+    # one linearisation, several tangents: the bins are independent, so a tangent of ones on
+    # one source gives every bin's partial derivative with respect to that source
+    (values, use_seg), tangent = jax.linearize(predict, d_p, d_q, position, theta_centre)
+    dv_dp, _ = tangent(ones, zeros, no_pos, no_th)
+    dv_dq, _ = tangent(zeros, ones, no_pos, no_th)
+    var_p = sensor.measurement_variance(d_p)
+    var_q = sensor.measurement_variance(d_q)
+    variance = dv_dp**2 * var_p + jnp.where(use_seg, dv_dq**2 * var_q, 0.0)
+    if cell_covariance is not None:
+        # spread of the prediction over the candidate's lattice cell: g^T C g with
+        # g = dD/d(x, y, θ) (the raw-point bins have no θ slope)
+        eye = jnp.eye(2, dtype=dtype)
+        gx, _ = tangent(zeros, zeros, eye[0], no_th)
+        gy, _ = tangent(zeros, zeros, eye[1], no_th)
+        gt, _ = tangent(zeros, zeros, no_pos, jnp.ones_like(theta_centre))
+        g = jnp.stack([gx, gy, gt], axis=-1)
+        variance = variance + jnp.einsum("bi,ij,bj->b", g, cell_covariance, g)
+    valid = filled | use_seg
+    values = jnp.where(valid, values, 1.0)
+    variance = jnp.where(valid, variance, 1.0)
+    return PredictedView(values=values, variance=variance, valid=valid, interpolated=use_seg)
