@@ -21,7 +21,7 @@ $\Delta\phi^2/12$ for θ) its covariance.
 import jax
 import jax.numpy as jnp
 from jax.scipy.special import erfinv
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float, Int, Shaped
 
 from ._lattice import Lattice
 
@@ -42,7 +42,7 @@ def clip_difference(
     return jnp.where(smooth, soft, hard)
 
 
-def _extend(x: Float[Array, "m"], h: int, circular: bool, fill) -> Float[Array, "m+2h"]:
+def _extend(x: Shaped[Array, " m"], h: int, circular: bool, fill) -> Shaped[Array, " padded"]:
     """`x` padded by `h` on both sides: wrapped (full circle) or with `fill` (field of view)."""
     if h == 0:
         return x
@@ -67,7 +67,7 @@ def shifted_differences(
 ) -> tuple[Float[Array, "n_theta"], Int[Array, "n_theta"]]:
     r"""Sum of clipped differences and count of common bearings for every θ shift.
 
-    Shift $m = -h..h$ ($n_	heta = 2h + 1$) compares current bearing $i$ with predicted bin
+    Shift $m = -h..h$ ($n_\theta = 2h + 1$) compares current bearing $i$ with predicted bin
     $i + m$ (wrapping on a full circle). O(n_θ · M). Each shift is a static slice of the
     padded predicted view reduced at once, so nothing of size n_θ × M is materialised and,
     under `vmap` over lattice positions, every shift is one vectorised pass over positions.
