@@ -1,7 +1,9 @@
 """Shared jaxtyping aliases (shapes in the papers' language)."""
 
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key, PRNGKeyArray, UInt32
 
+#: a batch of PRNG keys (new-style typed keys or raw uint32 pairs)
+PRNGKeys = Key[Array, " num_keys"] | UInt32[Array, "num_keys 2"]
 Scalar = Float[Array, ""]
 ScalarLike = Float[ArrayLike, ""] | float
 Pose2 = Float[Array, "3"]
@@ -24,6 +26,7 @@ __all__ = [
     "Float",
     "Int",
     "PRNGKeyArray",
+    "PRNGKeys",
     "Pixels",
     "PointCovs",
     "PointMask",

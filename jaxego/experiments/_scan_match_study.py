@@ -25,6 +25,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from .._custom_types import PRNGKeys
 from .._numerics import wrap_angle
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
 from ..sim import ScanScene, simulate_scan_pair
@@ -36,10 +37,10 @@ CHI2_3_95 = 7.814727903251178
 class MatchTrials(eqx.Module):
     """Per-trial results (leading axis: trial)."""
 
-    error: Float[Array, "num_trials 3"]  # estimate - truth (θ wrapped)
-    std: Float[Array, "num_trials 3"]  # sqrt(diag(covariance))
-    nees: Float[Array, "num_trials"]
-    result: Int[Array, "num_trials"]  # RESULTS code index
+    error: Float[Array, "*num_trials 3"]  # estimate - truth (θ wrapped)
+    std: Float[Array, "*num_trials 3"]  # sqrt(diag(covariance))
+    nees: Float[Array, "*num_trials"]
+    result: Int[Array, "*num_trials"]  # RESULTS code index
 
 
 def _solve3(a, b):
@@ -48,7 +49,7 @@ def _solve3(a, b):
 
 @functools.partial(jax.jit, static_argnames=("shape",))
 def match_trials(
-    keys: PRNGKeyArray, scene: ScanScene, shape: LatticeShape, params: MatchParameters
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
 ) -> MatchTrials:
     """Run `scan_match` on one simulated pair per key (one vmapped, compiled call).
 
@@ -94,7 +95,7 @@ def plan_for_scene(scene: ScanScene, *, n_sigma: float, spacing: float = 50.0) -
 
 
 def calibrate_kappa(
-    keys: PRNGKeyArray,
+    keys: PRNGKeys,
     scene: ScanScene,
     shape: LatticeShape,
     params: MatchParameters,

@@ -28,7 +28,7 @@ def _summed_diff(
     current: RangeProfile,
     previous: RangeProfile,
     previous_poses: Float[Array, "num_previous 3"],
-    previous_mask: Bool[Array, "num_previous"],
+    previous_mask: Bool[Array, "num_previous"] | None,
     prior_mean,
     prior_cov,
     *,

@@ -65,7 +65,7 @@ def corridor_scene(*, sensor: AbstractSensorModel | None = None, **kwargs) -> Sc
         motion_mean=_f([200.0, 0.0, 0.0]),
         motion_std=_f([30.0, 20.0, 0.02]),
         prior_std=_f([60.0, 60.0, 0.03]),
-        jitter=_f([250.0, 100.0, 0.08]),
+        jitter=_f([150.0, 100.0, 0.05]),
     )
     defaults.update({k: _f(v) for k, v in kwargs.items()})
     return ScanScene(

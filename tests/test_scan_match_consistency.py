@@ -1,0 +1,56 @@
+"""Ground truth: accuracy and NEES of scan_match over ≥ 200 simulated pairs in both preset
+worlds, with κ chosen by the documented rule (and the paper's κ = 1 reported alongside)."""
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+import jaxego
+from jaxego import sim
+from jaxego.experiments import (
+    calibrate_kappa,
+    match_trials,
+    nees_band,
+    plan_for_scene,
+    recommended_parameters,
+    summarize_trials,
+)
+
+NUM_TRIALS = 200
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", ["corridor", "cluttered room"])
+def test_nees_inside_its_band_after_calibrating_kappa(world):
+    scene = (
+        sim.corridor_scene() if world == "corridor" else sim.cluttered_room_scene(jr.PRNGKey(7))
+    )
+    shape = plan_for_scene(scene, n_sigma=3.0)
+    params = recommended_parameters()
+    k_cal, k_test = jr.split(jr.PRNGKey(11))
+    kappa = calibrate_kappa(
+        jr.split(k_cal, 150), scene, shape, params, bounds=(0.01, 3.0), num_iterations=9
+    )
+    tuned = eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa))
+    test_keys = jr.split(k_test, NUM_TRIALS)  # independent of the calibration keys
+    summary = summarize_trials(match_trials(test_keys, scene, shape, tuned))
+    lo, hi = nees_band(NUM_TRIALS)
+    assert summary["failures"] == 0
+    assert lo <= summary["mean_nees"] <= hi, (world, kappa, summary)
+    # the error is small: far below the prior's 60 mm / 30 mrad
+    rmse = summary["rmse"]
+    assert rmse[0] < 45.0 and rmse[1] < 25.0 and rmse[2] < 0.012, summary
+    # the paper's choice (κ = 1 on the mean Diff, 1σ lattice) is reported for comparison: its
+    # lattice misses the truth most of the time and it is overconfident
+    paper = summarize_trials(
+        match_trials(test_keys, scene, plan_for_scene(scene, n_sigma=1.0),
+                     jaxego.MatchParameters())
+    )  # fmt: skip
+    print(f"{world}: calibrated κ={kappa:.3g} {summary}; paper κ=1: {paper}")
+    assert paper["mean_nees"] > hi
+    assert paper["rmse"][0] > rmse[0] and paper["rmse"][1] > rmse[1]
+    assert math.isfinite(paper["mean_nees"])

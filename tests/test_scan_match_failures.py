@@ -1,0 +1,139 @@
+"""Bad input: boundary errors with clear messages; flagged, finite results inside jit."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxego
+from jaxego import RESULTS
+
+from .helpers import raises_bad_input
+from ._scan_problems import OMNI_M, jitted_scan_match, omni_sensor, prior_for, scan_pair
+
+SHAPE = jaxego.LatticeShape(5, 3, 5)
+PARAMS = dict(min_common_bearings=8, n_sigma=1.5)
+
+
+def _with(profile, values=None, valid=None):
+    return jaxego.RangeProfile(
+        profile.values if values is None else values,
+        profile.valid if valid is None else valid,
+        profile.bearing_min,
+        profile.bearing_step,
+    )
+
+
+def _cases():
+    cur, prev, truth, _ = scan_pair("omni")
+    mean, cov = prior_for(truth)
+    none = jnp.zeros_like(cur.valid)
+    sector = jnp.arange(OMNI_M) < 10  # previous sees only a 50° sector the current lacks
+    return {
+        "successful": (cur, prev, mean, cov, RESULTS.successful),
+        "empty current": (_with(cur, valid=none), prev, mean, cov, RESULTS.too_few_bearings),
+        "all-missing previous": (cur, _with(prev, valid=none), mean, cov, RESULTS.too_few_bearings),
+        "no common bearings": (
+            _with(cur, valid=cur.valid & ~jnp.roll(sector, 0) & (jnp.arange(OMNI_M) < 40)),
+            _with(prev, valid=prev.valid & (jnp.arange(OMNI_M) >= 45)),
+            mean, cov, RESULTS.no_valid_candidate,
+        ),
+        "NaN prior": (cur, prev, mean, cov.at[1, 1].set(jnp.nan), RESULTS.invalid_prior),
+        "non-PSD prior": (cur, prev, mean, cov.at[0, 0].set(-1.0), RESULTS.invalid_prior),
+        "asymmetric prior": (cur, prev, mean, cov.at[0, 1].add(100.0), RESULTS.invalid_prior),
+        "NaN prior mean": (cur, prev, mean.at[0].set(jnp.nan), cov, RESULTS.invalid_prior),
+        "NaN reading": (_with(cur, values=cur.values.at[3].set(jnp.nan), valid=cur.valid.at[3].set(True)),
+                        prev, mean, cov, RESULTS.invalid_measurement),
+        "negative reading": (cur, _with(prev, values=prev.values.at[5].set(-2.0), valid=prev.valid.at[5].set(True)),
+                             mean, cov, RESULTS.invalid_measurement),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_result_codes_and_finite_fallbacks(name):
+    cur, prev, mean, cov, want = _cases()[name]
+    res = jitted_scan_match(SHAPE)(
+        cur, prev, mean, cov, omni_sensor(), jaxego.MatchParameters(**PARAMS)
+    )
+    assert res.result == want, (name, res.result)
+    for leaf in jax.tree_util.tree_leaves(res):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf))), name
+    if want != RESULTS.successful:
+        finite_mean = jnp.where(jnp.isfinite(mean), mean, 0.0)
+        np.testing.assert_allclose(np.asarray(res.mean), np.asarray(finite_mean))
+        assert int(res.num_valid_bearings) == 0
+
+
+def test_one_bad_trial_does_not_break_a_batch():
+    cases = _cases()
+    names = ["successful", "NaN prior", "empty current", "NaN reading"]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    cur = stack([cases[n][0] for n in names])
+    prev = stack([cases[n][1] for n in names])
+    mean = jnp.stack([cases[n][2] for n in names])
+    cov = jnp.stack([cases[n][3] for n in names])
+    fn = jax.jit(jax.vmap(jitted_scan_match(SHAPE), in_axes=(0, 0, 0, 0, None, None)))
+    res = fn(cur, prev, mean, cov, omni_sensor(), jaxego.MatchParameters(**PARAMS))
+    codes = [cases[n][4]._value for n in names]
+    np.testing.assert_array_equal(np.asarray(res.result._value), codes)
+    single = jitted_scan_match(SHAPE)(*cases["successful"][:4], omni_sensor(),
+                                      jaxego.MatchParameters(**PARAMS))  # fmt: skip
+    np.testing.assert_allclose(np.asarray(res.mean[0]), np.asarray(single.mean), rtol=1e-12)
+
+
+def test_throw_raises_on_flagged_result():
+    cur, prev, mean, cov, _ = _cases()["empty current"]
+    with pytest.raises(Exception, match="fewer valid bearings"):
+        jaxego.scan_match(cur, prev, mean, cov, sensor=omni_sensor(), lattice_shape=SHAPE,
+                          params=jaxego.MatchParameters(**PARAMS))  # fmt: skip
+
+
+def test_boundary_errors():
+    cur, prev, truth, _ = scan_pair("omni")
+    mean, cov = prior_for(truth)
+    kw = dict(sensor=omni_sensor(), lattice_shape=SHAPE)
+    other = jaxego.RangeProfile(prev.values, prev.valid, bearing_min=0.0)
+    with raises_bad_input("different bearing grids"):
+        jaxego.scan_match(cur, other, mean, cov, **kw)
+    with raises_bad_input(r"prior_mean must have shape \(3,\)"):
+        jaxego.scan_match(cur, prev, mean[:2], cov, **kw)
+    with raises_bad_input(r"prior_cov must have shape \(3, 3\)"):
+        jaxego.scan_match(cur, prev, mean, cov[:2, :2], **kw)
+    with raises_bad_input("exceeds the 72 bearings"):
+        jaxego.scan_match(cur, prev, mean, cov, sensor=omni_sensor(),
+                          lattice_shape=jaxego.LatticeShape(3, 3, 73))  # fmt: skip
+    with raises_bad_input("memory_budget_bytes"):
+        jaxego.scan_match(cur, prev, mean, cov, sensor=omni_sensor(),
+                          lattice_shape=jaxego.LatticeShape(301, 301, 71),
+                          params=jaxego.MatchParameters(memory_budget_bytes=2**20))  # fmt: skip
+    stacked = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), cur)
+    with raises_bad_input("current profile must have shape"):
+        jaxego.scan_match(stacked, prev, mean, cov, **kw)
+    with raises_bad_input("LatticeShape"):
+        jaxego.scan_match(cur, prev, mean, cov, sensor=omni_sensor(), lattice_shape=(5, 3, 5))
+
+
+def test_plan_lattice_and_parameter_errors():
+    with raises_bad_input("exceeds max_cells"):
+        jaxego.plan_lattice(np.diag([1e8, 1e8, 1.0]), bearing_step=0.01)
+    with raises_bad_input("NaN or inf"):
+        jaxego.plan_lattice(np.diag([1.0, np.nan, 1.0]), bearing_step=0.01)
+    with raises_bad_input(r"shape \(\.\.\., 3, 3\)"):
+        jaxego.plan_lattice(np.eye(2), bearing_step=0.01)
+    with raises_bad_input("concrete covariance"):
+        jax.jit(lambda c: jaxego.plan_lattice(c, bearing_step=0.01))(jnp.eye(3))
+    with raises_bad_input("positive odd int"):
+        jaxego.LatticeShape(4, 3, 5)
+    with raises_bad_input("kappa_rule"):
+        jaxego.MatchParameters(kappa_rule="bayes")
+    with raises_bad_input("valid has shape"):
+        jaxego.RangeProfile(jnp.ones(8), jnp.ones(7, dtype=bool))
+    with raises_bad_input("span"):
+        jaxego.RangeProfile(jnp.ones(8), bearing_step=1.0)
+    with raises_bad_input("must be bool"):
+        jaxego.RangeProfile(jnp.ones(8), jnp.ones(8))
+    assert jaxego.RangeProfile(jnp.ones(360)).is_full_circle
+    assert not jaxego.RangeProfile(jnp.ones(180), bearing_step=math.pi / 180).is_full_circle
