@@ -21,6 +21,7 @@ from ._scan_match_study import (
     MatchTrials as MatchTrials,
     calibrate_kappa as calibrate_kappa,
     recommended_parameters as recommended_parameters,
+    match_nll as match_nll,
     match_trials as match_trials,
     nees_band as nees_band,
     plan_for_scene as plan_for_scene,

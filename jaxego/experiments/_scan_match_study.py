@@ -8,8 +8,9 @@ estimated standard deviations and the NEES $e^T\Sigma_p^{-1}e$ (3 dof) of `scan_
 information. jaxego's documented rule is the `"likelihood"` scaling
 $\kappa_{eff} = \kappa N / 2$ — with $\kappa = 1$ the response is the likelihood of
 independent $\chi^2(1)$ differences — and κ is then *calibrated* per environment: the value
-for which the average NEES over an independent calibration set equals 3 (bisection on
-$\log\kappa$; `calibrate_kappa`). κ < 1 absorbs what the independence assumption misses
+for which the median NEES over an independent calibration set equals the $\chi^2(3)$ median
+2.366 (bisection on $\log\kappa$; `calibrate_kappa`; the median is robust to the few pairs
+whose truth falls off the lattice, which make a mean-based κ vary between sets). κ < 1 absorbs what the independence assumption misses
 (correlated bearings, prediction and quantisation errors). Studies report both the paper's
 choice and the calibrated one.
 """
@@ -32,6 +33,8 @@ from ..sim import ScanScene, simulate_scan_pair
 
 #: χ²(3) 95 % quantile (coverage of the 3D error ellipsoid)
 CHI2_3_95 = 7.814727903251178
+#: χ²(3) median
+CHI2_3_MEDIAN = 2.365973884375338
 
 
 class MatchTrials(eqx.Module):
@@ -84,6 +87,36 @@ def match_trials(
     return jax.vmap(one)(keys)
 
 
+@functools.partial(jax.jit, static_argnames=("shape",))
+def match_nll(
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
+) -> Float[Array, ""]:
+    r"""Mean negative log-likelihood of the true motions under the matcher's Gaussians,
+    $\frac1N\sum \tfrac12 e^T\Sigma_p^{-1}e + \tfrac12\log\det\Sigma_p$ (differentiable
+    in every traced field of `params` and `scene.sensor`: the loss for tuning κ, the χ²
+    level or σ_D by gradient descent). Flagged trials are left out."""
+
+    def one(key):
+        pair = simulate_scan_pair(key, scene)
+        r = scan_match(
+            pair.current,
+            pair.previous,
+            pair.prior_mean,
+            pair.prior_cov,
+            sensor=scene.sensor,
+            lattice_shape=shape,
+            params=params,
+            throw=False,
+        )
+        e = r.mean - pair.truth
+        e = e.at[2].set(wrap_angle(e[2]))
+        nll = 0.5 * e @ _solve3(r.covariance, e) + 0.5 * jnp.linalg.slogdet(r.covariance)[1]
+        return nll, r.result._value == 0
+
+    nll, ok = jax.vmap(one)(keys)
+    return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+
+
 def plan_for_scene(scene: ScanScene, *, n_sigma: float, spacing: float = 50.0) -> LatticeShape:
     """The lattice shape of a scene's prior (host-side)."""
     return plan_lattice(
@@ -100,21 +133,31 @@ def calibrate_kappa(
     shape: LatticeShape,
     params: MatchParameters,
     *,
-    target: float = 3.0,
+    statistic: str = "mean",
+    target: float | None = None,
     bounds: tuple[float, float] = (1e-3, 10.0),
     num_iterations: int = 12,
 ) -> float:
-    """κ for which the mean NEES over `keys` equals `target` (bisection on log κ).
+    """κ for which the mean (or median) NEES over `keys` hits its χ²(3) value (bisection on
+    log κ).
 
-    The mean NEES decreases with κ decreasing (a softer response, a larger covariance), so
-    bisection is safe; the result is clipped to `bounds`. One compiled kernel is reused for
-    every κ.
+    The NEES decreases as κ decreases (a softer response, a larger covariance), so bisection
+    is safe; the result is clipped to `bounds`. One compiled kernel is reused for every κ.
+    `statistic="mean"` (target 3) is the definition the NEES test uses, but a few trials
+    whose truth falls off the lattice (prior errors beyond `n_sigma`) dominate it and make
+    the calibrated κ vary between calibration sets; `"median"` (target 2.366, the χ²(3)
+    median) ignores them and is the robust choice.
     """
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"statistic must be 'mean' or 'median', got {statistic!r}")
+    if target is None:
+        target = 3.0 if statistic == "mean" else CHI2_3_MEDIAN
     lo, hi = math.log(bounds[0]), math.log(bounds[1])
+    reduce = jnp.mean if statistic == "mean" else jnp.median
 
     def mean_nees(log_kappa):
         p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(math.exp(log_kappa)))
-        return float(jnp.mean(match_trials(keys, scene, shape, p).nees))
+        return float(reduce(match_trials(keys, scene, shape, p).nees))
 
     for _ in range(num_iterations):
         mid = 0.5 * (lo + hi)
@@ -195,7 +238,7 @@ def scan_match_study(
         shape = plan_for_scene(scene, n_sigma=3.0)
         params = LIKELIHOOD
         t0 = time.perf_counter()
-        kappa = calibrate_kappa(cal_keys, scene, shape, params)
+        kappa = calibrate_kappa(cal_keys, scene, shape, params, statistic="median")
         params = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
         trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
         rows.append(

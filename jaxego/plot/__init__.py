@@ -1,3 +1,7 @@
 """Matplotlib figures for the papers' plots (needs the `plot` extra; not imported by `jaxego`)."""
 
 from ._registration import plot_registration_study as plot_registration_study
+from ._scan_matching import (
+    plot_nees_study as plot_nees_study,
+    plot_scan_match as plot_scan_match,
+)
