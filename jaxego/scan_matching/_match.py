@@ -120,7 +120,10 @@ def check_lattice(
         )
     if params.chunk_size is not None:
         return min(params.chunk_size, shape.num_positions)
-    return max(1, min(shape.num_positions, (budget - out_bytes) // (per_position * num_scans)))
+    # within the budget, at most 64 positions per step: larger chunks leave the CPU caches
+    # (measured: 6 scans × 225 positions run 1.4× faster in chunks of 32–64 than at once)
+    fit = (budget - out_bytes) // (per_position * num_scans)
+    return max(1, min(shape.num_positions, 64, fit))
 
 
 def sanitize_profile(

@@ -57,6 +57,9 @@ def _f(x):
     return jnp.asarray(x, dtype=jnp.result_type(float))
 
 
+_STATIC = ("num_bearings", "dropout", "outlier_fraction")
+
+
 def corridor_scene(*, sensor: AbstractSensorModel | None = None, **kwargs) -> ScanScene:
     """The corridor preset; the robot drives along +y near the centre line (paper A §IV-A)."""
     ys = np.linspace(-1500.0, 7000.0, 64)
@@ -67,7 +70,7 @@ def corridor_scene(*, sensor: AbstractSensorModel | None = None, **kwargs) -> Sc
         prior_std=_f([60.0, 60.0, 0.03]),
         jitter=_f([150.0, 100.0, 0.05]),
     )
-    defaults.update({k: _f(v) for k, v in kwargs.items()})
+    defaults.update({k: v if k in _STATIC else _f(v) for k, v in kwargs.items()})
     return ScanScene(
         world=corridor(), path=_f(path), sensor=sensor or paper_a_omnistereo(), **defaults
     )
@@ -101,7 +104,7 @@ def cluttered_room_scene(
         prior_std=_f([60.0, 60.0, 0.03]),
         jitter=_f([100.0, 100.0, 0.3]),
     )
-    defaults.update({k: _f(v) for k, v in kwargs.items()})
+    defaults.update({k: v if k in _STATIC else _f(v) for k, v in kwargs.items()})
     return ScanScene(world=world, path=_f(path), sensor=sensor or paper_a_omnistereo(), **defaults)
 
 
