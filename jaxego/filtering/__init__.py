@@ -1,0 +1,10 @@
+"""Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
+
+from ._window_filter import (
+    WindowFilterSolution as WindowFilterSolution,
+    WindowState as WindowState,
+    WindowStep as WindowStep,
+    init_window as init_window,
+    window_filter as window_filter,
+    window_step as window_step,
+)

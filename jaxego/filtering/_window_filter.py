@@ -1,0 +1,361 @@
+r"""Paper A's Kalman filter over a window of the last k scans (SPEC §A3).
+
+State $S_t = (X_t^{(b)}, X_{t-1}^{(b)}, \dots, X_{t-k+1}^{(b)}) \in \mathbb R^{3k}$: slot $i$ is
+the pose of scan $t - i$ in the frame of the *basis* scan $b = t - k$, with covariance
+$P_t$ ($3k \times 3k$). Each new scan brings $k + 1$ matches $p_{t,t-1-j}$, $j = 0..k$ (index
+$j$ of the observation arrays is the match against scan $t - 1 - j$):
+
+- **Transition** (basis change $t-k-1 \to t-k$, once the window is full):
+  $X_{t-i}^{(t-k)} = \ominus X_{t-k}^{(t-k-1)} \oplus X_{t-i}^{(t-k-1)}$ and the new slot
+  $X_t^{(t-k)} = \ominus X_{t-k}^{(t-k-1)} \oplus p_{t,t-k-1}$, covariance through the Jacobians
+  (`jax.jacfwd`) with $\Sigma_{p_{t,t-k-1}}$ as process noise.
+- **Update** with $p_{t,t-k}$ ($h = X_t$) and $p_{t,t-i}$ ($h = \ominus X_{t-i} \oplus X_t$),
+  $i = 1..k-1$, block-diagonal noise of the match covariances (independent matches, as in the
+  paper), wrapped angle innovations, Joseph form. Odometry can be fused as one more
+  observation ($h = \ominus X_{t-1} \oplus X_t$).
+- **Start-up.** The first scan is the basis and has no uncertainty. While fewer than $k + 1$
+  scans exist the basis stays at scan 0, the new slot is initialised from the match against
+  the basis and the others update it; with static shapes this is done with an `active` mask
+  (inactive slots have zero mean, identity covariance and no cross-covariance), and equals a
+  filter whose state grows (tested against one).
+- **Failed matches** (`valid = False`) are skipped; when the match that initialises the new slot
+  failed, the odometry prediction $X_{t-1} \oplus u_t$ (covariance through the Jacobians plus the
+  odometry's) takes its place. Outputs say which observations were used.
+
+Observation models (`observation_model`, static): `"se2"` (default) is the exact EKF above;
+`"linear"` is our reading of the paper's linear $I/0$ observation matrix (its eq. 4 is lost in
+the OCR): every match is first composed into an observation of the current slot,
+$\tilde p = \hat X_{t-i} \oplus p_{t,t-i}$ (covariance rotated by the composition's Jacobian),
+so that $H = [I\ 0 \cdots 0]$ for all of them.
+
+References:
+    Paper A, §II, eqs. 1–5, Fig. 2.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .._numerics import psd_solve, symmetrize, wrap_angle
+from ..geometry import se2_between, se2_compose
+
+
+class WindowState(eqx.Module):
+    """Filter state after scan `num_scans - 1`.
+
+    Attributes:
+        poses: `(k, 3)` slot i = pose of scan t-i in the basis frame (zeros where inactive).
+        covariance: `(3k, 3k)`.
+        active: `(k,)` bool.
+        basis_pose: global pose of the basis scan (frame of scan 0).
+        basis_covariance: its `(3, 3)` covariance (accumulated as slots leave the window;
+            treated as independent of the window).
+        num_scans: scans seen so far.
+    """
+
+    poses: Float[Array, "k 3"]
+    covariance: Float[Array, "state state"]
+    active: Bool[Array, " k"]
+    basis_pose: Float[Array, "3"]
+    basis_covariance: Float[Array, "3 3"]
+    num_scans: Int[Array, ""]
+
+
+class WindowStep(eqx.Module):
+    """Per-step outputs (stacked over steps by `window_filter`)."""
+
+    ego_motion: Float[Array, "3"]  # X_t^{(t-1)}
+    ego_covariance: Float[Array, "3 3"]
+    window_ego_motions: Float[Array, "k 3"]  # i: X_{t-i}^{(t-i-1)} (revised), masked
+    window_ego_covariances: Float[Array, "k 3 3"]
+    window_active: Bool[Array, " k"]
+    pose: Float[Array, "3"]  # global pose of scan t (frame of scan 0)
+    pose_covariance: Float[Array, "3 3"]
+    used: Bool[Array, " k2"]  # (k + 2,): which of the k + 1 matches, and the odometry, were used
+    initialised_from_odometry: Bool[Array, ""]
+
+
+def init_window(k: int, dtype=None) -> WindowState:
+    """State after the first scan: nothing in the window, the basis is scan 0 (exact)."""
+    dtype = dtype or jnp.result_type(float)
+    return WindowState(
+        poses=jnp.zeros((k, 3), dtype),
+        covariance=jnp.eye(3 * k, dtype=dtype),
+        active=jnp.zeros((k,), bool),
+        basis_pose=jnp.zeros((3,), dtype),
+        basis_covariance=jnp.zeros((3, 3), dtype),
+        num_scans=jnp.ones((), jnp.int32),
+    )
+
+
+def _blocks(x, k):
+    return x.reshape(k, 3)
+
+
+def _wrap3(v):
+    return v.at[..., 2].set(wrap_angle(v[..., 2]))
+
+
+def _masked_cov(cov, active):
+    """Zero the rows/columns of inactive slots and put identity on their diagonal blocks."""
+    m = jnp.repeat(active, 3).astype(cov.dtype)
+    keep = m[:, None] * m[None, :]
+    return cov * keep + jnp.diag(1.0 - m)
+
+
+def window_step(
+    state: WindowState,
+    match_means: Float[Array, "k1 3"],
+    match_covariances: Float[Array, "k1 3 3"],
+    match_valid: Bool[Array, " k1"],
+    odometry: Float[Array, "3"],
+    odometry_covariance: Float[Array, "3 3"],
+    *,
+    observation_model: str = "se2",
+    fuse_odometry: bool = False,
+) -> tuple[WindowState, WindowStep]:
+    """One filter step for a new scan (see the module docstring).
+
+    Args:
+        state: state after the previous scan.
+        match_means: `(k + 1, 3)` match j = pose of the new scan in the frame of scan t-1-j.
+        match_covariances: `(k + 1, 3, 3)`.
+        match_valid: `(k + 1,)` which matches exist and succeeded.
+        odometry: motion from scan t-1 to scan t in frame t-1.
+        odometry_covariance: its covariance.
+        observation_model: static, `"se2"` or `"linear"`.
+        fuse_odometry: static, also fuse the odometry as an observation.
+
+    Returns:
+        `(new_state, step_outputs)`.
+    """
+    k = state.poses.shape[0]
+    dtype = state.poses.dtype
+    if observation_model not in ("se2", "linear"):
+        raise ValueError(f"observation_model must be 'se2' or 'linear', got {observation_model!r}")
+    n = jnp.sum(state.active)  # active slots before the step
+    full = n == k
+    old = state.poses
+    zero3 = jnp.zeros((3,), dtype)
+    # pose of scan t-1 in the old basis, and the odometry prediction of scan t
+    prev_old = jnp.where(state.active[0], old[0], zero3)
+    # 1. the observation that initialises the new slot: the match against the old basis
+    #    (scan t-1-n), or the odometry prediction when that match is missing
+    idx_b = jnp.minimum(n, k)
+    z_b = match_means[idx_b]
+    r_b = match_covariances[idx_b]
+    ok_b = match_valid[idx_b]
+
+    def transition(flat, z, u):
+        s = _blocks(flat, k)
+        base = jnp.where(full, s[k - 1], zero3)
+        prev = jnp.where(state.active[0], s[0], zero3)
+        init = jnp.where(ok_b, z, se2_compose(prev, u))
+        new0 = se2_between(base, init)
+        shifted = se2_between(base[None], s[: k - 1])
+        return jnp.concatenate([new0[None], shifted]).reshape(-1)
+
+    flat = old.reshape(-1)
+    pred = transition(flat, z_b, odometry)
+    j_s = jax.jacfwd(transition, argnums=0)(flat, z_b, odometry)
+    j_z = jax.jacfwd(transition, argnums=1)(flat, z_b, odometry)
+    j_u = jax.jacfwd(transition, argnums=2)(flat, z_b, odometry)
+    cov_old = _masked_cov(state.covariance, state.active)
+    q = jnp.where(ok_b, 1.0, 0.0) * (j_z @ r_b @ j_z.T)
+    q = q + jnp.where(ok_b, 0.0, 1.0) * (j_u @ odometry_covariance @ j_u.T)
+    active = jnp.concatenate([jnp.ones((1,), bool), state.active[:-1]])
+    pred_cov = _masked_cov(symmetrize(j_s @ cov_old @ j_s.T + q), active)
+    pred = jnp.where(jnp.repeat(active, 3), pred, 0.0)
+    # 2. update: match j = 0..k-2 against slot j+1 (relative), match k-1 against the new basis
+    #    (direct, only when the basis changed), odometry against slot 1 (or the basis)
+    rel_valid = active[1:] & match_valid[: k - 1]
+    direct_valid = full & match_valid[k - 1]
+    odo_prev_is_basis = ~active[1] if k > 1 else jnp.asarray(True)
+
+    def observe(flat_state):
+        s = _blocks(flat_state, k)
+        rel = se2_between(s[1:], s[0][None]) if k > 1 else jnp.zeros((0, 3), dtype)
+        prev = s[1] if k > 1 else zero3
+        odo_h = jnp.where(odo_prev_is_basis, s[0], se2_between(prev, s[0]))
+        return jnp.concatenate([rel, s[0][None], odo_h[None]])  # (k + 1, 3)
+
+    z_rel = match_means[: k - 1]
+    r_rel = match_covariances[: k - 1]
+    if observation_model == "linear":
+        # compose each relative match into an observation of slot 0 (H = [I 0 ... 0])
+        slots = _blocks(pred, k)[1:]
+        comp = jax.vmap(se2_compose)(slots, z_rel)
+        jp = jax.vmap(jax.jacfwd(se2_compose, argnums=1))(slots, z_rel)
+        z_rel = comp
+        r_rel = jnp.einsum("nij,njk,nlk->nil", jp, r_rel, jp)
+
+        def observe(flat_state):  # noqa: F811 — the linear variant's observation function
+            s = _blocks(flat_state, k)
+            prev = s[1] if k > 1 else zero3
+            odo_h = jnp.where(odo_prev_is_basis, s[0], se2_between(prev, s[0]))
+            return jnp.concatenate([jnp.repeat(s[0][None], k - 1, 0), s[0][None], odo_h[None]])
+
+    z = jnp.concatenate([z_rel, match_means[k - 1][None], odometry[None]])
+    r = jnp.concatenate([r_rel, match_covariances[k - 1][None], odometry_covariance[None]])
+    used = jnp.concatenate(
+        [rel_valid, direct_valid[None], jnp.asarray([fuse_odometry]) & active[:1]]
+    )
+    h = observe(pred)
+    jac = jax.jacfwd(observe)(pred).reshape(3 * (k + 1), 3 * k)
+    mask = jnp.repeat(used, 3).astype(dtype)
+    innovation = _wrap3(z - h).reshape(-1) * mask
+    jac = jac * mask[:, None]
+    eye_obs = jnp.eye(3 * (k + 1), dtype=dtype)
+    r_big = jax.scipy.linalg.block_diag(*[r[i] for i in range(k + 1)])
+    r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
+    s_cov = symmetrize(jac @ pred_cov @ jac.T + r_big)
+    gain = psd_solve(s_cov, jac @ pred_cov).T  # P Hᵀ S⁻¹
+    mean = pred + gain @ innovation
+    mean = _wrap3(_blocks(mean, k)).reshape(-1)
+    ikh = jnp.eye(3 * k, dtype=dtype) - gain @ jac
+    cov = symmetrize(ikh @ pred_cov @ ikh.T + gain @ r_big @ gain.T)
+    cov = _masked_cov(cov, active)
+    mean = jnp.where(jnp.repeat(active, 3), mean, 0.0)
+    poses = _blocks(mean, k)
+    # 3. the basis leaves the window: its global pose is final
+    leaving = old[k - 1]
+    g_new = se2_compose(state.basis_pose, leaving)
+    j1 = jax.jacfwd(se2_compose, argnums=0)(state.basis_pose, leaving)
+    j2 = jax.jacfwd(se2_compose, argnums=1)(state.basis_pose, leaving)
+    p_leave = cov_old[3 * (k - 1) :, 3 * (k - 1) :]
+    g_cov_new = symmetrize(j1 @ state.basis_covariance @ j1.T + j2 @ p_leave @ j2.T)
+    basis_pose = jnp.where(full, g_new, state.basis_pose)
+    basis_cov = jnp.where(full, g_cov_new, state.basis_covariance)
+    new_state = WindowState(poses, cov, active, basis_pose, basis_cov, state.num_scans + 1)
+    # 4. outputs: ego-motions of every slot (revised), global pose of the new scan
+    def egos(flat_state):
+        s = _blocks(flat_state, k)
+        # the predecessor of slot i is slot i+1 when active, otherwise the basis (identity)
+        parents = jnp.concatenate([s[1:], zero3[None]])
+        parents = jnp.where(_parent_active(active)[:, None], parents, 0.0)
+        return se2_between(parents, s)
+
+    e = egos(mean)
+    je = jax.jacfwd(egos)(mean).reshape(k, 3, 3 * k)
+    e_cov = jnp.einsum("aip,pq,ajq->aij", je, cov, je)
+    glob = se2_compose(basis_pose, poses[0])
+    jg1 = jax.jacfwd(se2_compose, argnums=0)(basis_pose, poses[0])
+    jg2 = jax.jacfwd(se2_compose, argnums=1)(basis_pose, poses[0])
+    glob_cov = symmetrize(jg1 @ basis_cov @ jg1.T + jg2 @ cov[:3, :3] @ jg2.T)
+    out = WindowStep(
+        ego_motion=e[0],
+        ego_covariance=symmetrize(e_cov[0]),
+        window_ego_motions=jnp.where(active[:, None], e, 0.0),
+        window_ego_covariances=jnp.where(active[:, None, None], e_cov, 0.0),
+        window_active=active,
+        pose=glob,
+        pose_covariance=glob_cov,
+        used=jnp.concatenate(
+            [used[:k] | ((jnp.arange(k) == idx_b) & ok_b), (full & ok_b)[None], used[k:]]
+        ),
+        initialised_from_odometry=~ok_b,
+    )
+    return new_state, out
+
+
+def _parent_active(active: Bool[Array, " k"]) -> Bool[Array, " k"]:
+    """Whether slot i's predecessor is slot i+1 (active) — otherwise it is the basis."""
+    return jnp.concatenate([active[1:], jnp.zeros((1,), bool)])
+
+
+class WindowFilterSolution(eqx.Module):
+    """Per-scan outputs of `window_filter` (leading axis: scan, `T`; row 0 is the first scan,
+    the identity with zero covariance)."""
+
+    ego_motions: Float[Array, "T 3"]
+    ego_covariances: Float[Array, "T 3 3"]
+    window_ego_motions: Float[Array, "T k 3"]
+    window_ego_covariances: Float[Array, "T k 3 3"]
+    window_active: Bool[Array, "T k"]
+    poses: Float[Array, "T 3"]
+    covariances: Float[Array, "T 3 3"]
+    used: Bool[Array, "T k2"]
+    initialised_from_odometry: Bool[Array, " T"]
+    final_state: WindowState
+
+
+def window_filter(
+    match_means: Float[Array, "T k1 3"],
+    match_covariances: Float[Array, "T k1 3 3"],
+    match_valid: Bool[Array, "T k1"],
+    odometry: Float[Array, "T 3"],
+    odometry_covariances: Float[Array, "T 3 3"],
+    *,
+    k: int,
+    observation_model: str = "se2",
+    fuse_odometry: bool = False,
+) -> WindowFilterSolution:
+    """Run the window filter over given matches (one `lax.scan`).
+
+    Args:
+        match_means: `(T, k + 1, 3)`; row t, entry j = match of scan t against scan t-1-j
+            (row 0 and matches before scan 0 are ignored).
+        match_covariances: `(T, k + 1, 3, 3)`.
+        match_valid: `(T, k + 1)`.
+        odometry: `(T, 3)` motion from scan t-1 to t in frame t-1 (row 0 unused).
+        odometry_covariances: `(T, 3, 3)`.
+        k: static window size (≥ 1).
+        observation_model: `"se2"` (exact EKF) or `"linear"` (the paper's I/0 form).
+        fuse_odometry: also fuse odometry as an observation.
+
+    Returns:
+        `WindowFilterSolution`.
+    """
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"window size k must be a positive int, got {k!r}")
+    t_steps = match_means.shape[0]
+    want = {
+        "match_means": (t_steps, k + 1, 3),
+        "match_covariances": (t_steps, k + 1, 3, 3),
+        "match_valid": (t_steps, k + 1),
+        "odometry": (t_steps, 3),
+        "odometry_covariances": (t_steps, 3, 3),
+    }
+    got = dict(match_means=match_means, match_covariances=match_covariances,
+               match_valid=match_valid, odometry=odometry,
+               odometry_covariances=odometry_covariances)  # fmt: skip
+    for name, shape in want.items():
+        if got[name].shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {got[name].shape}")
+    dtype = match_means.dtype
+    state0 = init_window(k, dtype)
+    # matches against scans before scan 0 do not exist
+    t_idx = jnp.arange(t_steps)[:, None]
+    exists = (t_idx - 1 - jnp.arange(k + 1)[None, :]) >= 0
+    valid = match_valid & exists
+
+    def body(state, xs):
+        mm, mc, mv, u, uc = xs
+        new, out = window_step(
+            state, mm, mc, mv, u, uc, observation_model=observation_model,
+            fuse_odometry=fuse_odometry,
+        )  # fmt: skip
+        return new, out
+
+    xs = (match_means[1:], match_covariances[1:], valid[1:], odometry[1:], odometry_covariances[1:])
+    final, outs = jax.lax.scan(body, state0, xs)
+    # row 0: the first scan (identity, exact)
+    probe = jax.eval_shape(
+        lambda: window_step(state0, match_means[0], match_covariances[0], valid[0],
+                            odometry[0], odometry_covariances[0])[1]
+    )  # fmt: skip
+    first = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), probe)
+    outs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+    return WindowFilterSolution(
+        ego_motions=outs.ego_motion,
+        ego_covariances=outs.ego_covariance,
+        window_ego_motions=outs.window_ego_motions,
+        window_ego_covariances=outs.window_ego_covariances,
+        window_active=outs.window_active,
+        poses=outs.pose,
+        covariances=outs.pose_covariance,
+        used=outs.used,
+        initialised_from_odometry=outs.initialised_from_odometry,
+        final_state=final,
+    )

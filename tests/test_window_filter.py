@@ -1,0 +1,137 @@
+"""The masked window filter equals a growing-dimension reference; linear-Gaussian batch LS."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from jaxego import sim
+from jaxego.filtering import window_filter
+from jaxego.geometry import se2_between
+
+from . import _window_reference as ref
+
+
+def _synthetic(T=11, k=3, seed=0, drop=()):
+    controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
+    poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
+    rng = np.random.default_rng(seed)
+    sig = np.array([12.0, 9.0, 0.006])
+    mm = np.zeros((T, k + 1, 3))
+    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
+    mv = np.zeros((T, k + 1), bool)
+    for t in range(1, T):
+        for j in range(k + 1):
+            s = t - 1 - j
+            if s < 0:
+                continue
+            scale = 1.0 + 0.3 * j
+            mm[t, j] = ref.between(poses[s], poses[t]) + rng.normal(size=3) * sig * scale
+            a = rng.normal(size=(3, 3)) * 0.2
+            d = np.diag(sig * scale)
+            mc[t, j] = d @ (np.eye(3) + a @ a.T) @ d  # SPD, correlated
+            mv[t, j] = (t, j) not in drop
+    odo = np.zeros((T, 3))
+    odo[1:] = np.asarray(se2_between(jnp.asarray(poses[:-1]), jnp.asarray(poses[1:])))
+    odo[1:] += rng.normal(size=(T - 1, 3)) * np.array([20.0, 20.0, 0.01])
+    oc = np.tile(np.diag([20.0**2, 20.0**2, 0.01**2]), (T, 1, 1))
+    return poses, mm, mc, mv, odo, oc
+
+
+@functools.cache
+def _filter(k, fuse=False, model="se2"):
+    return jax.jit(
+        lambda *a: window_filter(*a, k=k, fuse_odometry=fuse, observation_model=model)
+    )
+
+
+@pytest.mark.parametrize("k,fuse", [(1, False), (3, False), (3, True), (5, False)])
+def test_masked_filter_equals_growing_dimension_reference(k, fuse):
+    # includes failed matches: one that initialises a slot (odometry takes over) and others
+    drop = {(2, 0), (5, k), (6, 1), (7, 0)}
+    poses, mm, mc, mv, odo, oc = _synthetic(T=10, k=k, drop=drop)
+    sol = _filter(k, fuse)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    r_poses, r_covs, r_egos, r_slots, r_P = ref.run(mm, mc, mv, odo, oc, k, fuse)
+    # the reference's Jacobians are finite differences (~1e-9 relative)
+    np.testing.assert_allclose(np.asarray(sol.poses), r_poses, rtol=1e-6, atol=1e-6)
+    # finite-difference Jacobians in the reference: absolute agreement relative to the scale
+    np.testing.assert_allclose(np.asarray(sol.covariances), r_covs, rtol=1e-5,
+                               atol=1e-8 * np.abs(r_covs).max())  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.ego_motions), r_egos, rtol=1e-6, atol=1e-6)
+    m = r_slots.size
+    np.testing.assert_allclose(np.asarray(sol.final_state.poses).reshape(-1)[:m], r_slots,
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.final_state.covariance)[:m, :m], r_P,
+                               rtol=1e-5, atol=1e-8 * np.abs(r_P).max())  # fmt: skip
+    # the failed initialising matches are reported: at t = 2 (window not full) the basis
+    # match is j = 1 for k ≥ 2; for k = 1 it is j = 1 = k as well (transition match)
+    init_dropped = [t for t in range(1, 10) if (t, min(t - 1, k)) in drop]
+    np.testing.assert_array_equal(
+        np.flatnonzero(np.asarray(sol.initialised_from_odometry)), init_dropped
+    )
+    assert np.all(np.isfinite(np.asarray(sol.covariances)))
+
+
+def test_linear_gaussian_window_equals_batch_least_squares():
+    # translation-only motion (θ = 0 and fixed): SE(2) composition is vector addition, the
+    # model is linear-Gaussian, so the filter's window must equal the batch least-squares
+    # solution over all the observations it used (marginalised to the window).
+    T, k = 9, 3
+    rng = np.random.default_rng(3)
+    x_true = np.cumsum(np.c_[rng.uniform(150, 250, T), rng.uniform(-30, 30, T), np.zeros(T)], 0)
+    x_true -= x_true[0]
+    mm = np.zeros((T, k + 1, 3))
+    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
+    mv = np.zeros((T, k + 1), bool)
+    sig = np.array([10.0, 7.0, 1e-6])  # θ pinned: its coupling through lever arms is ~1e-9
+    for t in range(1, T):
+        for j in range(k + 1):
+            s = t - 1 - j
+            if s >= 0:
+                mm[t, j] = x_true[t] - x_true[s] + rng.normal(size=3) * sig * (1 + 0.5 * j)
+                mm[t, j, 2] = 0.0  # θ observed exactly zero: the model stays translational
+                mc[t, j] = np.diag((sig * (1 + 0.5 * j)) ** 2)
+                mv[t, j] = True
+    odo = np.zeros((T, 3))
+    oc = np.tile(np.eye(3) * 1e6, (T, 1, 1))
+    sol = _filter(k)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    # batch least squares over absolute positions x_1..x_{T-1} (x_0 = 0), θ dropped
+    rows, rhs, w = [], [], []
+    for t in range(1, T):
+        for j in range(k + 1):
+            s = t - 1 - j
+            if s < 0:
+                continue
+            for d in range(2):
+                a = np.zeros(2 * (T - 1))
+                a[2 * (t - 1) + d] = 1.0
+                if s > 0:
+                    a[2 * (s - 1) + d] = -1.0
+                rows.append(a)
+                rhs.append(mm[t, j, d])
+                w.append(1.0 / mc[t, j, d, d])
+    A, b, W = np.array(rows), np.array(rhs), np.diag(w)
+    info = A.T @ W @ A
+    x = np.linalg.solve(info, A.T @ W @ b).reshape(T - 1, 2)
+    cov = np.linalg.inv(info)
+    # window of the last scan: slot i = x_{T-1-i} - x_{basis}, basis = T-1-k
+    basis = T - 1 - k
+    D = np.zeros((2 * k, 2 * (T - 1)))
+    for i in range(k):
+        for d in range(2):
+            D[2 * i + d, 2 * (T - 2 - i) + d] = 1.0
+            if basis > 0:
+                D[2 * i + d, 2 * (basis - 1) + d] = -1.0
+    want = D @ x.reshape(-1)
+    want_cov = D @ cov @ D.T
+    got = np.asarray(sol.final_state.poses)[:, :2].reshape(-1)
+    P = np.asarray(sol.final_state.covariance)
+    idx = np.array([3 * i + d for i in range(k) for d in range(2)])
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(P[np.ix_(idx, idx)], want_cov, rtol=1e-8, atol=1e-8)
+    # (global poses are *not* the batch solution: a basis's global pose is frozen when it
+    # leaves the window, whereas the batch solution refines it with later matches)
+    assert not np.allclose(np.asarray(sol.poses)[1:, :2], x, rtol=1e-6)
