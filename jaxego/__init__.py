@@ -3,6 +3,7 @@
 import importlib.metadata
 
 from . import (
+    filtering as filtering,
     geometry as geometry,
     registration as registration,
     scan_matching as scan_matching,
@@ -10,6 +11,11 @@ from . import (
     sim as sim,
 )
 from ._results import RESULTS as RESULTS
+from .filtering import (
+    EgoMotionSolution as EgoMotionSolution,
+    run_egomotion as run_egomotion,
+    window_filter as window_filter,
+)
 from .registration import (
     RegistrationSolution as RegistrationSolution,
     register as register,

@@ -8,3 +8,9 @@ from ._window_filter import (
     window_filter as window_filter,
     window_step as window_step,
 )
+from ._egomotion import (
+    METHODS as METHODS,
+    EgoMotionSolution as EgoMotionSolution,
+    plan_egomotion_lattice as plan_egomotion_lattice,
+    run_egomotion as run_egomotion,
+)

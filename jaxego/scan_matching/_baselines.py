@@ -106,7 +106,7 @@ def _summed_diff(
     valid = jnp.all(valid_k | ~active, axis=0) & jnp.any(previous_mask)
     diff = jnp.sum(jnp.where(active & valid_k, diff_k, 0.0), axis=0).reshape(shape)
     total_sums = jnp.sum(jnp.where(active, sums, 0.0), axis=0).reshape(shape)
-    total = jnp.sum(jnp.where(active, counts, 0), axis=0).reshape(shape)
+    total = jnp.sum(jnp.where(active, counts, 0), axis=0, dtype=jnp.int32).reshape(shape)
     num_reference = jnp.sum(current.valid, dtype=jnp.int32) * jnp.sum(
         previous_mask, dtype=jnp.int32
     )

@@ -14,6 +14,7 @@ from ._robot import (
     simulate_odometry as simulate_odometry,
     straight_controls as straight_controls,
 )
+from ._runs import RobotRun as RobotRun, simulate_run as simulate_run
 from ._scan_pairs import (
     ScanPair as ScanPair,
     ScanScene as ScanScene,

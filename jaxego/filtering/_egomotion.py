@@ -1,0 +1,262 @@
+r"""`run_egomotion`: a whole run — scan matching and filtering — as one `lax.scan` (SPEC §A3–A4).
+
+Per scan $t$ the current range profile is matched against the previous ones kept in a
+history buffer, with priors from the filter (and odometry), then the window filter is updated.
+Three methods (static `method`):
+
+- `"proposed"` (paper A): $k + 1$ matches per scan against scans $t-1 \dots t-k-1$, each with
+  its prior $\ominus X_{t-1-j} \oplus (X_{t-1} \oplus u_t)$ and covariance from the filter
+  state and the odometry covariance, fused by `window_step`.
+- `"without_uncertainty"` (ref. [7]): the lattice pose minimising the summed Diff against the
+  last 5 profiles, at their poses from the method's own accumulated estimates, the lattice
+  around dead reckoning; poses are accumulated (covariance: the odometry's, propagated).
+- `"without_kalman"` (ref. [8]): the response-weighted pose and covariance of the summed Diff
+  against the last k profiles; accumulated with covariance propagation.
+
+Conventions: `odometry[t]` is the motion from scan t-1 to scan t in frame t-1 (row 0 unused);
+poses are relative to the first scan's frame (pose 0 is the identity, with zero covariance).
+"""
+
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from .._results import RESULTS
+from ..geometry import se2_between, se2_compose
+from ..scan_matching import (
+    LatticeShape,
+    MatchParameters,
+    match_without_kalman_filter,
+    match_without_uncertainty,
+    plan_lattice,
+    scan_match,
+)
+from ..sensors import AbstractSensorModel, RangeProfile
+from ._window_filter import init_window, window_step
+
+METHODS = ("proposed", "without_uncertainty", "without_kalman")
+#: number of previous profiles of paper A's ref. [7]
+WITHOUT_UNCERTAINTY_SCANS = 5
+
+
+class EgoMotionSolution(eqx.Module):
+    """Per-scan results of `run_egomotion` (leading axis: scan, `T`).
+
+    Attributes:
+        ego_motions: `(T, 3)` $X_t^{(t-1)}$ as estimated at time t (row 0 zero).
+        ego_covariances: `(T, 3, 3)`.
+        window_ego_motions: `(T, k, 3)` for the proposed method, entry i = the *revised*
+            $X_{t-i}^{(t-i-1)}$ at time t (zero where not in the window; zeros for baselines).
+        poses: `(T, 3)` global poses in the first scan's frame.
+        covariances: `(T, 3, 3)`.
+        match_results: `(T, k + 1)` RESULTS code of each match (against scan t-1-j).
+        match_used: `(T, k + 1)` which matches entered the estimate.
+        initialised_from_odometry: `(T,)` the filter's new slot came from odometry (its
+            initialising match failed) — or, for the baselines, the match failed.
+    """
+
+    ego_motions: Float[Array, "T 3"]
+    ego_covariances: Float[Array, "T 3 3"]
+    window_ego_motions: Float[Array, "T k 3"]
+    poses: Float[Array, "T 3"]
+    covariances: Float[Array, "T 3 3"]
+    match_results: Int[Array, "T k1"]
+    match_used: Bool[Array, "T k1"]
+    initialised_from_odometry: Bool[Array, " T"]
+
+
+def _compose_cov(a, ca, b, cb):
+    j1 = jax.jacfwd(se2_compose, argnums=0)(a, b)
+    j2 = jax.jacfwd(se2_compose, argnums=1)(a, b)
+    c = j1 @ ca @ j1.T + j2 @ cb @ j2.T
+    return se2_compose(a, b), 0.5 * (c + c.T)
+
+
+def plan_egomotion_lattice(
+    odometry_cov: Float[ArrayLike, "T 3 3"],
+    *,
+    bearing_step: float,
+    params: MatchParameters | None = None,
+    inflation: float = 2.0,
+) -> LatticeShape:
+    """Host-side lattice shape for a run: the paper's rule on the largest odometry covariance,
+    inflated (the filter adds its own window uncertainty to each prior)."""
+    params = MatchParameters() if params is None else params
+    cov = np.asarray(odometry_cov, np.float64)[1:] * inflation
+    return plan_lattice(cov, bearing_step=bearing_step, spacing=float(params.spacing),
+                        n_sigma=float(params.n_sigma))  # fmt: skip
+
+
+def run_egomotion(
+    profiles: RangeProfile,
+    odometry: Float[Array, "T 3"],
+    odometry_cov: Float[Array, "T 3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    k: int = 5,
+    params: MatchParameters | None = None,
+    method: str = "proposed",
+    lattice_shape: LatticeShape | None = None,
+    observation_model: str = "se2",
+    fuse_odometry: bool = False,
+    timestamps: Float[ArrayLike, " T"] | None = None,
+) -> EgoMotionSolution:
+    """Estimate the ego-motion of a sequence of range profiles (one `lax.scan`).
+
+    Args:
+        profiles: stacked `RangeProfile` of T scans (values and valid `(T, M)`).
+        odometry: `(T, 3)` motion from scan t-1 to scan t in frame t-1 (row 0 zero).
+        odometry_cov: `(T, 3, 3)` its covariance (sets the matcher's priors).
+        sensor: the range-profile sensor model.
+        k: static window size (paper: 5).
+        params: matcher parameters (see `MatchParameters`).
+        method: static, `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
+        lattice_shape: static lattice; default `plan_egomotion_lattice(odometry_cov)`
+            (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
+        observation_model: `"se2"` or `"linear"` (proposed method).
+        fuse_odometry: also fuse odometry in the filter (proposed method).
+        timestamps: optional `(T,)` scan times, checked to increase strictly.
+
+    Returns:
+        `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
+
+    Raises:
+        ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
+            timestamps.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"window size k must be a positive int, got {k!r}")
+    if not isinstance(profiles, RangeProfile) or profiles.values.ndim != 2:
+        raise ValueError("profiles must be a stacked RangeProfile with values (T, num_bearings)")
+    t_scans = profiles.values.shape[0]
+    if t_scans < 2:
+        raise ValueError(f"need at least 2 scans, got {t_scans}")
+    odometry, odometry_cov = jnp.asarray(odometry), jnp.asarray(odometry_cov)
+    if odometry.shape != (t_scans, 3) or odometry_cov.shape != (t_scans, 3, 3):
+        raise ValueError(
+            f"odometry must be ({t_scans}, 3) and odometry_cov ({t_scans}, 3, 3), got "
+            f"{odometry.shape} and {odometry_cov.shape}"
+        )
+    if timestamps is not None:
+        ts = np.asarray(timestamps, np.float64)
+        if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
+            raise ValueError("timestamps must be (T,) and strictly increasing")
+    params = MatchParameters() if params is None else params
+    if lattice_shape is None:
+        if isinstance(odometry_cov, jax.core.Tracer):
+            raise ValueError("pass lattice_shape explicitly when odometry_cov is traced")
+        lattice_shape = plan_egomotion_lattice(
+            odometry_cov, bearing_step=profiles.bearing_step, params=params
+        )
+    dtype = profiles.values.dtype
+    odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
+    depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS)
+    m = profiles.num_bearings
+    grid = (profiles.bearing_min, profiles.bearing_step)
+    hist_v = jnp.ones((depth, m), dtype).at[0].set(profiles.values[0])
+    hist_ok = jnp.zeros((depth, m), bool).at[0].set(profiles.valid[0])
+    hist_exists = jnp.zeros((depth,), bool).at[0].set(True)
+    xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
+    match_kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
+
+    def push(hist, cur_v, cur_ok):
+        hv, hok, hex_ = hist
+        return (jnp.concatenate([cur_v[None], hv[:-1]]),
+                jnp.concatenate([cur_ok[None], hok[:-1]]),
+                jnp.concatenate([jnp.ones((1,), bool), hex_[:-1]]))  # fmt: skip
+
+    if method == "proposed":
+
+        def priors(state, u, uc):
+            def f(flat, u):
+                s = flat.reshape(k, 3)
+                prev = jnp.where(state.active[0], s[0], jnp.zeros(3, dtype))
+                pred = se2_compose(prev, u)
+                # against scan t-1-j: slot j while active, then the basis, then nothing
+                slots = jnp.concatenate([s, jnp.zeros((1, 3), dtype)])
+                n = jnp.sum(state.active)
+                j = jnp.arange(k + 1)
+                base = jnp.where((j < n)[:, None], slots[jnp.minimum(j, k)], 0.0)
+                return se2_between(base, pred[None])
+
+            flat = state.poses.reshape(-1)
+            mean = f(flat, u)
+            js = jax.jacfwd(f, argnums=0)(flat, u)  # (k+1, 3, 3k)
+            ju = jax.jacfwd(f, argnums=1)(flat, u)  # (k+1, 3, 3)
+            am = jnp.repeat(state.active, 3).astype(dtype)
+            p = state.covariance * am[:, None] * am[None, :]
+            cov = jnp.einsum("jap,pq,jbq->jab", js, p, js) + jnp.einsum(
+                "jab,bc,jdc->jad", ju, uc, ju
+            )
+            return mean, 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+
+        def body(carry, x):
+            state, hist = carry
+            cur_v, cur_ok, u, uc = x
+            cur = RangeProfile(cur_v, cur_ok, *grid)
+            mean, cov = priors(state, u, uc)
+            hv, hok, hex_ = hist
+            prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
+            res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
+                prev, mean, cov
+            )
+            ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
+            new, out = window_step(
+                state, res.mean, res.covariance, ok, u, uc,
+                observation_model=observation_model, fuse_odometry=fuse_odometry,
+            )  # fmt: skip
+            y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
+                 out.pose_covariance, res.result._value, out.used[: k + 1],
+                 out.initialised_from_odometry)  # fmt: skip
+            return (new, push(hist, cur_v, cur_ok)), y
+
+        carry0 = (init_window(k, dtype), (hist_v, hist_ok, hist_exists))
+    else:
+        num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
+        fn = match_without_uncertainty if method == "without_uncertainty" else (
+            match_without_kalman_filter
+        )
+
+        def body(carry, x):
+            gposes, gcov, hist = carry  # global poses of scans t-1, t-2, ... (depth,)
+            cur_v, cur_ok, u, uc = x
+            cur = RangeProfile(cur_v, cur_ok, *grid)
+            hv, hok, hex_ = hist
+            prev = RangeProfile(hv[:num_prev], hok[:num_prev], *grid)
+            rel = se2_between(gposes[0][None], gposes[:num_prev])
+            res = fn(cur, prev, rel, u, uc, previous_mask=hex_[:num_prev], **match_kw)
+            ok = res.result == RESULTS.successful
+            ego_cov = jnp.where(ok, res.covariance, uc)
+            g, gc = _compose_cov(gposes[0], gcov, res.mean, ego_cov)
+            gposes = jnp.concatenate([g[None], gposes[:-1]])
+            codes = jnp.zeros((k + 1,), jnp.int32).at[0].set(res.result._value)
+            used = jnp.zeros((k + 1,), bool).at[: min(num_prev, k + 1)].set(
+                hex_[: min(num_prev, k + 1)] & ok
+            )
+            y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok)
+            return (gposes, gc, push(hist, cur_v, cur_ok)), y
+
+        carry0 = (jnp.zeros((depth, 3), dtype), jnp.zeros((3, 3), dtype),
+                  (hist_v, hist_ok, hist_exists))  # fmt: skip
+
+    _, ys = jax.lax.scan(body, carry0, xs)
+    first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
+    ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
+    ego, ego_cov, win, poses, covs, codes, used, from_odo = ys
+    return EgoMotionSolution(
+        ego_motions=ego,
+        ego_covariances=ego_cov,
+        window_ego_motions=win,
+        poses=poses,
+        covariances=covs,
+        match_results=codes,
+        match_used=used,
+        initialised_from_odometry=from_odo,
+    )
+
+

@@ -1,0 +1,138 @@
+"""run_egomotion: the whole pipeline (matching + filtering) as one lax.scan."""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+import jaxego
+from jaxego import sim
+from jaxego.experiments import recommended_parameters
+from jaxego.filtering import plan_egomotion_lattice
+
+from .helpers import finite_difference_grad, raises_bad_input
+
+M = 120  # 3° bins keep the tests small
+ROBOT = sim.DifferentialDrive(wheel_slip=2.0, lateral_slip=2.0)
+
+
+@functools.cache
+def _run(seed=0, T=9, bump=True):
+    jax.config.update("jax_enable_x64", True)
+    controls = sim.straight_controls(T - 1, 150.0)
+    inj = sim.cord_bump(T - 1, 3, (0.0, 80.0, 0.05)) if bump else None
+    return sim.simulate_run(
+        jr.PRNGKey(seed), sim.corridor(), jnp.asarray([0.0, -500.0, math.pi / 2]), controls,
+        jaxego.sensors.paper_a_omnistereo(), ROBOT, injected_errors=inj, num_bearings=M,
+    )  # fmt: skip
+
+
+SHAPE = jaxego.LatticeShape(7, 7, 9)
+
+
+@functools.cache
+def _jitted(method, k=3):
+    params = recommended_parameters(0.4) if method != "without_uncertainty" else (
+        jaxego.MatchParameters(n_sigma=3.0)
+    )
+    return jax.jit(
+        lambda profiles, odo, cov: jaxego.run_egomotion(
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
+            params=params, method=method, lattice_shape=SHAPE,
+        )
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("method", ["proposed", "without_uncertainty", "without_kalman"])
+def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method):
+    run = _run()
+    sol = _jitted(method)(run.profiles, run.odometry, run.odometry_cov)
+    err = np.array(sol.poses - run.true_relative)
+    err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
+    assert np.all(np.isfinite(np.asarray(sol.covariances)))
+    # the injected error (80 mm sideways, 0.05 rad) is in dead reckoning, not in the estimate
+    assert np.linalg.norm(dead[-1, :2]) > 100.0
+    assert np.linalg.norm(err[-1, :2]) < 0.5 * np.linalg.norm(dead[-1, :2]), err[-1]
+    np.testing.assert_array_equal(np.asarray(sol.poses[0]), 0.0)
+    if method == "proposed":
+        # k + 1 = 4 matches per scan once the window is full; 1, 2, 3 during start-up
+        np.testing.assert_array_equal(np.asarray(sol.match_used).sum(1), [0, 1, 2, 3, 4, 4, 4, 4, 4])
+    if method != "without_uncertainty":  # [7] has no covariance of its own
+        # the final pose lies inside its estimated uncertainty (χ²(3) 99 % quantile)
+        nees = err[-1] @ np.linalg.solve(np.asarray(sol.covariances[-1]), err[-1])
+        assert nees < 11.34, nees
+        # the filter revises earlier ego-motions: the window entries differ from the
+        # estimates made at their own time
+        revised = np.asarray(sol.window_ego_motions[-1, 1])
+        assert not np.allclose(revised, np.asarray(sol.ego_motions[-2]))
+
+
+def test_missing_scan_is_skipped_and_reported():
+    run = _run()
+    valid = run.profiles.valid.at[4].set(False)  # scan 4 has no readings at all
+    profiles = jaxego.RangeProfile(run.profiles.values, valid, run.profiles.bearing_min,
+                                   run.profiles.bearing_step)  # fmt: skip
+    sol = _jitted("proposed")(profiles, run.odometry, run.odometry_cov)
+    assert np.all(np.isfinite(np.asarray(sol.poses)))
+    assert bool(sol.initialised_from_odometry[4])
+    assert int(sol.match_used[4].sum()) == 0
+    assert np.all(np.asarray(sol.match_results[4]) == jaxego.RESULTS.too_few_bearings._value)
+    # later scans do not match against the empty one (j = 0 at t = 5)
+    assert not bool(sol.match_used[5, 0])
+    err = np.linalg.norm(np.asarray(sol.poses[-1, :2] - run.true_relative[-1, :2]))
+    assert err < 60.0
+
+
+def test_vmap_over_runs_equals_loop():
+    runs = [_run(seed=s, T=6, bump=False) for s in (1, 2)]
+    fn = _jitted("proposed", k=2)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    batched = jax.jit(jax.vmap(fn))(*(stack([getattr(r, n) for r in runs])
+                                      for n in ("profiles", "odometry", "odometry_cov")))  # fmt: skip
+    for i, r in enumerate(runs):
+        one = fn(r.profiles, r.odometry, r.odometry_cov)
+        np.testing.assert_allclose(np.asarray(batched.poses[i]), np.asarray(one.poses), rtol=1e-9,
+                                   atol=1e-9)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(batched.covariances[i]), np.asarray(one.covariances),
+                                   rtol=1e-8, atol=1e-9)  # fmt: skip
+
+
+def test_gradient_of_trajectory_loss_through_matcher_and_filter():
+    run = _run(seed=3, T=5, bump=False)
+    sensor = jaxego.sensors.paper_a_omnistereo()
+
+    def loss(theta):
+        params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
+                                        n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+        sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, sensor=sensor,
+                                   k=2, params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5))
+        e = sol.poses[1:] - run.true_relative[1:]
+        return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
+
+    theta = jnp.asarray([0.4, 0.99])
+    g = np.asarray(jax.jit(jax.grad(loss))(theta))
+    fd = finite_difference_grad(jax.jit(loss), theta, eps=1e-6)
+    assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0)
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_bad_input():
+    run = _run()
+    sensor = jaxego.sensors.paper_a_omnistereo()
+    kw = dict(sensor=sensor, lattice_shape=SHAPE)
+    with raises_bad_input("strictly increasing"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
+                             timestamps=np.array([0, 1, 2, 2, 3, 4, 5, 6, 7.0]), **kw)  # fmt: skip
+    with raises_bad_input("method must be one of"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, method="icp", **kw)
+    with raises_bad_input("window size k"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=0, **kw)
+    with raises_bad_input("odometry must be"):
+        jaxego.run_egomotion(run.profiles, run.odometry[:-1], run.odometry_cov, **kw)
+    shape = plan_egomotion_lattice(run.odometry_cov, bearing_step=2 * math.pi / M)
+    assert shape.n_u >= 3 and shape.n_theta >= 3
