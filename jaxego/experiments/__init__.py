@@ -29,3 +29,11 @@ from ._scan_match_study import (
     scan_match_study as scan_match_study,
     summarize_trials as summarize_trials,
 )
+from ._egomotion_study import (
+    PAPER_A_TABLE_I as PAPER_A_TABLE_I,
+    corridor_experiment as corridor_experiment,
+    method_parameters as method_parameters,
+    room_trials as room_trials,
+    table_one as table_one,
+    table_one_markdown as table_one_markdown,
+)

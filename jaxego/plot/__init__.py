@@ -5,3 +5,4 @@ from ._scan_matching import (
     plot_nees_study as plot_nees_study,
     plot_scan_match as plot_scan_match,
 )
+from ._egomotion import plot_corridor_experiment as plot_corridor_experiment

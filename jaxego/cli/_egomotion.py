@@ -1,0 +1,45 @@
+"""`jaxego egomotion-study`: paper A's corridor experiment (Fig. 11) and Table I."""
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, default=60, help="room runs per method (Table I)")
+    p.add_argument("--steps", type=int, default=12, help="scans per room run")
+    p.add_argument("--chunk", type=int, default=10, help="runs per vmapped chunk (saved)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("reproduce_out/egomotion_study"))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run both experiments, write `fig11_corridor.png`, `table1.md` and `table1.json`."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.random as jr
+    import numpy as np
+
+    from ..experiments import corridor_experiment, table_one, table_one_markdown
+    from ..plot import plot_corridor_experiment
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cor = corridor_experiment(jr.PRNGKey(args.seed))
+    fig = plot_corridor_experiment(cor, out / "fig11_corridor.png")
+    final = {n: np.asarray(cor[n][-1]).tolist() for n in
+             ("truth", "dead reckoning", "proposed", "without_uncertainty")}  # fmt: skip
+    rows = table_one(jr.PRNGKey(args.seed + 1), num_trials=args.trials, chunk=args.chunk,
+                     num_steps=args.steps, out_dir=out, progress=not args.no_progress)  # fmt: skip
+    md = table_one_markdown(rows)
+    (out / "table1.md").write_text(md)
+    summary = {"corridor_final_poses": final, "table1": rows}
+    (out / "table1.json").write_text(json.dumps(summary, indent=2))
+    print("corridor final poses (x forward, y left; mm, rad):")
+    for n, p in final.items():
+        print(f"  {n:22s} {np.round(p, 3)}")
+    print(md)
+    print(f"  wrote {fig}, {out / 'table1.md'}, {out / 'table1.json'}")
+    return summary

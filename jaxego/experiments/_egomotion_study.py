@@ -1,0 +1,203 @@
+r"""Paper A's experiments (§IV, SPEC §A4): the corridor run with an injected odometry error
+(its Fig. 11) and the complex-environment error table (its Table I), in simulation.
+
+Runs are vmapped in chunks; each finished chunk is saved to `out_dir/partial/` so an
+interrupted study resumes without losing trials.
+"""
+
+import functools
+import math
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from .._numerics import wrap_angle
+from ..filtering import run_egomotion
+from ..geometry import se2_between
+from ..scan_matching import LatticeShape, MatchParameters
+from ..sensors import paper_a_omnistereo
+from ..sim import (
+    DifferentialDrive,
+    cluttered_room,
+    controls_from_poses,
+    cord_bump,
+    corridor,
+    dead_reckoning,
+    room_loop,
+    simulate_run,
+    straight_controls,
+)
+from ._scan_match_study import CHI2_3_95, nees_band, recommended_parameters
+
+#: paper A Table I: error std of x (mm), y (mm), θ (rad) in robot-local coordinates
+PAPER_A_TABLE_I = {
+    "proposed": (147.03, 107.07, 0.17),
+    "without_kalman": (173.44, 139.88, 0.3),
+    "without_uncertainty": (274.42, 156.5, 0.18),
+}
+#: the odometry model of the studies (slip per √mm: σ ≈ 25 mm per wheel over 150 mm)
+STUDY_ROBOT = dict(wheel_slip=2.0, lateral_slip=2.0)
+STUDY_LATTICE = LatticeShape(9, 9, 13)
+
+
+def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
+    """Matcher settings per method: jaxego's recommended ones for the methods that use a
+    covariance (κ from the scan-match study), the paper's κ = 1 rule on a 3σ lattice for [7]
+    (which only takes the minimum)."""
+    if method == "without_uncertainty":
+        return MatchParameters(n_sigma=3.0)
+    return recommended_parameters(kappa)
+
+
+def corridor_experiment(
+    key: PRNGKeyArray, *, num_steps: int = 14, step: float = 115.0, k: int = 5,
+    bump_step: int = 5, bump=(10.0, 120.0, 0.06), num_bearings: int = 360,
+) -> dict:  # fmt: skip
+    """Paper A §IV-A: straight drive in the corridor, an odometry error injected at
+    `bump_step` ("the robot went over a cord"). Returns trajectories (T, 3) in the first
+    scan's frame for truth, dead reckoning, the proposed method and [7], plus their errors."""
+    controls = straight_controls(num_steps, step)
+    inj = cord_bump(num_steps, bump_step, bump)
+    run = simulate_run(
+        key, corridor(), jnp.asarray([0.0, -800.0, math.pi / 2]), controls,
+        paper_a_omnistereo(), DifferentialDrive(**STUDY_ROBOT), injected_errors=inj,
+        num_bearings=num_bearings,
+    )  # fmt: skip
+    out = {"truth": np.asarray(run.true_relative)}
+    out["dead reckoning"] = np.asarray(dead_reckoning(jnp.zeros(3), run.odometry[1:]))
+    for method in ("proposed", "without_uncertainty"):
+        sol = run_egomotion(
+            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,
+            params=method_parameters(method), method=method, lattice_shape=STUDY_LATTICE,
+        )  # fmt: skip
+        out[method] = np.asarray(sol.poses)
+        out[method + " cov"] = np.asarray(sol.covariances)
+    return out
+
+
+def _room_run(key: PRNGKeyArray, world, num_steps: int, num_bearings: int):
+    """A run along part of the room's loop path, starting at a random place on it."""
+    loop = room_loop(num=200)
+    loop_j = jnp.asarray(loop)
+    k_start, k_run = jr.split(key)
+    i0 = jr.randint(k_start, (), 0, loop.shape[0])
+    idx = (i0 + jnp.arange(num_steps + 1) * 2) % loop.shape[0]  # ~167 mm per step
+    poses = loop_j[idx]
+    controls = controls_from_poses(poses)
+    return simulate_run(
+        k_run, world, poses[0], controls, paper_a_omnistereo(), DifferentialDrive(**STUDY_ROBOT),
+        num_bearings=num_bearings,
+    )  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("method", "k", "num_steps", "num_bearings"))
+def room_trials(
+    keys, world, *, method: str, k: int = 5, num_steps: int = 12, num_bearings: int = 360,
+    params: MatchParameters | None = None,
+) -> dict:  # fmt: skip
+    """Per-step ego-motion errors in robot-local coordinates over vmapped room runs.
+
+    Returns a dict of arrays `(N, T-1, ...)`: `error` (estimated − true ego-motion, θ
+    wrapped), `nees` (3 dof, of the estimated ego-motion covariance) and `used`.
+    """
+
+    def one(key):
+        run = _room_run(key, world, num_steps, num_bearings)
+        sol = run_egomotion(
+            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,
+            params=params, method=method, lattice_shape=STUDY_LATTICE,
+        )  # fmt: skip
+        true_ego = se2_between(run.true_poses[:-1], run.true_poses[1:])
+        e = sol.ego_motions[1:] - true_ego
+        e = e.at[:, 2].set(wrap_angle(e[:, 2]))
+        nees = jnp.einsum("ti,tij,tj->t", e, jnp.linalg.inv(sol.ego_covariances[1:]), e)
+        return {"error": e, "nees": nees, "used": jnp.sum(sol.match_used[1:], -1)}
+
+    return jax.vmap(one)(keys)
+
+
+def table_one(
+    key: PRNGKeyArray, *, num_trials: int = 40, chunk: int = 10, k: int = 5, num_steps: int = 12,
+    out_dir: str | Path | None = None, progress: bool = True,
+) -> list[dict]:  # fmt: skip
+    """Paper A Table I in simulation: error std of the per-step ego-motion (robot-local x, y,
+    θ) for the proposed method, [8] and [7], with coverage and mean NEES.
+
+    Trials run in chunks of `chunk` vmapped runs; with `out_dir`, each finished chunk is
+    saved (`partial/<method>_<i>.npz`) and reused on a restart.
+    """
+    from tqdm.auto import tqdm
+
+    world = cluttered_room(jr.PRNGKey(7), clear_path=jnp.asarray(
+        np.concatenate([room_loop()[:, :2], room_loop()[:1, :2]])))  # fmt: skip
+    keys = jr.split(key, num_trials)
+    rows = []
+    part = Path(out_dir) / "partial" if out_dir is not None else None
+    if part is not None:
+        part.mkdir(parents=True, exist_ok=True)
+    methods = ("proposed", "without_kalman", "without_uncertainty")
+    n_chunks = math.ceil(num_trials / chunk)
+    bar = tqdm(total=len(methods) * n_chunks, disable=not progress, desc="Table I")
+    for method in methods:
+        parts = []
+        for c in range(n_chunks):
+            f = part / f"{method}_{c:04d}_{chunk}_{num_steps}_{k}.npz" if part else None
+            if f is not None and f.exists():
+                parts.append(dict(np.load(f)))
+            else:
+                res = room_trials(keys[c * chunk:(c + 1) * chunk], world, method=method, k=k,
+                                  num_steps=num_steps, params=method_parameters(method))  # fmt: skip
+                res = {n: np.asarray(v) for n, v in res.items()}
+                if f is not None:
+                    np.savez(f, **res)
+                parts.append(res)
+            bar.update()
+        err = np.concatenate([p["error"] for p in parts]).reshape(-1, 3)
+        nees = np.concatenate([p["nees"] for p in parts]).reshape(-1)
+        rows.append({
+            "method": method,
+            "std": err.std(axis=0).tolist(),
+            "rmse": np.sqrt(np.mean(err**2, axis=0)).tolist(),
+            "coverage_95": float(np.mean(nees <= CHI2_3_95)),
+            "mean_nees": float(np.mean(nees)),
+            "median_nees": float(np.median(nees)),
+            "num_steps": int(nees.size),
+            "paper": PAPER_A_TABLE_I[method],
+        })  # fmt: skip
+    bar.close()
+    return rows
+
+
+def table_one_markdown(rows: list[dict]) -> str:
+    """Table I next to the paper's numbers."""
+    n = rows[0]["num_steps"]
+    lo, hi = nees_band(n)
+    out = [
+        f"Per-step ego-motion error, robot-local, {n} steps per method "
+        f"(mean NEES 95 % band [{lo:.2f}, {hi:.2f}]).",
+        "",
+        "| method | std x (mm) | std y (mm) | std θ (rad) | paper x / y / θ | 95 % coverage "
+        "| mean NEES | median NEES |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    label = {"proposed": "proposed", "without_kalman": "without Kalman filter [8]",
+             "without_uncertainty": "without uncertainty [7]"}  # fmt: skip
+    for r in rows:
+        s, p = r["std"], r["paper"]
+        out.append(
+            f"| {label[r['method']]} | {s[0]:.2f} | {s[1]:.2f} | {s[2]:.4f} | "
+            f"{p[0]} / {p[1]} / {p[2]} | {100 * r['coverage_95']:.0f} % | "
+            f"{r['mean_nees']:.2f} | {r['median_nees']:.2f} |"
+        )
+    order = [r["method"] for r in sorted(rows, key=lambda r: np.hypot(*r["std"][:2]))]
+    out.append("")
+    out.append(
+        "Ordering by position error (best first): " + " < ".join(label[m] for m in order)
+        + " (paper: proposed < [8] < [7])."
+    )
+    return "\n".join(out) + "\n"
