@@ -24,7 +24,6 @@ from ..sensors import paper_a_omnistereo
 from ..sim import (
     DifferentialDrive,
     cluttered_room,
-    controls_from_poses,
     cord_bump,
     corridor,
     dead_reckoning,
@@ -40,9 +39,12 @@ PAPER_A_TABLE_I = {
     "without_kalman": (173.44, 139.88, 0.3),
     "without_uncertainty": (274.42, 156.5, 0.18),
 }
-#: the odometry model of the studies (slip per √mm: σ ≈ 25 mm per wheel over 150 mm)
-STUDY_ROBOT = dict(wheel_slip=2.0, lateral_slip=2.0)
-STUDY_LATTICE = LatticeShape(9, 9, 13)
+#: the odometry model of the studies: per 150 mm step σ ≈ 9 mm per wheel (0.03 rad of heading)
+#: and 24 mm of lateral slip
+STUDY_ROBOT = dict(wheel_slip=0.7, lateral_slip=2.0)
+#: lattice of the studies: `plan_egomotion_lattice` of a 150 mm step's odometry covariance
+#: (inflated ×2, 3σ): 5 × 3 × 17 at 1° bins
+STUDY_LATTICE = LatticeShape(5, 3, 17)
 
 
 def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
@@ -56,7 +58,7 @@ def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
 
 def corridor_experiment(
     key: PRNGKeyArray, *, num_steps: int = 14, step: float = 115.0, k: int = 5,
-    bump_step: int = 5, bump=(10.0, 120.0, 0.06), num_bearings: int = 360,
+    bump_step: int = 5, bump=(0.0, 200.0, 0.12), num_bearings: int = 360,
 ) -> dict:  # fmt: skip
     """Paper A §IV-A: straight drive in the corridor, an odometry error injected at
     `bump_step` ("the robot went over a cord"). Returns trajectories (T, 3) in the first
@@ -81,16 +83,15 @@ def corridor_experiment(
 
 
 def _room_run(key: PRNGKeyArray, world, num_steps: int, num_bearings: int):
-    """A run along part of the room's loop path, starting at a random place on it."""
-    loop = room_loop(num=200)
-    loop_j = jnp.asarray(loop)
-    k_start, k_run = jr.split(key)
-    i0 = jr.randint(k_start, (), 0, loop.shape[0])
-    idx = (i0 + jnp.arange(num_steps + 1) * 2) % loop.shape[0]  # ~167 mm per step
-    poses = loop_j[idx]
-    controls = controls_from_poses(poses)
+    """A run starting at a random place of the room's (obstacle-free) loop path, heading
+    along it, driving 150 mm steps with gentle random turns (σ 0.03 rad per step)."""
+    loop = jnp.asarray(room_loop(num=200))
+    k_start, k_turn, k_run = jr.split(key, 3)
+    start = loop[jr.randint(k_start, (), 0, loop.shape[0])]
+    turns = 0.03 * jr.normal(k_turn, (num_steps,), loop.dtype)
+    controls = jnp.stack([jnp.full((num_steps,), 150.0, loop.dtype), turns], -1)
     return simulate_run(
-        k_run, world, poses[0], controls, paper_a_omnistereo(), DifferentialDrive(**STUDY_ROBOT),
+        k_run, world, start, controls, paper_a_omnistereo(), DifferentialDrive(**STUDY_ROBOT),
         num_bearings=num_bearings,
     )  # fmt: skip
 
