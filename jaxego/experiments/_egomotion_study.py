@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from .._numerics import wrap_angle
-from ..filtering import run_egomotion
+from ..filtering import plan_egomotion_lattice, run_egomotion
 from ..geometry import se2_between
 from ..scan_matching import LatticeShape, MatchParameters
 from ..sensors import paper_a_omnistereo
@@ -58,7 +58,7 @@ def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
 
 def corridor_experiment(
     key: PRNGKeyArray, *, num_steps: int = 14, step: float = 115.0, k: int = 5,
-    bump_step: int = 5, bump=(0.0, 200.0, 0.12), num_bearings: int = 360,
+    bump_step: int = 5, bump=(0.0, 90.0, 0.05), num_bearings: int = 360, n_sigma: float = 4.5,
 ) -> dict:  # fmt: skip
     """Paper A §IV-A: straight drive in the corridor, an odometry error injected at
     `bump_step` ("the robot went over a cord"). Returns trajectories (T, 3) in the first
@@ -73,9 +73,15 @@ def corridor_experiment(
     out = {"truth": np.asarray(run.true_relative)}
     out["dead reckoning"] = np.asarray(dead_reckoning(jnp.zeros(3), run.odometry[1:]))
     for method in ("proposed", "without_uncertainty"):
+        # a lattice wide enough (n_sigma) to contain the truth despite the injected error,
+        # which lies outside the odometry model
+        params = eqx.tree_at(lambda p: p.n_sigma, method_parameters(method), jnp.asarray(n_sigma))
+        shape = plan_egomotion_lattice(
+            run.odometry_cov, bearing_step=2 * math.pi / num_bearings, params=params
+        )
         sol = run_egomotion(
             run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,
-            params=method_parameters(method), method=method, lattice_shape=STUDY_LATTICE,
+            params=params, method=method, lattice_shape=shape,
         )  # fmt: skip
         out[method] = np.asarray(sol.poses)
         out[method + " cov"] = np.asarray(sol.covariances)
