@@ -50,6 +50,17 @@ def _solve3(a, b):
     return jnp.linalg.solve(a, b)
 
 
+def _match_pair(key, scene: ScanScene, shape: LatticeShape, params: MatchParameters):
+    """Simulate one pair of `scene` and match it: `(MatchResult, error)`, θ error wrapped."""
+    pair = simulate_scan_pair(key, scene)
+    r = scan_match(
+        pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
+        lattice_shape=shape, params=params, throw=False,
+    )  # fmt: skip
+    e = r.mean - pair.truth
+    return r, e.at[2].set(wrap_angle(e[2]))
+
+
 @functools.partial(jax.jit, static_argnames=("shape",))
 def match_trials(
     keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
@@ -68,19 +79,7 @@ def match_trials(
     """
 
     def one(key):
-        pair = simulate_scan_pair(key, scene)
-        r = scan_match(
-            pair.current,
-            pair.previous,
-            pair.prior_mean,
-            pair.prior_cov,
-            sensor=scene.sensor,
-            lattice_shape=shape,
-            params=params,
-            throw=False,
-        )
-        e = r.mean - pair.truth
-        e = e.at[2].set(wrap_angle(e[2]))
+        r, e = _match_pair(key, scene, shape, params)
         nees = e @ _solve3(r.covariance, e)
         return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
 
@@ -97,19 +96,7 @@ def match_nll(
     level or σ_D by gradient descent). Flagged trials are left out."""
 
     def one(key):
-        pair = simulate_scan_pair(key, scene)
-        r = scan_match(
-            pair.current,
-            pair.previous,
-            pair.prior_mean,
-            pair.prior_cov,
-            sensor=scene.sensor,
-            lattice_shape=shape,
-            params=params,
-            throw=False,
-        )
-        e = r.mean - pair.truth
-        e = e.at[2].set(wrap_angle(e[2]))
+        r, e = _match_pair(key, scene, shape, params)
         nll = 0.5 * e @ _solve3(r.covariance, e) + 0.5 * jnp.linalg.slogdet(r.covariance)[1]
         return nll, r.result._value == 0
 

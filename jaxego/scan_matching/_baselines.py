@@ -124,6 +124,20 @@ def _summed_diff(
     )
 
 
+def _baseline(
+    current, previous, previous_poses, prior_mean, prior_cov, *, sensor, lattice_shape, params,
+    previous_mask, throw, moments,
+) -> MatchResult:  # fmt: skip
+    diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
+        current, previous, previous_poses, previous_mask, prior_mean, prior_cov, sensor=sensor,
+        lattice_shape=lattice_shape, params=params,
+    )  # fmt: skip
+    return finish_match(
+        diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params, moments=moments,
+        throw=throw,
+    )  # fmt: skip
+
+
 def match_without_uncertainty(
     current: RangeProfile,
     previous: RangeProfile,
@@ -156,31 +170,11 @@ def match_without_uncertainty(
         `MatchResult` whose `mean` is the minimising lattice pose, `diff` the summed Diff and
         `covariance` the prior's plus the lattice floor (the method has none of its own).
     """
-    diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
-        current,
-        previous,
-        previous_poses,
-        previous_mask,
-        prior_mean,
-        prior_cov,
-        sensor=sensor,
-        lattice_shape=lattice_shape,
-        params=params,
-    )
-    return finish_match(
-        diff,
-        sums,
-        counts,
-        valid,
-        n_ref,
-        lattice,
-        mean,
-        cov,
-        code,
-        params,
+    return _baseline(
+        current, previous, previous_poses, prior_mean, prior_cov, sensor=sensor,
+        lattice_shape=lattice_shape, params=params, previous_mask=previous_mask, throw=throw,
         moments=False,
-        throw=throw,
-    )
+    )  # fmt: skip
 
 
 def match_without_kalman_filter(
@@ -205,17 +199,8 @@ def match_without_kalman_filter(
         `MatchResult` with the response-weighted mean and covariance of
         $\exp(-\kappa_{eff}\sum_k \mathrm{Diff}_k)$.
     """
-    diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
-        current,
-        previous,
-        previous_poses,
-        previous_mask,
-        prior_mean,
-        prior_cov,
-        sensor=sensor,
-        lattice_shape=lattice_shape,
-        params=params,
-    )
-    return finish_match(
-        diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params, throw=throw
-    )
+    return _baseline(
+        current, previous, previous_poses, prior_mean, prior_cov, sensor=sensor,
+        lattice_shape=lattice_shape, params=params, previous_mask=previous_mask, throw=throw,
+        moments=True,
+    )  # fmt: skip
