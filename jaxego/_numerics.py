@@ -181,3 +181,19 @@ def inv3(a: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
         -2,
     )
     return c / det3(a)[..., None, None]
+
+
+def is_psd3(cov: Float[Array, "... 3 3"]) -> Bool[Array, "..."]:
+    """True where a 3×3 matrix is symmetric (to 1e-8 relative) and positive semi-definite
+    (leading minors of `cov + 1e-9 tr(cov) I` positive). Closed form: no LAPACK under `vmap`;
+    no gradient."""
+    cov = jax.lax.stop_gradient(cov)
+    scale = jnp.max(jnp.abs(cov), axis=(-1, -2))
+    sym = jnp.all(jnp.abs(cov - jnp.swapaxes(cov, -1, -2)) <= 1e-8 * scale[..., None, None],
+                  axis=(-1, -2))  # fmt: skip
+    tr = jnp.trace(cov, axis1=-2, axis2=-1)
+    a = symmetrize(cov) + (1e-9 * tr + jnp.finfo(cov.dtype).tiny)[..., None, None] * jnp.eye(
+        3, dtype=cov.dtype
+    )
+    m2 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    return sym & (a[..., 0, 0] > 0) & (m2 > 0) & (det3(a) > 0)

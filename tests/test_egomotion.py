@@ -134,5 +134,11 @@ def test_bad_input():
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=0, **kw)
     with raises_bad_input("odometry must be"):
         jaxego.run_egomotion(run.profiles, run.odometry[:-1], run.odometry_cov, **kw)
+    with pytest.raises(Exception, match="not symmetric PSD"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov.at[3, 0, 0].set(-1.0),
+                             **kw)  # fmt: skip
+    with pytest.raises(Exception, match="not finite"):
+        jaxego.run_egomotion(run.profiles, run.odometry.at[2, 1].set(jnp.nan), run.odometry_cov,
+                             **kw)  # fmt: skip
     shape = plan_egomotion_lattice(run.odometry_cov, bearing_step=2 * math.pi / M)
     assert shape.n_u >= 3 and shape.n_theta >= 3

@@ -156,7 +156,7 @@ def test_likelihood_rule_energy_matches_reference():
     # E[min(χ²₁, τ)] by numerical integration (independent of the closed form)
     x = np.linspace(1e-12, 60.0, 2_000_001)
     pdf = np.exp(-x / 2) / np.sqrt(2 * np.pi * x)
-    ebar = np.trapezoid(np.minimum(x, tau) * pdf, x) + tau * 0.0
+    ebar = np.trapezoid(np.minimum(x, tau) * pdf, x)
     n_ref = int(np.asarray(cur.valid).sum())
     energy = 0.5 * 0.3 * (diff * n + (n_ref - n) * ebar)
     w = np.where(ok, np.exp(-(energy - energy[ok].min())), 0.0)

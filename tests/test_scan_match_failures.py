@@ -112,6 +112,11 @@ def test_boundary_errors():
     stacked = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), cur)
     with raises_bad_input("current profile must have shape"):
         jaxego.scan_match(stacked, prev, mean, cov, **kw)
+    with raises_bad_input(r"previous profile must have shape \(num_bearings,\)"):
+        jaxego.scan_match(cur, jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), prev),
+                          mean, cov, **kw)  # fmt: skip
+    with raises_bad_input("stack of profiles"):
+        jaxego.match_without_uncertainty(cur, prev, jnp.zeros((1, 3)), mean, cov, **kw)
     with raises_bad_input("LatticeShape"):
         jaxego.scan_match(cur, prev, mean, cov, sensor=omni_sensor(), lattice_shape=(5, 3, 5))
 

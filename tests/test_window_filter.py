@@ -135,3 +135,16 @@ def test_linear_gaussian_window_equals_batch_least_squares():
     # (global poses are *not* the batch solution: a basis's global pose is frozen when it
     # leaves the window, whereas the batch solution refines it with later matches)
     assert not np.allclose(np.asarray(sol.poses)[1:, :2], x, rtol=1e-6)
+
+
+def test_invalid_match_covariance_is_refused_at_the_boundary():
+    poses, mm, mc, mv, odo, oc = _synthetic(T=6, k=2)
+    bad = mc.copy()
+    bad[3, 1] = -bad[3, 1]
+    with pytest.raises(Exception, match="symmetric and PSD"):
+        _filter(2)(*map(jnp.asarray, (mm, bad, mv, odo, oc)))
+    # the same covariance on a match flagged invalid is never read
+    mv2 = mv.copy()
+    mv2[3, 1] = False
+    sol = _filter(2)(*map(jnp.asarray, (mm, bad, mv2, odo, oc)))
+    assert np.all(np.isfinite(np.asarray(sol.poses)))

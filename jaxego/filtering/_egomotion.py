@@ -35,7 +35,7 @@ from ..scan_matching import (
     scan_match,
 )
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._window_filter import init_window, window_step
+from ._window_filter import check_motion_inputs, init_window, window_step
 
 METHODS = ("proposed", "without_uncertainty", "without_kalman")
 #: number of previous profiles of paper A's ref. [7]
@@ -126,6 +126,8 @@ def run_egomotion(
     Raises:
         ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
             timestamps.
+        EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
+            symmetric PSD (value checks, `eqx.error_if`).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -155,6 +157,11 @@ def run_egomotion(
         )
     dtype = profiles.values.dtype
     odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
+    none = jnp.zeros((t_scans, 1), bool)
+    _, odometry = check_motion_inputs(
+        jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
+        odometry, odometry_cov,
+    )  # fmt: skip
     depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS)
     m = profiles.num_bearings
     grid = (profiles.bearing_min, profiles.bearing_step)

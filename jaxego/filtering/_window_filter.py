@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._numerics import psd_solve, symmetrize, wrap_angle
+from .._numerics import is_psd3, psd_solve, symmetrize, wrap_angle
 from ..geometry import se2_between, se2_compose
 
 
@@ -280,6 +280,25 @@ class WindowFilterSolution(eqx.Module):
     final_state: WindowState
 
 
+def check_motion_inputs(match_means, match_covariances, match_valid, odometry, odometry_cov):
+    """Value checks at the boundary (`eqx.error_if`): valid matches and the odometry must be
+    finite with symmetric PSD covariances (row 0 of the odometry is not used)."""
+    finite = lambda x, axes: jnp.all(jnp.isfinite(x), axis=axes)
+    bad_match = match_valid & ~(
+        finite(match_means, -1) & finite(match_covariances, (-1, -2)) & is_psd3(match_covariances)
+    )
+    bad_odo = ~(finite(odometry, -1) & finite(odometry_cov, (-1, -2)) & is_psd3(odometry_cov))
+    match_means = eqx.error_if(
+        match_means, jnp.any(bad_match), "a valid match has a non-finite mean or a covariance "
+        "that is not finite, symmetric and PSD"
+    )  # fmt: skip
+    odometry = eqx.error_if(
+        odometry, jnp.any(bad_odo[1:]), "odometry or odometry_cov is not finite, or a covariance "
+        "is not symmetric PSD"
+    )  # fmt: skip
+    return match_means, odometry
+
+
 def window_filter(
     match_means: Float[Array, "T k1 3"],
     match_covariances: Float[Array, "T k1 3 3"],
@@ -323,6 +342,9 @@ def window_filter(
     for name, shape in want.items():
         if got[name].shape != shape:
             raise ValueError(f"{name} must have shape {shape}, got {got[name].shape}")
+    match_means, odometry = check_motion_inputs(
+        match_means, match_covariances, match_valid, odometry, odometry_covariances
+    )
     dtype = match_means.dtype
     state0 = init_window(k, dtype)
     # matches against scans before scan 0 do not exist

@@ -37,7 +37,11 @@ def _summed_diff(
     params: MatchParameters | None,
 ):
     previous_poses = jnp.asarray(previous_poses)
-    k = previous.values.shape[0] if previous.values.ndim == 2 else -1
+    if not isinstance(previous, RangeProfile) or previous.values.ndim != 2:
+        raise ValueError(
+            "previous must be a stack of profiles with values (num_previous, num_bearings)"
+        )
+    k = previous.values.shape[0]
     if previous_poses.shape != (k, 3):
         raise ValueError(
             f"previous_poses must have shape ({k}, 3) (one pose per previous profile), got "

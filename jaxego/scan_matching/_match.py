@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._numerics import is_psd3
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import Lattice, LatticeShape, lattice_positions
@@ -149,23 +150,6 @@ def sanitize_profile(
     return clean, result
 
 
-def _is_psd3(cov: Float[Array, "3 3"]) -> Bool[Array, ""]:
-    cov = jax.lax.stop_gradient(cov)
-    scale = jnp.max(jnp.abs(cov))
-    symmetric = jnp.all(jnp.abs(cov - cov.T) <= 1e-8 * scale)
-    a = 0.5 * (cov + cov.T) + (1e-9 * jnp.trace(cov) + jnp.finfo(cov.dtype).tiny) * jnp.eye(
-        3, dtype=cov.dtype
-    )
-    m1 = a[0, 0]
-    m2 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-    m3 = (  # cofactor expansion (no LAPACK under vmap)
-        a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-        - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-        + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
-    )
-    return symmetric & (m1 > 0) & (m2 > 0) & (m3 > 0)
-
-
 def sanitize_prior(
     prior_mean: Float[Array, "3"],
     prior_cov: Float[Array, "3 3"],
@@ -176,7 +160,7 @@ def sanitize_prior(
     """Replace a non-finite / non-PSD prior by a harmless stand-in and flag it."""
     finite = jnp.all(jnp.isfinite(prior_mean)) & jnp.all(jnp.isfinite(prior_cov))
     safe_cov = jnp.where(jnp.isfinite(prior_cov), prior_cov, 0.0)
-    ok = finite & _is_psd3(safe_cov)
+    ok = finite & is_psd3(safe_cov)
     dtype = prior_cov.dtype
     stand_in = jnp.diag(jnp.stack([spacing**2, spacing**2, jnp.asarray(bearing_step**2, dtype)]))
     mean = jnp.where(ok, prior_mean, jnp.where(jnp.isfinite(prior_mean), prior_mean, 0.0))
@@ -334,11 +318,13 @@ def prepare(
     lattice_shape: LatticeShape,
     params: MatchParameters | None,
     *,
-    num_scans: int = 1,
+    num_scans: int | None = None,
     previous_mask: Bool[Array, "num_previous"] | None = None,
 ):
-    """Boundary checks + hygiene shared by `scan_match` and the baselines."""
-    check_profiles(current, previous, batched=num_scans > 1 or previous.values.ndim == 2)
+    """Boundary checks + hygiene shared by `scan_match` (`num_scans=None`: one previous
+    profile `(M,)`) and the baselines (`num_scans=K`: a stack `(K, M)`)."""
+    check_profiles(current, previous, batched=num_scans is not None)
+    num_scans = 1 if num_scans is None else num_scans
     prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
     dtype = jnp.result_type(current.values.dtype, prior_mean.dtype)
     if not jnp.issubdtype(dtype, jnp.floating):
