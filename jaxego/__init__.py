@@ -3,12 +3,16 @@
 import importlib.metadata
 
 from . import (
+    data as data,
     filtering as filtering,
     geometry as geometry,
+    io as io,
+    pipelines as pipelines,
     registration as registration,
     scan_matching as scan_matching,
     sensors as sensors,
     sim as sim,
+    trajectory as trajectory,
 )
 from ._results import RESULTS as RESULTS
 from .filtering import (

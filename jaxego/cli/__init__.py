@@ -9,19 +9,21 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import _egomotion, _registration, _scan_match
+from . import _egomotion, _laser_odometry, _registration, _scan_match
 
 #: name -> (module with add_arguments/run, help text)
 COMMANDS = {
     "registration-study": (_registration, "paper B's Monte Carlo registration study (Figs. 1–3)"),
     "scan-match-study": (_scan_match, "paper A's scan matcher: accuracy and NEES in two worlds"),
     "egomotion-study": (_egomotion, "paper A's corridor experiment (Fig. 11) and Table I"),
+    "laser-odometry": (_laser_odometry, "paper A on a CARMEN laser log (default: Intel lab)"),
 }
 #: sub-commands that `jaxego reproduce` runs, with extra CLI arguments for a quick run
 REPRODUCTIONS = {
     "registration-study": ["--trials", "60", "--points", "10,20,50,100,200,300"],
     "scan-match-study": ["--trials", "40", "--calibration", "40"],
     "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8"],
+    "laser-odometry": ["--scans", "600"],
 }
 
 

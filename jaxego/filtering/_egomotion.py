@@ -75,100 +75,27 @@ def _compose_cov(a, ca, b, cb):
     return se2_compose(a, b), 0.5 * (c + c.T)
 
 
-def plan_egomotion_lattice(
-    odometry_cov: Float[ArrayLike, "T 3 3"],
-    *,
-    bearing_step: float,
-    params: MatchParameters | None = None,
-    inflation: float = 2.0,
-) -> LatticeShape:
-    """Host-side lattice shape for a run: the paper's rule on the largest odometry covariance,
-    inflated (the filter adds its own window uncertainty to each prior)."""
-    params = MatchParameters() if params is None else params
-    cov = np.asarray(odometry_cov, np.float64)[1:] * inflation
-    return plan_lattice(cov, bearing_step=bearing_step, spacing=float(params.spacing),
-                        n_sigma=float(params.n_sigma))  # fmt: skip
-
-
-def run_egomotion(
-    profiles: RangeProfile,
-    odometry: Float[Array, "T 3"],
-    odometry_cov: Float[Array, "T 3 3"],
-    *,
-    sensor: AbstractSensorModel,
-    k: int = 5,
-    params: MatchParameters | None = None,
-    method: str = "proposed",
-    lattice_shape: LatticeShape | None = None,
-    observation_model: str = "se2",
-    fuse_odometry: bool = False,
-    timestamps: Float[ArrayLike, " T"] | None = None,
-) -> EgoMotionSolution:
-    """Estimate the ego-motion of a sequence of range profiles (one `lax.scan`).
-
-    Args:
-        profiles: stacked `RangeProfile` of T scans (values and valid `(T, M)`).
-        odometry: `(T, 3)` motion from scan t-1 to scan t in frame t-1 (row 0 zero).
-        odometry_cov: `(T, 3, 3)` its covariance (sets the matcher's priors).
-        sensor: the range-profile sensor model.
-        k: static window size (paper: 5).
-        params: matcher parameters (see `MatchParameters`).
-        method: static, `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
-        lattice_shape: static lattice; default `plan_egomotion_lattice(odometry_cov)`
-            (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
-        observation_model: `"se2"` or `"linear"` (proposed method).
-        fuse_odometry: also fuse odometry in the filter (proposed method).
-        timestamps: optional `(T,)` scan times, checked to increase strictly.
-
-    Returns:
-        `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
-
-    Raises:
-        ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
-            timestamps.
-        EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
-            symmetric PSD (value checks, `eqx.error_if`).
+def initial_carry(first_values, first_valid, *, k: int, method: str):
+    """The scan carry before scan 1: an empty window (or zero poses) and a history holding
+    scan 0 (private tuple; see `egomotion_steps`).
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not isinstance(k, int) or k < 1:
-        raise ValueError(f"window size k must be a positive int, got {k!r}")
-    if not isinstance(profiles, RangeProfile) or profiles.values.ndim != 2:
-        raise ValueError("profiles must be a stacked RangeProfile with values (T, num_bearings)")
-    t_scans = profiles.values.shape[0]
-    if t_scans < 2:
-        raise ValueError(f"need at least 2 scans, got {t_scans}")
-    odometry, odometry_cov = jnp.asarray(odometry), jnp.asarray(odometry_cov)
-    if odometry.shape != (t_scans, 3) or odometry_cov.shape != (t_scans, 3, 3):
-        raise ValueError(
-            f"odometry must be ({t_scans}, 3) and odometry_cov ({t_scans}, 3, 3), got "
-            f"{odometry.shape} and {odometry_cov.shape}"
-        )
-    if timestamps is not None:
-        ts = np.asarray(timestamps, np.float64)
-        if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
-            raise ValueError("timestamps must be (T,) and strictly increasing")
-    params = MatchParameters() if params is None else params
-    if lattice_shape is None:
-        if isinstance(odometry_cov, jax.core.Tracer):
-            raise ValueError("pass lattice_shape explicitly when odometry_cov is traced")
-        lattice_shape = plan_egomotion_lattice(
-            odometry_cov, bearing_step=profiles.bearing_step, params=params
-        )
-    dtype = profiles.values.dtype
-    odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
-    none = jnp.zeros((t_scans, 1), bool)
-    _, odometry = check_motion_inputs(
-        jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
-        odometry, odometry_cov,
-    )  # fmt: skip
+    dtype = first_values.dtype
     depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS)
-    m = profiles.num_bearings
-    grid = (profiles.bearing_min, profiles.bearing_step)
-    hist_v = jnp.ones((depth, m), dtype).at[0].set(profiles.values[0])
-    hist_ok = jnp.zeros((depth, m), bool).at[0].set(profiles.valid[0])
-    hist_exists = jnp.zeros((depth,), bool).at[0].set(True)
-    xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
+    m = first_values.shape[0]
+    hist = (jnp.ones((depth, m), dtype).at[0].set(first_values),
+            jnp.zeros((depth, m), bool).at[0].set(first_valid),
+            jnp.zeros((depth,), bool).at[0].set(True))  # fmt: skip
+    if method == "proposed":
+        return (init_window(k, dtype), hist)
+    return (jnp.zeros((depth, 3), dtype), jnp.zeros((3, 3), dtype), hist)
+
+
+def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
+                    observation_model="se2", fuse_odometry=False):  # fmt: skip
+    """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
+    odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
+    """
+    dtype = xs[0].dtype
     match_kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
 
     def push(hist, cur_v, cur_ok):
@@ -222,7 +149,6 @@ def run_egomotion(
                  out.initialised_from_odometry)  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
-        carry0 = (init_window(k, dtype), (hist_v, hist_ok, hist_exists))
     else:
         num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
         fn = match_without_uncertainty if method == "without_uncertainty" else (
@@ -248,10 +174,151 @@ def run_egomotion(
             y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok)
             return (gposes, gc, push(hist, cur_v, cur_ok)), y
 
-        carry0 = (jnp.zeros((depth, 3), dtype), jnp.zeros((3, 3), dtype),
-                  (hist_v, hist_ok, hist_exists))  # fmt: skip
+    return jax.lax.scan(body, carry, xs)
 
-    _, ys = jax.lax.scan(body, carry0, xs)
+
+_steps_jit = eqx.filter_jit(
+    lambda carry, xs, config: egomotion_steps(carry, xs, **config)
+)
+
+
+def _run_chunked(carry, xs, config, chunk_size, progress):
+    """Host loop over fixed-size chunks (one compiled chunk; the last is padded with empty
+    scans, whose outputs are dropped).
+    """
+    n = xs[0].shape[0]
+    config = dict(config)
+    outs = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, unit="scan", desc="egomotion")
+    for lo in range(0, n, chunk_size):
+        part = [a[lo : lo + chunk_size] for a in xs]
+        got = part[0].shape[0]
+        if got < chunk_size:
+            pad = chunk_size - got
+            part = [
+                jnp.concatenate([part[0], jnp.ones((pad, *part[0].shape[1:]), part[0].dtype)]),
+                jnp.concatenate([part[1], jnp.zeros((pad, *part[1].shape[1:]), bool)]),
+                jnp.concatenate([part[2], jnp.zeros((pad, 3), part[2].dtype)]),
+                jnp.concatenate([part[3], jnp.broadcast_to(jnp.eye(3, dtype=part[3].dtype),
+                                                           (pad, 3, 3))]),
+            ]  # fmt: skip
+        carry, ys = _steps_jit(carry, tuple(part), config)
+        outs.append(jax.tree_util.tree_map(lambda a: a[:got], ys))
+        if bar is not None:
+            bar.update(got)
+    if bar is not None:
+        bar.close()
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *outs)
+
+
+def plan_egomotion_lattice(
+    odometry_cov: Float[ArrayLike, "T 3 3"],
+    *,
+    bearing_step: float,
+    params: MatchParameters | None = None,
+    inflation: float = 2.0,
+) -> LatticeShape:
+    """Host-side lattice shape for a run: the paper's rule on the largest odometry covariance,
+    inflated (the filter adds its own window uncertainty to each prior).
+    """
+    params = MatchParameters() if params is None else params
+    cov = np.asarray(odometry_cov, np.float64)[1:] * inflation
+    return plan_lattice(cov, bearing_step=bearing_step, spacing=float(params.spacing),
+                        n_sigma=float(params.n_sigma))  # fmt: skip
+
+
+def run_egomotion(
+    profiles: RangeProfile,
+    odometry: Float[Array, "T 3"],
+    odometry_cov: Float[Array, "T 3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    k: int = 5,
+    params: MatchParameters | None = None,
+    method: str = "proposed",
+    lattice_shape: LatticeShape | None = None,
+    observation_model: str = "se2",
+    fuse_odometry: bool = False,
+    timestamps: Float[ArrayLike, " T"] | None = None,
+    chunk_size: int | None = None,
+    progress: bool = False,
+) -> EgoMotionSolution:
+    """Estimate the ego-motion of a sequence of range profiles (one `lax.scan`).
+
+    Args:
+        profiles: stacked `RangeProfile` of T scans (values and valid `(T, M)`).
+        odometry: `(T, 3)` motion from scan t-1 to scan t in frame t-1 (row 0 zero).
+        odometry_cov: `(T, 3, 3)` its covariance (sets the matcher's priors).
+        sensor: the range-profile sensor model.
+        k: static window size (paper: 5).
+        params: matcher parameters (see `MatchParameters`).
+        method: static, `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
+        lattice_shape: static lattice; default `plan_egomotion_lattice(odometry_cov)`
+            (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
+        observation_model: `"se2"` or `"linear"` (proposed method).
+        fuse_odometry: also fuse odometry in the filter (proposed method).
+        timestamps: optional `(T,)` scan times, checked to increase strictly.
+        chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
+            An int: a host loop over compiled chunks of that many scans, carrying the filter
+            state across — for long real logs (not traceable; `progress` shows a bar).
+        progress: a tqdm progress bar over the chunks.
+
+    Returns:
+        `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
+
+    Raises:
+        ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
+            timestamps.
+        EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
+            symmetric PSD (value checks, `eqx.error_if`).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"window size k must be a positive int, got {k!r}")
+    if not isinstance(profiles, RangeProfile) or profiles.values.ndim != 2:
+        raise ValueError("profiles must be a stacked RangeProfile with values (T, num_bearings)")
+    t_scans = profiles.values.shape[0]
+    if t_scans < 2:
+        raise ValueError(f"need at least 2 scans, got {t_scans}")
+    odometry, odometry_cov = jnp.asarray(odometry), jnp.asarray(odometry_cov)
+    if odometry.shape != (t_scans, 3) or odometry_cov.shape != (t_scans, 3, 3):
+        raise ValueError(
+            f"odometry must be ({t_scans}, 3) and odometry_cov ({t_scans}, 3, 3), got "
+            f"{odometry.shape} and {odometry_cov.shape}"
+        )
+    if timestamps is not None:
+        ts = np.asarray(timestamps, np.float64)
+        if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
+            raise ValueError("timestamps must be (T,) and strictly increasing")
+    params = MatchParameters() if params is None else params
+    if lattice_shape is None:
+        if isinstance(odometry_cov, jax.core.Tracer):
+            raise ValueError("pass lattice_shape explicitly when odometry_cov is traced")
+        lattice_shape = plan_egomotion_lattice(
+            odometry_cov, bearing_step=profiles.bearing_step, params=params
+        )
+    dtype = profiles.values.dtype
+    odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
+    none = jnp.zeros((t_scans, 1), bool)
+    _, odometry = check_motion_inputs(
+        jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
+        odometry, odometry_cov,
+    )  # fmt: skip
+    grid = (profiles.bearing_min, profiles.bearing_step)
+    config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
+                  lattice_shape=lattice_shape, observation_model=observation_model,
+                  fuse_odometry=fuse_odometry)  # fmt: skip
+    carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method)
+    xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
+    if chunk_size is None:
+        _, ys = egomotion_steps(carry0, xs, **config)
+    else:
+        ys = _run_chunked(carry0, xs, config, chunk_size, progress)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
     ego, ego_cov, win, poses, covs, codes, used, from_odo = ys

@@ -100,6 +100,7 @@ def _summed_diff(
             params=params,
             chunk_size=chunk,
             cell_covariance=cell_cov(pose) if params.cell_variance else None,
+            phase_offsets=jnp.asarray(lattice_shape.phase_offsets(), dtype) * current.bearing_step,
         )
 
     sums, counts = jax.vmap(per_scan)(previous.values, previous.valid, previous_poses)

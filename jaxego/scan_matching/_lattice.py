@@ -35,21 +35,40 @@ MAX_LATTICE_CELLS = 2_000_000
 
 
 class LatticeShape(eqx.Module):
-    """Static shape of the candidate lattice: `(n_u, n_v, n_theta)`, all odd and ≥ 1.
+    r"""Static shape of the candidate lattice: `(n_u, n_v, n_theta)`, all odd and ≥ 1.
 
     `n_u` counts points along the major principal axis of the x-y prior, `n_v` along the
-    minor one, `n_theta` orientation candidates.
+    minor one, `n_theta` whole-bin orientation shifts. `theta_phases` P ≥ 1 (beyond the
+    paper, default 1) splits each bearing bin into P sub-bin orientations: the predicted view
+    is built at P phase offsets $(p - (P-1)/2)\,\Delta\phi/P$ and each is shifted by whole
+    bins, so the θ step is $\Delta\phi/P$ over `num_thetas = n_theta · P` candidates. Laser
+    scans at 1° need it: their response is far narrower than a bin.
     """
 
     n_u: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
     n_theta: int = eqx.field(static=True)
+    theta_phases: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         for name in ("n_u", "n_v", "n_theta"):
             n = getattr(self, name)
             if not isinstance(n, int) or n < 1 or n % 2 == 0:
                 raise ValueError(f"LatticeShape.{name} must be a positive odd int, got {n!r}")
+        if not isinstance(self.theta_phases, int) or self.theta_phases < 1:
+            raise ValueError(
+                f"LatticeShape.theta_phases must be a positive int, got {self.theta_phases!r}"
+            )
+
+    @property
+    def num_thetas(self) -> int:
+        """Number of orientation candidates, `n_theta · theta_phases`."""
+        return self.n_theta * self.theta_phases
+
+    def phase_offsets(self) -> np.ndarray:
+        """`(theta_phases,)` sub-bin offsets in bins, centred on 0."""
+        p = self.theta_phases
+        return (np.arange(p) - (p - 1) / 2) / p
 
     @property
     def num_positions(self) -> int:
@@ -59,10 +78,11 @@ class LatticeShape(eqx.Module):
     @property
     def num_cells(self) -> int:
         """Number of (x, y, θ) candidates."""
-        return self.n_u * self.n_v * self.n_theta
+        return self.n_u * self.n_v * self.num_thetas
 
     def __iter__(self):
-        return iter((self.n_u, self.n_v, self.n_theta))
+        """`(n_u, n_v, num_thetas)`: the shape of the per-candidate arrays."""
+        return iter((self.n_u, self.n_v, self.num_thetas))
 
 
 class Lattice(eqx.Module):
@@ -71,14 +91,14 @@ class Lattice(eqx.Module):
     Attributes:
         positions: `(n_u, n_v, 2)` candidate (x, y) in the previous scan's frame.
         theta_centre: the orientation the θ offsets are relative to (the prior's θ).
-        theta_offsets: `(n_theta,)` offsets $m\Delta\phi$ (rad).
+        theta_offsets: `(num_thetas,)` offsets $(m + \text{phase})\Delta\phi$ (rad), increasing.
         axes: `(2, 2)` rotation whose columns are the major and minor principal axes.
         steps: `(2,)` lattice steps $h_u, h_v$ along those axes.
     """
 
     positions: Float[Array, "n_u n_v 2"]
     theta_centre: Float[Array, ""]
-    theta_offsets: Float[Array, "n_theta"]
+    theta_offsets: Float[Array, " num_thetas"]
     axes: Float[Array, "2 2"]
     steps: Float[Array, "2"]
 
@@ -98,6 +118,7 @@ def plan_lattice(
     spacing: float = 50.0,
     n_sigma: float = 1.0,
     max_cells: int = MAX_LATTICE_CELLS,
+    theta_phases: int = 1,
 ) -> LatticeShape:
     r"""Static lattice shape from the prior covariance by paper A's rule (host-side).
 
@@ -108,6 +129,7 @@ def plan_lattice(
         spacing: the rule's maximum cell size (paper: 50, in the length unit of $\Sigma$).
         n_sigma: ellipse size in standard deviations (paper: 1).
         max_cells: refuse lattices with more cells than this (memory budget).
+        theta_phases: sub-bin orientation phases (see `LatticeShape`).
 
     Returns:
         `LatticeShape(n_u, n_v, n_theta)`.
@@ -142,6 +164,7 @@ def plan_lattice(
         n_u=_odd_count(major, spacing),
         n_v=_odd_count(minor, spacing),
         n_theta=max(3, 2 * m + 1),
+        theta_phases=theta_phases,
     )
     if shape.num_cells > max_cells:
         raise ValueError(
@@ -185,6 +208,7 @@ def lattice_positions(
     spacing: Float[Array, ""],
     n_sigma: Float[Array, ""],
     rule: str = "scaled",
+    theta_scaled: bool = False,
 ) -> Lattice:
     r"""Place the lattice for a traced prior (see the module docstring for the rules).
 
@@ -196,6 +220,10 @@ def lattice_positions(
         spacing: traced cell-size parameter.
         n_sigma: traced ellipse size.
         rule: static, `"scaled"` or `"fixed"`.
+        theta_scaled: static; `False` (the paper): θ offsets are whole-bin shifts plus the
+            shape's sub-bin phases. `True` (refinement passes, `n_theta` must be 1): the
+            `theta_phases` orientations are spread like the x-y axes,
+            $h_\theta = 2 n_\sigma \sigma_\theta / P$ (at least $10^{-3}\Delta\phi$).
 
     Returns:
         The `Lattice`; positions are $\mu_{xy} + i h_u \mathbf u + j h_v \mathbf v$ with
@@ -217,10 +245,20 @@ def lattice_positions(
     offsets = jnp.stack(jnp.meshgrid(iu * steps[0], iv * steps[1], indexing="ij"), axis=-1)
     positions = prior_mean[:2] + offsets @ axes.T
     m = jnp.arange(shape.n_theta, dtype=dtype) - (shape.n_theta - 1) / 2
+    if theta_scaled:
+        if shape.n_theta != 1:
+            raise ValueError(f"a θ-scaled lattice needs n_theta == 1, got {shape.n_theta}")
+        p = shape.theta_phases
+        raw = 2 * n_sigma * _safe_sqrt(prior_cov[2, 2]) / p
+        h = jnp.sqrt(raw**2 + (1e-3 * bearing_step) ** 2)
+        offsets = (jnp.arange(p, dtype=dtype) - (p - 1) / 2) * h
+    else:
+        phases = jnp.asarray(shape.phase_offsets(), dtype)
+        offsets = ((m[:, None] + phases[None, :]) * bearing_step).reshape(-1)
     return Lattice(
         positions=positions,
         theta_centre=prior_mean[2],
-        theta_offsets=m * bearing_step,
+        theta_offsets=offsets,
         axes=axes,
         steps=steps,
     )

@@ -49,10 +49,10 @@ class MatchResult(eqx.Module):
     mean: Float[Array, "3"]
     covariance: Float[Array, "3 3"]
     best_pose: Float[Array, "3"]
-    diff: Float[Array, "n_u n_v n_theta"]
-    response: Float[Array, "n_u n_v n_theta"]
-    num_common_bearings: Int[Array, "n_u n_v n_theta"]
-    candidate_valid: Bool[Array, "n_u n_v n_theta"]
+    diff: Float[Array, "n_u n_v num_thetas"]
+    response: Float[Array, "n_u n_v num_thetas"]
+    num_common_bearings: Int[Array, "n_u n_v num_thetas"]
+    candidate_valid: Bool[Array, "n_u n_v num_thetas"]
     num_valid_bearings: Int[Array, ""]
     lattice: Lattice
     result: RESULTS
@@ -111,7 +111,7 @@ def check_lattice(
         )
     # outputs: diff, response (float), counts (int32), mask, per scan during the reduction
     out_bytes = shape.num_cells * (2 * itemsize + 5) * num_scans
-    per_position = shape.n_theta * num_bearings * itemsize * 8 + num_bearings * itemsize * 40
+    per_position = shape.num_thetas * num_bearings * itemsize * 8 + num_bearings * itemsize * 40
     budget = params.memory_budget_bytes
     if out_bytes + per_position > budget:
         raise ValueError(
@@ -190,19 +190,24 @@ def diff_sums(
     params: MatchParameters,
     chunk_size: int,
     cell_covariance: Float[Array, "3 3"] | None = None,
-) -> tuple[Float[Array, "num_positions n_theta"], Int[Array, "num_positions n_theta"]]:
+    phase_offsets: Float[Array, " phases"] | None = None,
+) -> tuple[Float[Array, "num_positions num_thetas"], Int[Array, "num_positions num_thetas"]]:
     """Clipped-difference sums and common-bearing counts over a lattice (one previous RP).
 
     `positions`, `theta_centre` and `cell_covariance` are in the previous profile's frame.
+    `phase_offsets` (rad, default one phase at 0): one predicted view per phase, each
+    shifted by `n_theta` whole bins; the outputs interleave them as `(shift, phase)`.
     """
+    if phase_offsets is None:
+        phase_offsets = jnp.zeros((1,), theta_centre.dtype)
     tau = chi2_threshold(params.chi2_level)
     cur_var = sensor.measurement_variance(current.values)
 
-    def one_position(pos):
+    def one_view(pos, theta):
         view = predicted_view(
             previous,
             pos,
-            theta_centre,
+            theta,
             sensor=sensor,
             max_gap=params.max_gap,
             gap_ratio=params.gap_ratio,
@@ -221,6 +226,13 @@ def diff_sums(
             tau=tau,
             softness=params.clip_softness,
         )
+
+    def one_position(pos):
+        outs = [one_view(pos, theta_centre + phase_offsets[p])
+                for p in range(phase_offsets.shape[0])]  # fmt: skip
+        sums = jnp.stack([o[0] for o in outs], axis=-1).reshape(-1)
+        counts = jnp.stack([o[1] for o in outs], axis=-1).reshape(-1)
+        return sums, counts
 
     return jax.lax.map(one_position, positions, batch_size=chunk_size)
 
@@ -259,10 +271,10 @@ def response_energy(
 
 
 def finish_match(
-    diff: Float[Array, "n_u n_v n_theta"],
-    sums: Float[Array, "n_u n_v n_theta"],
-    counts: Int[Array, "n_u n_v n_theta"],
-    valid: Bool[Array, "n_u n_v n_theta"],
+    diff: Float[Array, "n_u n_v num_thetas"],
+    sums: Float[Array, "n_u n_v num_thetas"],
+    counts: Int[Array, "n_u n_v num_thetas"],
+    valid: Bool[Array, "n_u n_v num_thetas"],
     num_reference: Int[Array, ""],
     lattice: Lattice,
     prior_mean: Float[Array, "3"],
@@ -322,7 +334,8 @@ def prepare(
     previous_mask: Bool[Array, "num_previous"] | None = None,
 ):
     """Boundary checks + hygiene shared by `scan_match` (`num_scans=None`: one previous
-    profile `(M,)`) and the baselines (`num_scans=K`: a stack `(K, M)`)."""
+    profile `(M,)`) and the baselines (`num_scans=K`: a stack `(K, M)`).
+    """
     check_profiles(current, previous, batched=num_scans is not None)
     num_scans = 1 if num_scans is None else num_scans
     prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
@@ -392,6 +405,34 @@ def scan_match(
     current, previous, mean, cov, params, chunk, code = prepare(
         current, previous, prior_mean, prior_cov, lattice_shape, params
     )
+    one = dict(sensor=sensor, params=params, chunk=chunk, throw=False)
+    sol = _one_pass(current, previous, mean, cov, code, lattice_shape, theta_scaled=False, **one)
+    if params.refinement_passes:
+        first_code = sol.result
+        refine = params.refinement_shape
+        check_lattice(refine, current.num_bearings, params, jnp.dtype(mean.dtype).itemsize, 1)
+        for _ in range(params.refinement_passes):
+            ok = sol.result == RESULTS.successful
+            nxt = _one_pass(current, previous, sol.mean, sol.covariance, sol.result, refine,
+                            theta_scaled=True, **one)  # fmt: skip
+            good = ok & (nxt.result == RESULTS.successful)
+            pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
+            sol = eqx.tree_at(
+                lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings),
+                nxt,
+                (pick(nxt.mean, sol.mean), pick(nxt.covariance, sol.covariance),
+                 pick(nxt.best_pose, sol.best_pose),
+                 pick(nxt.num_valid_bearings, sol.num_valid_bearings)),
+            )  # fmt: skip
+        # a failed refinement keeps the previous pass's estimate; the code is the paper pass's
+        sol = eqx.tree_at(lambda r: r.result, sol, first_code)
+    if throw:
+        sol = sol.result.error_if(sol, sol.result != RESULTS.successful)
+    return sol
+
+
+def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
+              params, chunk, throw) -> MatchResult:  # fmt: skip
     lattice = lattice_positions(
         mean,
         cov,
@@ -400,7 +441,9 @@ def scan_match(
         spacing=params.spacing,
         n_sigma=params.n_sigma,
         rule=params.lattice_rule,
+        theta_scaled=theta_scaled,
     )
+    phases = lattice.theta_offsets.reshape(lattice_shape.n_theta, -1)[lattice_shape.n_theta // 2]
     sums, counts = diff_sums(
         current,
         previous,
@@ -411,6 +454,7 @@ def scan_match(
         params=params,
         chunk_size=chunk,
         cell_covariance=lattice_floor(lattice) if params.cell_variance else None,
+        phase_offsets=phases,
     )
     shape = tuple(lattice_shape)
     diff = (sums / jnp.maximum(counts, 1).astype(sums.dtype)).reshape(shape)

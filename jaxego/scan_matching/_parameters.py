@@ -7,6 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sensors._models import _as_float
+from ._lattice import LatticeShape
 
 
 class MatchParameters(eqx.Module):
@@ -42,6 +43,14 @@ class MatchParameters(eqx.Module):
             whole cell. Off in the paper; without it, close-range readings (large
             disparities) make the Diff of the cell nearest the truth saturate at τ and the
             response collapses onto wrong cells (see the README's NEES table).
+        refinement_passes: beyond the paper (default 0): after the paper's lattice pass,
+            re-centre a lattice of `refinement_shape` on the response's mean and covariance and
+            match again, this many times. Each pass shrinks the cell by about
+            $n/(2 n_\sigma \cdot 0.29)$ per axis, so a precise sensor (a laser, σ of a few mm)
+            is not quantised to the first lattice's 20–50 mm cells. The per-candidate arrays
+            of the result are the last pass's.
+        refinement_shape: `LatticeShape` of the refinement passes, with `n_theta == 1`: its
+            `theta_phases` orientations are spread over the previous pass's θ uncertainty.
         chunk_size: lattice positions evaluated per `lax.map` step (`None`: from the memory
             budget).
         memory_budget_bytes: bound on the kernel's working memory; lattices whose outputs
@@ -60,6 +69,8 @@ class MatchParameters(eqx.Module):
     min_common_bearings: int = eqx.field(static=True, default=10)
     max_hole_bins: int = eqx.field(static=True, default=8)
     cell_variance: bool = eqx.field(static=True, default=False)
+    refinement_passes: int = eqx.field(static=True, default=0)
+    refinement_shape: LatticeShape | None = eqx.field(static=True, default=None)
     chunk_size: int | None = eqx.field(static=True, default=None)
     memory_budget_bytes: int = eqx.field(static=True, default=256 * 2**20)
 
@@ -76,6 +87,14 @@ class MatchParameters(eqx.Module):
             raise ValueError(
                 f"max_hole_bins must be a non-negative int, got {self.max_hole_bins!r}"
             )
+        if not isinstance(self.refinement_passes, int) or self.refinement_passes < 0:
+            raise ValueError(
+                f"refinement_passes must be a non-negative int, got {self.refinement_passes!r}"
+            )
+        if self.refinement_passes and (
+            self.refinement_shape is None or self.refinement_shape.n_theta != 1
+        ):
+            raise ValueError("refinement passes need a refinement_shape with n_theta == 1")
         if self.chunk_size is not None and (
             not isinstance(self.chunk_size, int) or self.chunk_size < 1
         ):

@@ -118,7 +118,7 @@ def lattice_floor(lattice: Lattice) -> Float[Array, "3 3"]:
 
 
 def response_moments(
-    weights: Float[Array, "n_u n_v n_theta"], lattice: Lattice
+    weights: Float[Array, "n_u n_v num_thetas"], lattice: Lattice
 ) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
     r"""Response-weighted mean and covariance of the lattice poses (paper A eq. 10), plus the
     quantisation floor.

@@ -1,0 +1,78 @@
+"""Paper A on the Intel Research Lab log: relation errors and throughput per method.
+
+Runs `jaxego.pipelines.laser_odometry` over the whole log (13,631 scans) for the proposed
+window filter and the two comparison methods, and prints Kümmerle et al.'s translational and
+rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 − t1| ≤ 5 s)
+next to the published figures, with the wall time of a second (compiled) run.
+
+    python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--x64]
+"""
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+PUBLISHED = {  # Kümmerle et al. 2009, Intel, absolute translational error (m)
+    "sequential scan matching": (0.220, 0.296),
+    "RBPF (GMapping, 50 particles)": (0.070, 0.083),
+    "graph mapping": (0.031, 0.026),
+}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scans", type=int, default=None)
+    ap.add_argument("--methods", default="proposed,without_kalman,without_uncertainty")
+    ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", args.x64)
+    from jaxego import data, io, trajectory
+    from jaxego.pipelines import calibrate_odometry_noise, laser_odometry
+
+    log = io.read_carmen(data.intel_log())
+    rel = io.read_relations(data.intel_relations())
+    if args.scans:
+        log = log.take(slice(0, args.scans))
+    t0 = time.perf_counter()
+    noise = calibrate_odometry_noise(log)
+    print(f"odometry noise calibrated in {time.perf_counter() - t0:.1f} s:",
+          {k: round(float(v), 6) for k, v in vars(noise).items()})  # fmt: skip
+    rows = {"odometry": log.laser_poses}
+    times = {}
+    for method in args.methods.split(","):
+        first = laser_odometry(log, noise=noise, method=method)
+        second = laser_odometry(log, noise=noise, method=method, lattice_shape=first.lattice_shape)
+        rows[method] = second.poses
+        times[method] = (first.seconds, second.seconds)
+        print(f"{method}: first run {first.seconds:.1f} s, compiled run {second.seconds:.1f} s "
+              f"({1e3 * second.seconds / log.num_scans:.2f} ms/scan), {first.lattice_shape}")  # fmt: skip
+    ts = log.timestamps
+    inside = (rel.t1 >= ts[0]) & (rel.t2 <= ts[-1]) & (rel.t2 >= ts[0]) & (rel.t1 <= ts[-1])
+    rel = rel.take(np.nonzero(inside)[0])
+    out = {}
+    print(f"\n{len(rel)} relations; translation (m) mean ± std [max], rotation (deg) mean ± std")
+    print("| method | all: translation | all: rotation | local: translation | local: rotation |")
+    print("|---|---|---|---|---|")
+    for name, poses in rows.items():
+        e = trajectory.relation_errors(trajectory.Trajectory.from_se2(poses, ts), rel)
+        f = lambda s, scale=1.0: f"{scale * float(s.mean):.3f} ± {scale * float(s.std):.3f}"  # noqa: E731
+        deg = 180 / np.pi
+        print(f"| {name} | {f(e.translation)} [{float(e.translation.max):.2f}] | "
+              f"{f(e.rotation, deg)} | {f(e.local_translation)} | {f(e.local_rotation, deg)} |")  # fmt: skip
+        out[name] = {"all": e.translation.as_dict(), "all_rotation": e.rotation.as_dict(),
+                     "local": e.local_translation.as_dict(),
+                     "local_rotation": e.local_rotation.as_dict(),
+                     "seconds": times.get(name)}  # fmt: skip
+    for name, (m, s) in PUBLISHED.items():
+        print(f"| {name} (published) | {m:.3f} ± {s:.3f} | – | – | – |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

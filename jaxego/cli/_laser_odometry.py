@@ -1,0 +1,82 @@
+"""`jaxego laser-odometry LOG`: paper A's estimator over a CARMEN laser log.
+
+Writes the trajectory in TUM format (`ipc_timestamp x y z qx qy qz qw`, metres, one line per
+scan), a PNG of odometry vs estimate, and — with `--relations` — prints the Kümmerle et al.
+relation errors. Without LOG it runs on the vendored Intel Research Lab log and its relations.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+METHODS = ("proposed", "without_kalman", "without_uncertainty")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", nargs="?", type=Path, default=None,
+                   help="CARMEN log (.clf/.log, optionally .gz/.bz2); default: the Intel log")  # fmt: skip
+    p.add_argument("--output", type=Path, default=None, help="TUM trajectory (default OUT/…)")
+    p.add_argument("--relations", type=Path, default=None, help="Kümmerle relations file")
+    p.add_argument("--k", type=int, default=1, help="window size (k + 1 matches per scan)")
+    p.add_argument("--method", choices=METHODS, default="proposed")
+    p.add_argument("--scans", type=int, default=None, help="only the first N scans")
+    p.add_argument("--chunk", type=int, default=1024, help="scans per compiled chunk")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--out", type=Path, default=Path("reproduce_out/laser_odometry"))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(args.x64))
+    import numpy as np
+
+    from .. import data, io, trajectory
+    from ..pipelines import laser_odometry, write_trajectory_png
+
+    log_path, rel_path = args.log, args.relations
+    if log_path is None:
+        log_path = data.intel_log()
+        rel_path = data.intel_relations() if rel_path is None else rel_path
+    log = io.read_carmen(log_path, on_error="skip")
+    if log.skipped_lines:
+        print(f"skipped {log.skipped_lines} corrupt or inconsistent lines")
+    if args.scans:
+        log = log.take(slice(0, args.scans))
+    print(f"{log_path}: {log.num_scans} {log.message} scans of {log.num_beams} beams, "
+          f"max range {log.max_range:.2f} m")  # fmt: skip
+    res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk,
+                         progress=not args.no_progress)  # fmt: skip
+    print(f"{args.method}: {res.seconds:.1f} s with compilation "
+          f"({1e3 * res.seconds / log.num_scans:.2f} ms/scan), lattice {res.lattice_shape}")  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    traj = trajectory.Trajectory.from_se2(res.poses, res.timestamps)
+    output = args.output or out / "trajectory.txt"
+    io.write_tum(output, traj)
+    write_trajectory_png(out / "trajectory.png", res, title=f"{Path(log_path).name}: {args.method}")
+    print(f"wrote {output} and {out / 'trajectory.png'}")
+    summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
+               "seconds": res.seconds,
+               "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip
+    if rel_path is not None:
+        rel = io.read_relations(rel_path)
+        ts = log.timestamps
+        inside = (rel.t1 >= ts[0]) & (rel.t1 <= ts[-1]) & (rel.t2 >= ts[0]) & (rel.t2 <= ts[-1])
+        rel = rel.take(np.nonzero(inside)[0])
+        deg = 180 / np.pi
+        print(f"relation errors ({len(rel)} relations; local: |t2 - t1| <= 5 s)")
+        for name, poses in (("odometry", log.laser_poses), (args.method, res.poses)):
+            e = trajectory.relation_errors(trajectory.Trajectory.from_se2(poses, ts), rel)
+            print(f"  {name:>20}: all {float(e.translation.mean):.3f} ± "
+                  f"{float(e.translation.std):.3f} m (max {float(e.translation.max):.2f}), "
+                  f"{deg * float(e.rotation.mean):.2f} ± {deg * float(e.rotation.std):.2f}°; "
+                  f"local {float(e.local_translation.mean):.3f} ± "
+                  f"{float(e.local_translation.std):.3f} m, "
+                  f"{deg * float(e.local_rotation.mean):.2f}°")  # fmt: skip
+            summary[name] = {"all": e.translation.as_dict(), "rotation": e.rotation.as_dict(),
+                             "local": e.local_translation.as_dict(),
+                             "local_rotation": e.local_rotation.as_dict()}  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary

@@ -1,0 +1,265 @@
+r"""Paper A on a real robot: laser-log odometry with the window filter (SPEC §A3–A4).
+
+A CARMEN log (`jaxego.io.read_carmen`) becomes range profiles in millimetres with the laser
+sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, and
+`run_egomotion` runs over the whole log in compiled chunks.
+
+**How the parameters are chosen** (no look at the evaluation relations):
+
+- *Laser σ* — 10 mm: the SICK LMS-200 datasheet's 5 mm statistical error, the log's 1 cm
+  range quantisation (2.9 mm) and the predicted view's surface interpolation error, rounded up.
+- *Odometry noise* — `calibrate_odometry_noise` fits the model of `OdometryNoise` to the
+  differences between odometry increments and scan matches made with a deliberately broad
+  prior on a random subset of consecutive scan pairs of the same log (maximum likelihood by
+  iteratively reweighted least squares; residuals beyond 5 robust σ are dropped).
+- *κ, χ² level, lattice* — jaxego's calibrated matcher rule (`kappa_rule="likelihood"`,
+  κ = 1, cell variance, χ²(0.99) clip, `n_sigma` = 3, from the simulation study), two sub-bin
+  θ phases (the laser's 1° bins are coarser than its orientation accuracy), and the window
+  k = 1 for throughput (k + 1 = 2 matches per scan); one refinement pass of 3 × 3 × 2 cells
+  (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
+  lattice cells.
+"""
+
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..filtering import EgoMotionSolution, run_egomotion
+from ..geometry import se2_between, se2_compose
+from ..io import CarmenLog
+from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
+from ..sensors import LaserSensor, RangeProfile
+from ..sensors._models import _as_float
+
+#: metres → the matcher's millimetres
+MM = 1000.0
+LASER_SIGMA_MM = 10.0
+REFINEMENT_PASSES = 1
+
+
+class OdometryNoise(eqx.Module):
+    r"""Wheel-odometry noise per scan step of length $d$ (mm) and turn $|\Delta\theta|$:
+
+    $\sigma_x^2 = \sigma_y^2 = (a\,d)^2 + b^2$,
+    $\sigma_\theta^2 = (c\,|\Delta\theta|)^2 + (e\,d)^2 + f^2$, independent components.
+    """
+
+    translation_ratio: Float[Array, ""] = eqx.field(converter=_as_float, default=0.1)
+    translation_floor: Float[Array, ""] = eqx.field(converter=_as_float, default=10.0)
+    rotation_ratio: Float[Array, ""] = eqx.field(converter=_as_float, default=0.1)
+    rotation_per_length: Float[Array, ""] = eqx.field(converter=_as_float, default=2e-4)
+    rotation_floor: Float[Array, ""] = eqx.field(converter=_as_float, default=0.009)
+
+    def covariance(self, increments: Float[Array, "T 3"]) -> Float[Array, "T 3 3"]:
+        """`(T, 3, 3)` diagonal covariances of odometry increments `(T, 3)` (mm, rad)."""
+        inc = jnp.asarray(increments)
+        d = jnp.hypot(inc[:, 0], inc[:, 1])
+        v_xy = (self.translation_ratio * d) ** 2 + self.translation_floor**2
+        v_t = ((self.rotation_ratio * inc[:, 2]) ** 2 + (self.rotation_per_length * d) ** 2
+               + self.rotation_floor**2)  # fmt: skip
+        return jax.vmap(jnp.diag)(jnp.stack([v_xy, v_xy, v_t], axis=-1)).astype(inc.dtype)
+
+
+def laser_match_parameters() -> MatchParameters:
+    """The matcher parameters of the laser pipeline (see the module docstring)."""
+    return MatchParameters(kappa=1.0, kappa_rule="likelihood", cell_variance=True,
+                           n_sigma=3.0, spacing=20.0, refinement_passes=REFINEMENT_PASSES,
+                           refinement_shape=LatticeShape(3, 3, 1, 2))  # fmt: skip
+
+
+def _features(inc):
+    d = np.hypot(inc[:, 0], inc[:, 1])
+    xy = np.stack([d**2, np.ones_like(d)], axis=1)
+    th = np.stack([inc[:, 2] ** 2, d**2, np.ones_like(d)], axis=1)
+    return xy, th
+
+
+def _irls(features, r2, minimum, iters=30):
+    """Gaussian ML of a variance linear in non-negative coefficients (IRLS, robust trim).
+
+    Each step solves the weighted least squares of $r^2$ on the features with weights
+    $1/v^2$ (the Gaussian Fisher weights of a variance), clipping coefficients at `minimum`;
+    residuals beyond 5 σ of the current model are left out (failed matches).
+    """
+    coef = np.asarray(minimum, np.float64).copy()
+    coef[-1] = max(np.median(r2), minimum[-1])
+    for _ in range(iters):
+        v = features @ coef
+        keep = r2 <= 25.0 * v
+        w = 1.0 / v[keep]
+        a = features[keep] * w[:, None]
+        coef, *_ = np.linalg.lstsq(a, r2[keep] * w, rcond=None)
+        coef = np.maximum(coef, minimum)
+    return coef, keep
+
+
+def calibrate_odometry_noise(
+    log: CarmenLog,
+    *,
+    sensor: LaserSensor | None = None,
+    params: MatchParameters | None = None,
+    num_pairs: int = 300,
+    seed: int = 0,
+) -> OdometryNoise:
+    """Fit `OdometryNoise` to matches of consecutive scan pairs of the log itself.
+
+    A random subset of `num_pairs` consecutive pairs (that moved or turned) is matched with a
+    broad prior ($\\sigma_{xy} = 0.2 d + 30$ mm, $\\sigma_\\theta = 0.2|\\Delta\\theta| +
+    2°$); the fit is by `_irls` on the squared residuals of odometry against the matches.
+    """
+    sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
+    params = laser_match_parameters() if params is None else params
+    # the broad calibration lattice needs more refinement to resolve millimetres
+    fields = {f: getattr(params, f) for f in params.__dataclass_fields__}
+    params = MatchParameters(**{**fields, "refinement_passes": 3,
+                                "refinement_shape": LatticeShape(3, 3, 1, 3)})  # fmt: skip
+    inc = log.odometry(scale=MM)
+    d = np.hypot(inc[:, 0], inc[:, 1])
+    moving = np.nonzero((np.arange(len(d)) > 0) & ((d > 1.0) | (np.abs(inc[:, 2]) > 1e-3)))[0]
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(moving, size=min(num_pairs, len(moving)), replace=False))
+    broad = OdometryNoise(0.2, 30.0, 0.2, 0.0, np.radians(2.0))
+    cov = np.asarray(broad.covariance(jnp.asarray(inc[idx])))
+    shape = plan_lattice(np.percentile(cov, 90, axis=0), bearing_step=log.bearing_step,
+                         spacing=40.0, n_sigma=3.0, theta_phases=2)  # fmt: skip
+    shape = LatticeShape(min(shape.n_u, 9), min(shape.n_v, 9), shape.n_theta, 2)
+    prof = log.profiles(scale=MM)
+    dtype = prof.values.dtype
+
+    @jax.jit
+    def match(cur_v, cur_ok, prev_v, prev_ok, mu, c):
+        grid = (log.bearing_min, log.bearing_step)
+        res = scan_match(RangeProfile(cur_v, cur_ok, *grid), RangeProfile(prev_v, prev_ok, *grid),
+                         mu, c, sensor=sensor, lattice_shape=shape, params=params,
+                         throw=False)  # fmt: skip
+        return res.mean, res.result._value
+
+    batch = jax.vmap(match)
+    means, codes = [], []
+    for lo in range(0, len(idx), 64):
+        j = idx[lo : lo + 64]
+        m, code = batch(prof.values[j], prof.valid[j], prof.values[j - 1], prof.valid[j - 1],
+                        jnp.asarray(inc[j], dtype), jnp.asarray(cov[lo : lo + 64], dtype))  # fmt: skip
+        means.append(np.asarray(m))
+        codes.append(np.asarray(code))
+    means, codes = np.concatenate(means), np.concatenate(codes)
+    ok = codes == 0
+    res = np.array(se2_between(jnp.asarray(means[ok]), jnp.asarray(inc[idx][ok])))
+    res[:, 2] = np.mod(res[:, 2] + np.pi, 2 * np.pi) - np.pi
+    f_xy, f_th = _features(inc[idx][ok])
+    r2_xy = np.concatenate([res[:, 0] ** 2, res[:, 1] ** 2])
+    # floors: 1 mm and 0.05° (matches resolve no better), ratios ≥ 0
+    c_xy, _ = _irls(np.concatenate([f_xy, f_xy]), r2_xy, np.array([0.0, 1.0]))
+    c_th, _ = _irls(f_th, res[:, 2] ** 2, np.array([0.0, 0.0, np.radians(0.05) ** 2]))
+    s = np.sqrt(np.r_[c_xy, c_th])
+    return OdometryNoise(s[0], s[1], s[2], s[3], s[4])
+
+
+def plan_laser_lattice(
+    odometry_cov: np.ndarray, *, bearing_step: float, params: MatchParameters, theta_phases: int = 2
+) -> LatticeShape:
+    """Lattice for a log: the paper's x-y rule on the median prior (the `"scaled"` rule then
+    stretches it for larger priors), θ shifts covering the 99.5th-percentile prior."""
+    cov = np.asarray(odometry_cov, np.float64)[1:] * 2.0  # the window adds its own uncertainty
+    xy = plan_lattice(np.median(cov, axis=0), bearing_step=bearing_step,
+                      spacing=float(params.spacing), n_sigma=float(params.n_sigma))  # fmt: skip
+    th = plan_lattice(np.percentile(cov, 99.5, axis=0), bearing_step=bearing_step,
+                      spacing=float(params.spacing), n_sigma=float(params.n_sigma))  # fmt: skip
+    return LatticeShape(min(xy.n_u, 7), min(xy.n_v, 7), th.n_theta, theta_phases)
+
+
+class LaserOdometryResult(eqx.Module):
+    """The estimate of `laser_odometry` (NumPy, metres and radians, the log's frame).
+
+    Attributes:
+        timestamps: `(T,)` ipc timestamps.
+        poses: `(T, 3)` estimated laser poses, anchored at the first odometry pose.
+        odometry_poses: `(T, 3)` the log's odometry laser poses.
+        solution: the `EgoMotionSolution` (millimetres, the first scan's frame).
+        noise: the odometry noise model used.
+        lattice_shape: the lattice used.
+        seconds: wall time of the run (compilation included), static.
+    """
+
+    timestamps: np.ndarray
+    poses: np.ndarray
+    odometry_poses: np.ndarray
+    solution: EgoMotionSolution
+    noise: OdometryNoise
+    lattice_shape: LatticeShape = eqx.field(static=True)
+    seconds: float = eqx.field(static=True)
+
+
+def laser_odometry(
+    log: CarmenLog,
+    *,
+    method: str = "proposed",
+    k: int = 1,
+    sensor: LaserSensor | None = None,
+    params: MatchParameters | None = None,
+    noise: OdometryNoise | None = None,
+    lattice_shape: LatticeShape | None = None,
+    chunk_size: int = 1024,
+    progress: bool = False,
+) -> LaserOdometryResult:
+    """Run paper A's estimator (or a baseline, `method`) over a whole CARMEN log.
+
+    Args:
+        log: from `jaxego.io.read_carmen`.
+        method: `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
+        k: window size.
+        sensor: default `LaserSensor(10 mm)`.
+        params: default `laser_match_parameters()`.
+        noise: default `calibrate_odometry_noise(log)`.
+        lattice_shape: default `plan_laser_lattice`.
+        chunk_size: scans per compiled chunk.
+        progress: tqdm bar.
+    """
+    if log.num_scans < 2:
+        raise ValueError(f"need at least 2 scans, got {log.num_scans}")
+    start = time.perf_counter()
+    sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
+    params = laser_match_parameters() if params is None else params
+    noise = calibrate_odometry_noise(log, sensor=sensor, params=params) if noise is None else noise
+    inc = log.odometry(scale=MM)
+    cov = np.asarray(noise.covariance(jnp.asarray(inc)))
+    if lattice_shape is None:
+        lattice_shape = plan_laser_lattice(cov, bearing_step=log.bearing_step, params=params)
+    prof = log.profiles(scale=MM)
+    dtype = prof.values.dtype
+    sol = run_egomotion(prof, jnp.asarray(inc, dtype), jnp.asarray(cov, dtype), sensor=sensor,
+                        k=k, params=params, method=method, lattice_shape=lattice_shape,
+                        timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
+                        progress=progress)  # fmt: skip
+    poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
+    origin = jnp.asarray(log.laser_poses[0])
+    poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)
+    jax.block_until_ready(sol)
+    return LaserOdometryResult(log.timestamps, poses, log.laser_poses, sol, noise,
+                               lattice_shape, time.perf_counter() - start)  # fmt: skip
+
+
+def write_trajectory_png(path: str | Path, result: LaserOdometryResult, *, title: str = "") -> None:
+    """Save a PNG of the odometry and the estimated trajectory."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(result.odometry_poses[:, 0], result.odometry_poses[:, 1], lw=0.6, color="0.6",
+            label="odometry")  # fmt: skip
+    ax.plot(result.poses[:, 0], result.poses[:, 1], lw=0.8, color="C0", label="jaxego (paper A)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
