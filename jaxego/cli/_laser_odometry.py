@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--scans", type=int, default=None, help="only the first N scans")
     p.add_argument("--chunk", type=int, default=1024, help="scans per compiled chunk")
-    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--x64", action="store_true", help="float64 (default: JAX's, float32)")
     p.add_argument("--out", type=Path, default=Path("reproduce_out/laser_odometry"))
     p.add_argument("--no-progress", action="store_true")
 
@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict:
     import jax
 
-    jax.config.update("jax_enable_x64", bool(args.x64))
+    if args.x64:  # never switch x64 off for a caller that turned it on
+        jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     from .. import data, io, trajectory

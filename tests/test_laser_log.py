@@ -1,0 +1,186 @@
+"""CARMEN reader on Intel excerpts (plain/gz/bz2, corrupt lines), the odometry-noise fit,
+sub-bin θ / refinement in the matcher, chunked runs, and the laser-odometry CLI on real data."""
+
+import bz2
+import gzip
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxego import LatticeShape, MatchParameters, data, io, run_egomotion, scan_match, trajectory
+from jaxego.cli import main
+from jaxego.pipelines import OdometryNoise
+from jaxego.pipelines._laser_odometry import _features, _irls
+
+
+@pytest.fixture(scope="module")
+def intel_lines():
+    with bz2.open(data.intel_log(), "rt") as fh:
+        return list(itertools.islice(fh, 3000))
+
+
+def _write(path, lines):
+    opener = {".gz": gzip.open, ".bz2": bz2.open}.get(path.suffix, open)
+    with opener(path, "wt") as fh:
+        fh.writelines(lines)
+    return path
+
+
+@pytest.mark.parametrize("suffix", [".clf", ".gz", ".bz2"])
+def test_reader_on_an_intel_excerpt(tmp_path, intel_lines, suffix):
+    lines = intel_lines[:400]
+    log = io.read_carmen(_write(tmp_path / f"x{suffix}", lines))
+    flaser = [ln.split() for ln in lines if ln.startswith("FLASER")]
+    # the reader puts scans in ipc-time order (the log has a few out of order), first of a
+    # duplicated timestamp wins
+    ts = np.array([float(f[188]) for f in flaser])
+    order = np.argsort(ts, kind="stable")
+    order = order[np.r_[True, np.diff(ts[order]) > 0]]
+    flaser = [flaser[i] for i in order]
+    assert log.num_scans == len(flaser) and log.num_beams == 180
+    assert log.message == "FLASER" and log.skipped_lines == len(ts) - len(order)
+    np.testing.assert_allclose(log.bearing_min, -np.pi / 2)
+    np.testing.assert_allclose(log.bearing_step, np.pi / 180)
+    raw = np.array([[float(v) for v in f[2:182]] for f in flaser])
+    np.testing.assert_array_equal(log.valid, raw < 81.0)  # 81.83 m codes "no return"
+    np.testing.assert_allclose(log.ranges[log.valid], raw[raw < 81.0])
+    np.testing.assert_allclose(log.timestamps, [float(f[188]) for f in flaser])
+    np.testing.assert_allclose(log.laser_poses, [[float(v) for v in f[182:185]] for f in flaser])
+    odom = [ln for ln in lines if ln.startswith("ODOM")]
+    assert log.odometry_poses.shape == (len(odom), 3)
+    inc = log.odometry()
+    assert inc.shape == (log.num_scans, 3) and np.all(inc[0] == 0)
+
+
+def test_reader_names_or_counts_corrupt_lines(tmp_path, intel_lines):
+    lines = list(intel_lines[:200])
+    n_scans = sum(ln.startswith("FLASER") for ln in lines)
+    i = next(j for j, ln in enumerate(lines) if ln.startswith("FLASER"))
+    lines[i] = lines[i][:200] + "\n"  # truncated scan
+    with pytest.raises(io.ParseError, match=rf"x.clf:{i + 1}: corrupt FLASER line"):
+        io.read_carmen(_write(tmp_path / "x.clf", lines))
+    log = io.read_carmen(tmp_path / "x.clf", on_error="skip")
+    assert log.skipped_lines == 1 and log.num_scans == n_scans - 1
+    bad = list(intel_lines[:200])
+    j = next(j for j, ln in enumerate(bad) if ln.startswith("FLASER") and j > i)
+    parts = bad[j].split()
+    bad[j] = " ".join(["FLASER", "179", *parts[3:]]) + "\n"  # one beam short, consistent line
+    with pytest.raises(io.ParseError, match="179 beams where the log's scans have 180"):
+        io.read_carmen(_write(tmp_path / "y.clf", bad))
+    with pytest.raises(ValueError, match="no FLASER scans"):
+        io.read_carmen(_write(tmp_path / "z.clf", ["ODOM 0 0 0 0 0 0 1.0 host 0\n"]))
+
+
+def test_robotlaser1_lines(tmp_path):
+    ranges = [1.0, 2.0, 50.0, 3.0]  # 50 m = the stored maximum range: no return
+    line = ("ROBOTLASER1 0 -1.5 3.0 1.0 50.0 0.01 0 4 " + " ".join(map(str, ranges))
+            + " 0 0.1 0.2 0.3 0.0 0.0 0.3 0 0 0 0 0 {t} host {t}\n")  # fmt: skip
+    log = io.read_carmen(_write(tmp_path / "r.log", [line.format(t=1.0), line.format(t=2.0)]))
+    assert log.message == "ROBOTLASER1" and log.num_beams == 4 and log.max_range == 50.0
+    np.testing.assert_array_equal(log.valid[0], [True, True, False, True])
+    np.testing.assert_allclose((log.bearing_min, log.bearing_step), (-1.5, 1.0))
+    np.testing.assert_allclose(log.laser_poses[0], [0.1, 0.2, 0.3])
+
+
+def test_noise_fit_recovers_simulated_parameters():
+    rng = np.random.default_rng(0)
+    inc = np.c_[rng.uniform(0, 300, 4000), rng.normal(0, 5, 4000), rng.normal(0, 0.2, 4000)]
+    truth = OdometryNoise(0.05, 4.0, 0.2, 2e-5, 0.01)
+    sd = np.sqrt(np.diagonal(np.asarray(truth.covariance(jnp.asarray(inc))), axis1=1, axis2=2))
+    res = rng.normal(size=inc.shape) * sd
+    res[:40] += 500.0  # failed matches are trimmed, not fitted
+    f_xy, f_th = _features(inc)
+    c_xy, _ = _irls(np.concatenate([f_xy, f_xy]), np.r_[res[:, 0] ** 2, res[:, 1] ** 2],
+                    np.array([0.0, 1.0]))  # fmt: skip
+    c_th, _ = _irls(f_th, res[:, 2] ** 2, np.array([0.0, 0.0, 1e-8]))
+    np.testing.assert_allclose(np.sqrt(c_xy), [0.05, 4.0], rtol=0.1)
+    np.testing.assert_allclose(np.sqrt(c_th)[[0, 2]], [0.2, 0.01], rtol=0.1)
+
+
+def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
+    """Real consecutive Intel scans: the paper pass snaps to a cell; refinement moves off it
+    toward the matcher's own fine solution, and sub-bin phases give θ off the 1° grid."""
+    log = io.read_carmen(_write(tmp_path / "x.clf", intel_lines[:600]))
+    prof, inc = log.profiles(scale=1000.0), log.odometry(scale=1000.0)
+    t = int(np.argmax(np.abs(inc[:, 2]) > 0.05))  # a turning step
+    cur = type(prof)(prof.values[t], prof.valid[t], prof.bearing_min, prof.bearing_step)
+    prev = type(prof)(prof.values[t - 1], prof.valid[t - 1], prof.bearing_min, prof.bearing_step)
+    from jaxego import LaserSensor
+
+    cov = jnp.diag(jnp.array([30.0**2, 30.0**2, np.radians(3.0) ** 2]))
+    base = dict(kappa_rule="likelihood", cell_variance=True, n_sigma=3.0)
+    kw = dict(sensor=LaserSensor(10.0), lattice_shape=LatticeShape(7, 7, 11, 2))
+    mu = jnp.asarray(inc[t])
+    plain = scan_match(cur, prev, mu, cov, params=MatchParameters(**base), **kw)
+    fine = scan_match(cur, prev, mu, cov, params=MatchParameters(
+        **base, refinement_passes=3, refinement_shape=LatticeShape(3, 3, 1, 3)), **kw)  # fmt: skip
+    assert plain.result._value == 0 and fine.result._value == 0
+    assert fine.diff.shape == (3, 3, 3)
+    # the refined covariance is far tighter than the first lattice's cell floor
+    assert float(fine.covariance[0, 0]) < 0.25 * float(plain.covariance[0, 0])
+    # and its estimate is consistent with the coarse one within the coarse uncertainty
+    d = np.asarray(fine.mean - plain.mean)
+    assert np.all(np.abs(d) <= 3 * np.sqrt(np.diag(np.asarray(plain.covariance))))
+    # θ is no longer on the prior's whole-bin grid
+    m = (float(fine.mean[2]) - float(mu[2])) / prev.bearing_step
+    assert abs(m - round(m)) > 1e-3
+
+
+def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
+    from jaxego import LaserSensor
+
+    log = io.read_carmen(_write(tmp_path / "x.clf", intel_lines[:300]))
+    n = 40
+    prof = log.profiles(scale=1000.0)
+    prof = type(prof)(prof.values[:n], prof.valid[:n], prof.bearing_min, prof.bearing_step)
+    inc = jnp.asarray(log.odometry(scale=1000.0)[:n])
+    cov = OdometryNoise().covariance(inc)
+    kw = dict(sensor=LaserSensor(10.0), k=2, lattice_shape=LatticeShape(3, 3, 9, 2),
+              params=MatchParameters(kappa_rule="likelihood", cell_variance=True, n_sigma=3.0))  # fmt: skip
+    whole = run_egomotion(prof, inc, cov, **kw)
+    chunks = run_egomotion(prof, inc, cov, chunk_size=16, **kw)  # 39 steps: 16 + 16 + 7 (padded)
+    np.testing.assert_allclose(chunks.poses, whole.poses, atol=1e-9)
+    np.testing.assert_array_equal(chunks.match_results, whole.match_results)
+
+
+@pytest.mark.slow
+def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_lines):
+    """The CLI end to end on the first ~6 minutes of the Intel log (TUM out, one line per
+    scan); the relations inside the excerpt: the estimate's rotational error is a fraction of
+    odometry's. Over these mostly short relations odometry's translation is already good
+    (≈ 15 mm); the estimate must stay within 10 % of it (the full-log figures, where drift
+    matters, are in the README)."""
+    lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
+    src = _write(tmp_path / "intel_head.clf", lines)
+    out = tmp_path / "out"
+    summary_args = ["laser-odometry", str(src), "--output", str(tmp_path / "traj.txt"),
+                    "--relations", str(data.intel_relations()), "--out", str(out),
+                    "--no-progress"]  # fmt: skip
+    assert main(summary_args) == 0
+    log = io.read_carmen(src)
+    rows = np.loadtxt(tmp_path / "traj.txt")
+    assert rows.shape == (log.num_scans, 8)
+    np.testing.assert_allclose(rows[:, 0], log.timestamps, atol=1e-6, rtol=0)
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    est = io.read_tum(tmp_path / "traj.txt")
+    rel = io.read_relations(data.intel_relations())
+    ts = log.timestamps
+    rel = rel.take(np.nonzero((rel.t1 >= ts[0]) & (rel.t2 <= ts[-1]) & (rel.t1 <= ts[-1])
+                              & (rel.t2 >= ts[0]))[0])  # fmt: skip
+    assert len(rel) >= 20
+    e_est = trajectory.relation_errors(est, rel)
+    e_odo = trajectory.relation_errors(trajectory.Trajectory.from_se2(log.laser_poses, ts), rel)
+    assert float(e_est.rotation.mean) < 0.5 * float(e_odo.rotation.mean)
+    assert float(e_est.translation.mean) < 1.1 * float(e_odo.translation.mean)
+
+
+def _lines_until(path, num_scans):
+    with bz2.open(path, "rt") as fh:
+        n = 0
+        for ln in fh:
+            n += ln.startswith("FLASER")
+            if n > num_scans:
+                return
+            yield ln
