@@ -23,6 +23,12 @@ def safe_norm(x: Float[Array, "... d"], axis: int = -1) -> Float[Array, "..."]:
     return jnp.where(is_zero, 0.0, jnp.sqrt(jnp.where(is_zero, 1.0, sq)))
 
 
+def safe_sqrt(x: Float[Array, "..."]) -> Float[Array, "..."]:
+    """Square root that is 0 with a finite (zero) gradient at and below 0 (double `where`)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
 def wrap_angle(theta: Float[Array, "..."]) -> Float[Array, "..."]:
     r"""Wrap angles to $[-\pi, \pi)$ (differentiable almost everywhere, slope 1)."""
     return jnp.mod(theta + jnp.pi, 2 * jnp.pi) - jnp.pi

@@ -9,7 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxego import LatticeShape, MatchParameters, data, io, run_egomotion, scan_match, trajectory
+from jaxego import (
+    LaserSensor,
+    LatticeShape,
+    MatchParameters,
+    data,
+    io,
+    run_egomotion,
+    scan_match,
+    trajectory,
+)
 from jaxego.cli import main
 from jaxego.pipelines import OdometryNoise
 from jaxego.pipelines._laser_odometry import _features, _irls
@@ -107,7 +116,6 @@ def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
     t = int(np.argmax(np.abs(inc[:, 2]) > 0.05))  # a turning step
     cur = type(prof)(prof.values[t], prof.valid[t], prof.bearing_min, prof.bearing_step)
     prev = type(prof)(prof.values[t - 1], prof.valid[t - 1], prof.bearing_min, prof.bearing_step)
-    from jaxego import LaserSensor
 
     cov = jnp.diag(jnp.array([30.0**2, 30.0**2, np.radians(3.0) ** 2]))
     base = dict(kappa_rule="likelihood", cell_variance=True, n_sigma=3.0)
@@ -129,8 +137,6 @@ def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
 
 
 def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
-    from jaxego import LaserSensor
-
     log = io.read_carmen(_write(tmp_path / "x.clf", intel_lines[:300]))
     n = 40
     prof = log.profiles(scale=1000.0)
@@ -148,10 +154,10 @@ def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
 @pytest.mark.slow
 def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_lines):
     """The CLI end to end on the first ~6 minutes of the Intel log (TUM out, one line per
-    scan); the relations inside the excerpt: the estimate's rotational error is a fraction of
-    odometry's. Over these mostly short relations odometry's translation is already good
-    (≈ 15 mm); the estimate must stay within 10 % of it (the full-log figures, where drift
-    matters, are in the README)."""
+    scan); the ~200 relations inside the excerpt: the estimate's rotational error is a fraction
+    of odometry's, and on the relations longer than 5 s — where odometry drift shows — so is
+    its translational error. Over all of them it stays within 10 % of odometry (measured 16.1
+    vs 15.3 mm): on the short relations it is worse (15.6 vs 12.8 mm; see the README)."""
     lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
     src = _write(tmp_path / "intel_head.clf", lines)
     out = tmp_path / "out"
@@ -173,7 +179,13 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     e_est = trajectory.relation_errors(est, rel)
     e_odo = trajectory.relation_errors(trajectory.Trajectory.from_se2(log.laser_poses, ts), rel)
     assert float(e_est.rotation.mean) < 0.5 * float(e_odo.rotation.mean)
+    # over all ~200 (mostly short) relations: not a win, a bound on a known deficit — on the
+    # relations of ≤ 5 s the estimate is worse than odometry (measured 15.6 vs 12.8 mm)
     assert float(e_est.translation.mean) < 1.1 * float(e_odo.translation.mean)
+    longer = np.asarray(e_est.matched & ~e_est.local)
+    assert longer.sum() >= 5
+    t_est, t_odo = np.asarray(e_est.translation_errors), np.asarray(e_odo.translation_errors)
+    assert t_est[longer].mean() < 0.5 * t_odo[longer].mean()  # measured 33 vs 96 mm
 
 
 def _lines_until(path, num_scans):

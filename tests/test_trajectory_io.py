@@ -153,3 +153,33 @@ def test_rpe_frames_and_association():
     assert list(i) == [0, 2, 4] and list(j) == [0, 1, 2]
     with pytest.raises(ValueError, match="no timestamps"):
         tr.associate(est, tr.Trajectory.from_se2(np.zeros((2, 3)), np.array([100.0, 101.0])))
+
+
+@needs_evo
+def test_euroc_groundtruth_reader():
+    traj = io.read_euroc_groundtruth(EVO / "V102_groundtruth.csv")
+    lines = (EVO / "V102_groundtruth.csv").read_text().splitlines()
+    first = np.array([float(v) for v in lines[1].split(",")])
+    assert len(traj) == len(lines) - 1
+    np.testing.assert_allclose(traj.timestamps[0], first[0] * 1e-9, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(traj.positions[0], first[1:4])
+    np.testing.assert_allclose(traj.quaternions[0], first[4:8] / np.linalg.norm(first[4:8]),
+                               atol=1e-12)  # wxyz on disk, as inside  # fmt: skip
+
+
+def test_metrics_refuse_bad_input():
+    ok = tr.Trajectory.from_se2(np.zeros((4, 3)), np.arange(4.0))
+    bad = tr.Trajectory.from_se2(np.array([[0, 0, 0], [np.nan, 0, 0], [0, 0, 0], [0, 0, 0.0]]),
+                                 np.arange(4.0))  # fmt: skip
+    with pytest.raises(ValueError, match=r"estimate.positions contains NaN or inf \(pose 1\)"):
+        tr.ate(bad, ok)
+    with pytest.raises(ValueError, match="relations must be"):
+        tr.relation_errors(ok, object())
+    with pytest.raises(ValueError, match="at least 2 poses"):
+        tr.relation_errors(ok.take(np.array([0])), io.Relations(np.zeros(1), np.ones(1), np.zeros((1, 3)),
+                                                      np.zeros((1, 3))))  # fmt: skip
+
+
+def test_error_statistics_gradient_is_finite_at_zero_error():
+    g = jax.grad(lambda e: tr.error_statistics(e).rmse + tr.error_statistics(e).std)(jnp.zeros(5))
+    assert np.all(np.isfinite(g))

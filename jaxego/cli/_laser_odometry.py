@@ -14,7 +14,7 @@ METHODS = ("proposed", "without_kalman", "without_uncertainty")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", type=Path, default=None,
-                   help="CARMEN log (.clf/.log, optionally .gz/.bz2); default: the Intel log")  # fmt: skip
+                   help="CARMEN log (.clf/.log, .gz/.bz2); default: the Intel log")  # fmt: skip
     p.add_argument("--output", type=Path, default=None, help="TUM trajectory (default OUT/…)")
     p.add_argument("--relations", type=Path, default=None, help="Kümmerle relations file")
     p.add_argument("--k", type=int, default=1, help="window size (k + 1 matches per scan)")
@@ -49,14 +49,16 @@ def run(args: argparse.Namespace) -> dict:
           f"max range {log.max_range:.2f} m")  # fmt: skip
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk,
                          progress=not args.no_progress)  # fmt: skip
-    print(f"{args.method}: {res.seconds:.1f} s with compilation "
-          f"({1e3 * res.seconds / log.num_scans:.2f} ms/scan), lattice {res.lattice_shape}")  # fmt: skip
+    per_scan = 1e3 * res.seconds / log.num_scans
+    print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
+          f"lattice {res.lattice_shape}")  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     traj = trajectory.Trajectory.from_se2(res.poses, res.timestamps)
     output = args.output or out / "trajectory.txt"
     io.write_tum(output, traj)
-    write_trajectory_png(out / "trajectory.png", res, title=f"{Path(log_path).name}: {args.method}")
+    png = out / "trajectory.png"
+    write_trajectory_png(png, res, title=f"{Path(log_path).name}: {args.method}")
     print(f"wrote {output} and {out / 'trajectory.png'}")
     summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
                "seconds": res.seconds,

@@ -187,7 +187,6 @@ def _run_chunked(carry, xs, config, chunk_size, progress):
     scans, whose outputs are dropped).
     """
     n = xs[0].shape[0]
-    config = dict(config)
     outs = []
     bar = None
     if progress:
@@ -272,7 +271,7 @@ def run_egomotion(
 
     Raises:
         ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
-            timestamps.
+            timestamps, a chunk_size that is not a positive int.
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
             symmetric PSD (value checks, `eqx.error_if`).
     """
@@ -291,6 +290,8 @@ def run_egomotion(
             f"odometry must be ({t_scans}, 3) and odometry_cov ({t_scans}, 3, 3), got "
             f"{odometry.shape} and {odometry_cov.shape}"
         )
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     if timestamps is not None:
         ts = np.asarray(timestamps, np.float64)
         if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):

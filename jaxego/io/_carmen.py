@@ -50,7 +50,8 @@ class CarmenLog(eqx.Module):
         bearing_min, bearing_step: the beams' angles (rad), static.
         max_range: the maximum range used to flag missing readings (m), static.
         message: `"FLASER"` or `"ROBOTLASER1"`, static.
-        skipped_lines: static, number of corrupt lines skipped (`on_error="skip"`).
+        skipped_lines: static, corrupt lines skipped (`on_error="skip"`) plus scans dropped
+            for repeating an earlier scan's timestamp (scans are put in ipc-time order).
         params: static, the `PARAM` lines as `((name, value), …)`.
     """
 
@@ -177,7 +178,7 @@ def read_carmen(
                     scans[kind].append((number, line, _parse_robotlaser(f)))
                 elif kind == "ODOM":
                     if len(f) < 8:
-                        raise ValueError(f"ODOM needs 10 fields, found {len(f)}")
+                        raise ValueError(f"ODOM needs at least 8 fields, found {len(f)}")
                     odom.append([float(f[7]), float(f[1]), float(f[2]), float(f[3])])
                 elif kind == "PARAM" and len(f) >= 3:
                     params.append((f[1], f[2]))

@@ -20,6 +20,7 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   lattice cells.
 """
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -115,9 +116,8 @@ def calibrate_odometry_noise(
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
     # the broad calibration lattice needs more refinement to resolve millimetres
-    fields = {f: getattr(params, f) for f in params.__dataclass_fields__}
-    params = MatchParameters(**{**fields, "refinement_passes": 3,
-                                "refinement_shape": LatticeShape(3, 3, 1, 3)})  # fmt: skip
+    params = dataclasses.replace(params, refinement_passes=3,
+                                 refinement_shape=LatticeShape(3, 3, 1, 3))  # fmt: skip
     inc = log.odometry(scale=MM)
     d = np.hypot(inc[:, 0], inc[:, 1])
     moving = np.nonzero((np.arange(len(d)) > 0) & ((d > 1.0) | (np.abs(inc[:, 2]) > 1e-3)))[0]
@@ -139,15 +139,20 @@ def calibrate_odometry_noise(
                          throw=False)  # fmt: skip
         return res.mean, res.result._value
 
-    batch = jax.vmap(match)
+    batch, size = jax.vmap(match), 64
+    # pad to whole batches (repeating the last pair) so that one compiled batch serves all
+    pad = -len(idx) % size
+    j_all = np.r_[idx, np.full(pad, idx[-1])]
+    c_all = np.concatenate([cov, np.repeat(cov[-1:], pad, axis=0)])
     means, codes = [], []
-    for lo in range(0, len(idx), 64):
-        j = idx[lo : lo + 64]
+    for lo in range(0, len(j_all), size):
+        j = j_all[lo : lo + size]
         m, code = batch(prof.values[j], prof.valid[j], prof.values[j - 1], prof.valid[j - 1],
-                        jnp.asarray(inc[j], dtype), jnp.asarray(cov[lo : lo + 64], dtype))  # fmt: skip
+                        jnp.asarray(inc[j], dtype), jnp.asarray(c_all[lo : lo + size], dtype))  # fmt: skip
         means.append(np.asarray(m))
         codes.append(np.asarray(code))
-    means, codes = np.concatenate(means), np.concatenate(codes)
+    means = np.concatenate(means)[: len(idx)]
+    codes = np.concatenate(codes)[: len(idx)]
     ok = codes == 0
     res = np.array(se2_between(jnp.asarray(means[ok]), jnp.asarray(inc[idx][ok])))
     res[:, 2] = np.mod(res[:, 2] + np.pi, 2 * np.pi) - np.pi
@@ -183,7 +188,8 @@ class LaserOdometryResult(eqx.Module):
         solution: the `EgoMotionSolution` (millimetres, the first scan's frame).
         noise: the odometry noise model used.
         lattice_shape: the lattice used.
-        seconds: wall time of the run (compilation included), static.
+        seconds: wall time of `laser_odometry` (compilation, and the noise calibration when
+            it ran, included), static.
     """
 
     timestamps: np.ndarray
@@ -239,7 +245,6 @@ def laser_odometry(
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)
-    jax.block_until_ready(sol)
     return LaserOdometryResult(log.timestamps, poses, log.laser_poses, sol, noise,
                                lattice_shape, time.perf_counter() - start)  # fmt: skip
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._lattice import LatticeShape, lattice_positions
+from ._lattice import LatticeShape, lattice_phase_offsets, lattice_positions
 from ._match import MatchResult, diff_sums, finish_match, prepare
 from ._parameters import MatchParameters
 from ._response import lattice_floor
@@ -100,7 +100,7 @@ def _summed_diff(
             params=params,
             chunk_size=chunk,
             cell_covariance=cell_cov(pose) if params.cell_variance else None,
-            phase_offsets=jnp.asarray(lattice_shape.phase_offsets(), dtype) * current.bearing_step,
+            phase_offsets=lattice_phase_offsets(lattice, lattice_shape),
         )
 
     sums, counts = jax.vmap(per_scan)(previous.values, previous.valid, previous_poses)

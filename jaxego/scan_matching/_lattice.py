@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._numerics import safe_sqrt
+
 #: default upper bound on the number of lattice cells (n_u · n_v · n_θ) `plan_lattice` allows
 MAX_LATTICE_CELLS = 2_000_000
 
@@ -194,9 +196,10 @@ def _principal_axes(cov_xy: Float[Array, "2 2"]) -> tuple[Float[Array, "2"], Flo
     return eigvals, axes
 
 
-def _safe_sqrt(x: Float[Array, "..."]) -> Float[Array, "..."]:
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+def lattice_phase_offsets(lattice: Lattice, shape: LatticeShape) -> Float[Array, " theta_phases"]:
+    """The sub-bin orientation offsets (rad) of one whole-bin shift: the centre row of
+    `lattice.theta_offsets` viewed as `(n_theta, theta_phases)` — one predicted view each."""
+    return lattice.theta_offsets.reshape(shape.n_theta, shape.theta_phases)[shape.n_theta // 2]
 
 
 def lattice_positions(
@@ -235,7 +238,7 @@ def lattice_positions(
     eigvals, axes = _principal_axes(prior_cov[:2, :2])
     counts = jnp.asarray([shape.n_u, shape.n_v], dtype=dtype)
     if rule == "scaled":
-        raw = 2 * n_sigma * _safe_sqrt(eigvals) / counts
+        raw = 2 * n_sigma * safe_sqrt(eigvals) / counts
     else:
         raw = jnp.broadcast_to(spacing, (2,)).astype(dtype)
     floor = 1e-3 * spacing
@@ -249,7 +252,7 @@ def lattice_positions(
         if shape.n_theta != 1:
             raise ValueError(f"a θ-scaled lattice needs n_theta == 1, got {shape.n_theta}")
         p = shape.theta_phases
-        raw = 2 * n_sigma * _safe_sqrt(prior_cov[2, 2]) / p
+        raw = 2 * n_sigma * safe_sqrt(prior_cov[2, 2]) / p
         h = jnp.sqrt(raw**2 + (1e-3 * bearing_step) ** 2)
         offsets = (jnp.arange(p, dtype=dtype) - (p - 1) / 2) * h
     else:

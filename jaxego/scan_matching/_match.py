@@ -16,7 +16,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._numerics import is_psd3
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._lattice import Lattice, LatticeShape, lattice_positions
+from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
 from ._parameters import MatchParameters
 from ._predicted_view import predicted_view
 from ._response import (
@@ -443,7 +443,6 @@ def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled
         rule=params.lattice_rule,
         theta_scaled=theta_scaled,
     )
-    phases = lattice.theta_offsets.reshape(lattice_shape.n_theta, -1)[lattice_shape.n_theta // 2]
     sums, counts = diff_sums(
         current,
         previous,
@@ -454,7 +453,7 @@ def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled
         params=params,
         chunk_size=chunk,
         cell_covariance=lattice_floor(lattice) if params.cell_variance else None,
-        phase_offsets=phases,
+        phase_offsets=lattice_phase_offsets(lattice, lattice_shape),
     )
     shape = tuple(lattice_shape)
     diff = (sums / jnp.maximum(counts, 1).astype(sums.dtype)).reshape(shape)

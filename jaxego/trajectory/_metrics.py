@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .._numerics import safe_norm
+from .._numerics import safe_norm, safe_sqrt
 from ..geometry import from_euler, rotation_angle
 from ._trajectory import Trajectory, associate
 
@@ -65,10 +65,10 @@ def error_statistics(
     big = jnp.finfo(e.dtype).max
     empty = n == 0
     return ErrorStatistics(
-        rmse=jnp.sqrt(sse / nf),
+        rmse=safe_sqrt(sse / nf),
         mean=mean,
         median=median,
-        std=jnp.sqrt(var + 0.0),
+        std=safe_sqrt(var),
         min=jnp.where(empty, 0.0, jnp.min(jnp.where(m, e, big))),
         max=jnp.where(empty, 0.0, jnp.max(jnp.where(m, e, -big))),
         sse=sse,
@@ -138,12 +138,21 @@ def absolute_errors(
 def _pair(estimate: Trajectory, reference: Trajectory, max_difference: float):
     if not isinstance(estimate, Trajectory) or not isinstance(reference, Trajectory):
         raise ValueError("estimate and reference must be jaxego.trajectory.Trajectory")
+    _check_finite(estimate, "estimate")
+    _check_finite(reference, "reference")
     if len(estimate) == len(reference) and np.allclose(
         np.asarray(estimate.timestamps), np.asarray(reference.timestamps), atol=max_difference
     ):
         idx = np.arange(len(estimate))
         return idx, idx
     return associate(estimate, reference, max_difference=max_difference)
+
+
+def _check_finite(traj: Trajectory, name: str) -> None:
+    for field in ("positions", "quaternions"):
+        a = np.asarray(getattr(traj, field))
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}.{field} contains NaN or inf (pose {np.argwhere(~np.isfinite(a))[0, 0]})")
 
 
 def ate(
@@ -298,6 +307,16 @@ def relation_errors(
         max_difference: tolerance (s) to find a relation's timestamps in the trajectory.
         local_max_dt: relations with `t2 - t1` at most this (s) count as local.
     """
+    if not isinstance(trajectory, Trajectory) or len(trajectory) < 2:
+        raise ValueError("trajectory must be a jaxego.trajectory.Trajectory of at least 2 poses")
+    try:
+        n = len(relations.t1)
+        shapes = tuple(np.shape(getattr(relations, f)) for f in ("t1", "t2", "translations", "rpy"))
+    except AttributeError:
+        raise ValueError(f"relations must be a jaxego.io.Relations, got {type(relations)}") from None
+    if shapes != ((n,), (n,), (n, 3), (n, 3)):
+        raise ValueError(f"relations need t1, t2 (R,) and translations, rpy (R, 3); got {shapes}")
+    _check_finite(trajectory, "trajectory")
     ts = np.asarray(trajectory.timestamps, np.float64)
     order = np.argsort(ts)
 
