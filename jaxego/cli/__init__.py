@@ -9,7 +9,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import _egomotion, _laser_odometry, _registration, _scan_match
+from . import (
+    _egomotion,
+    _laser_odometry,
+    _registration,
+    _scan_match,
+    _stereo_lab,
+    _stereo_odometry,
+)
 
 #: name -> (module with add_arguments/run, help text)
 COMMANDS = {
@@ -17,6 +24,8 @@ COMMANDS = {
     "scan-match-study": (_scan_match, "paper A's scan matcher: accuracy and NEES in two worlds"),
     "egomotion-study": (_egomotion, "paper A's corridor experiment (Fig. 11) and Table I"),
     "laser-odometry": (_laser_odometry, "paper A on a CARMEN laser log (default: Intel lab)"),
+    "stereo-odometry": (_stereo_odometry, "paper B on a stereo image folder (EuRoC or rectified)"),
+    "stereo-lab-study": (_stereo_lab, "paper B's lab test (Table 2) on rendered stereo sequences"),
 }
 #: sub-commands that `jaxego reproduce` runs, with extra CLI arguments for a quick run
 REPRODUCTIONS = {
@@ -24,6 +33,7 @@ REPRODUCTIONS = {
     "scan-match-study": ["--trials", "40", "--calibration", "40"],
     "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8"],
     "laser-odometry": ["--scans", "600"],
+    "stereo-lab-study": ["--steps", "10", "--frames", "8"],
 }
 
 

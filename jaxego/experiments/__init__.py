@@ -37,3 +37,10 @@ from ._egomotion_study import (
     table_one as table_one,
     table_one_markdown as table_one_markdown,
 )
+from ._stereo_lab import (
+    PAPER_B_TABLE_2 as PAPER_B_TABLE_2,
+    LabCase as LabCase,
+    lab_case as lab_case,
+    lab_table_markdown as lab_table_markdown,
+    lab_table_rows as lab_table_rows,
+)

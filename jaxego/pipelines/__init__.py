@@ -1,4 +1,4 @@
-"""Pipelines on real data: laser-log odometry (paper A)."""
+"""Pipelines on real data: laser-log odometry (paper A), stereo image odometry (paper B)."""
 
 from ._laser_odometry import (
     LASER_SIGMA_MM as LASER_SIGMA_MM,
@@ -9,4 +9,13 @@ from ._laser_odometry import (
     laser_odometry as laser_odometry,
     plan_laser_lattice as plan_laser_lattice,
     write_trajectory_png as write_trajectory_png,
+)
+from ._stereo_odometry import (
+    Drift as Drift,
+    StereoRun as StereoRun,
+    end_to_end_drift as end_to_end_drift,
+    pooled_pixel_variance as pooled_pixel_variance,
+    run_stereo_sequence as run_stereo_sequence,
+    sequence_features as sequence_features,
+    to_body_frame as to_body_frame,
 )

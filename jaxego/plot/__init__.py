@@ -6,3 +6,7 @@ from ._scan_matching import (
     plot_scan_match as plot_scan_match,
 )
 from ._egomotion import plot_corridor_experiment as plot_corridor_experiment
+from ._stereo import (
+    plot_lab_case as plot_lab_case,
+    plot_stereo_trajectories as plot_stereo_trajectories,
+)

@@ -167,7 +167,10 @@ def finalize(
     if cost is None:
         cost = objective_cost(objective, problem, aux, rotation, translation)
     residual = rms_residual(problem, rotation, translation)
-    unsolved = (result != RESULTS.successful) & (result != RESULTS.max_steps_reached)
+    # an iteration cap (linear or nonlinear: optimistix reports the latter) keeps the last
+    # iterate — a usable estimate, flagged — every other failure falls back to the identity
+    capped = (result == RESULTS.max_steps_reached) | (result == RESULTS.nonlinear_max_steps_reached)
+    unsolved = (result != RESULTS.successful) & ~capped
     eye3 = jnp.eye(3, dtype=dtype)
     rotation = jnp.where(unsolved, eye3, rotation)
     translation = jnp.where(unsolved, 0.0, translation)

@@ -2,6 +2,20 @@
 scenes (paper B).
 """
 
+from ._planar_stereo import (
+    LAB_RADIUS_MM as LAB_RADIUS_MM,
+    LAB_ROOM_OUTLINE_MM as LAB_ROOM_OUTLINE_MM,
+    RenderedFrame as RenderedFrame,
+    RenderedSequence as RenderedSequence,
+    TexturedPlane as TexturedPlane,
+    default_textures as default_textures,
+    image_overlap as image_overlap,
+    lab_circle_poses as lab_circle_poses,
+    lab_room as lab_room,
+    render_lab_sequence as render_lab_sequence,
+    render_stereo_pair as render_stereo_pair,
+    render_view as render_view,
+)
 from ._robot import (
     DifferentialDrive as DifferentialDrive,
     Odometry as Odometry,

@@ -1,0 +1,27 @@
+"""Paper B on real images: SIFT stereo front end, RANSAC and ICP on 3D points, stereo odometry."""
+
+from ._features import (
+    FeatureParameters as FeatureParameters,
+    StereoFeatures as StereoFeatures,
+    detect_sift as detect_sift,
+    estimate_pixel_variance as estimate_pixel_variance,
+    match_features as match_features,
+    ratio_matches as ratio_matches,
+    stereo_features as stereo_features,
+)
+from ._icp import IcpResult as IcpResult, icp as icp
+from ._odometry import (
+    StepParameters as StepParameters,
+    StereoOdometryResult as StereoOdometryResult,
+    StereoStep as StereoStep,
+    frame_features as frame_features,
+    stereo_odometry as stereo_odometry,
+    stereo_step as stereo_step,
+)
+from ._ransac import (
+    CHI2_3DOF_999 as CHI2_3DOF_999,
+    RansacResult as RansacResult,
+    mahalanobis_distances as mahalanobis_distances,
+    ransac_rigid as ransac_rigid,
+    weighted_horn as weighted_horn,
+)

@@ -1,0 +1,343 @@
+r"""Stereo visual odometry by frame-to-frame registration (paper B §V, end to end).
+
+Per frame: stereo features of the rectified pair (`stereo_features`), temporal matches with the
+previous frame (`match_features`), then one compiled step (`stereo_step`): triangulate both
+frames with the stereo error model (first-order covariances), RANSAC on the 3D
+correspondences, and registration of the inliers with the chosen objective — or, when fewer
+than `min_matches` inliers remain, ICP on the two stereo clouds followed by the same
+registration on ICP's pairs (paper B: "if the number of matched SIFT features is less than 10,
+we should use the Iterative Closest Point algorithm directly on the 3D points").
+
+The registration gives $M_t = R M_{t-1} + T$ (points of frame $t-1$ into frame $t$), so the
+camera pose composes on SE(3) as $P_t = P_{t-1}\,[R\,|\,T]^{-1}$ (paper B's eq. 16 written
+properly). Features are padded to a static `capacity` so that one compiled step serves the whole
+sequence.
+"""
+
+from collections.abc import Iterable
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .._results import RESULTS
+from ..registration import register
+from ..sensors import StereoCamera
+from ..trajectory import Trajectory
+from ._features import FeatureParameters, StereoFeatures, match_features, stereo_features
+from ._icp import icp
+from ._ransac import CHI2_3DOF_999, ransac_rigid
+
+
+class StepParameters(eqx.Module):
+    r"""Settings of the compiled registration step (unit: that of the camera baseline).
+
+    Attributes:
+        pixel_variance: variance of each pixel coordinate of a stereo feature, px².
+        min_depth, max_depth: depth range of usable points (paper B's lab test: ≤ 4 m).
+        ransac_threshold: inlier gate on $v^T S^{-1} v$ (χ², 3 dof).
+        icp_max_distance: largest ICP pair distance.
+        num_hypotheses, ransac_refits, icp_iterations: static sizes.
+        min_matches: fewer RANSAC inliers than this ⇒ ICP (paper B: 10).
+    """
+
+    pixel_variance: float | Float[Array, ""] = 0.5
+    min_depth: float | Float[Array, ""] = 300.0
+    max_depth: float | Float[Array, ""] = 6000.0
+    ransac_threshold: float | Float[Array, ""] = CHI2_3DOF_999
+    icp_max_distance: float | Float[Array, ""] = 150.0
+    num_hypotheses: int = eqx.field(static=True, default=256)
+    ransac_refits: int = eqx.field(static=True, default=2)
+    icp_iterations: int = eqx.field(static=True, default=30)
+    min_matches: int = eqx.field(static=True, default=10)
+
+
+class StereoStep(eqx.Module):
+    r"""One frame-to-frame motion estimate (fields gain a leading axis when stacked).
+
+    Attributes:
+        rotation, translation: $M_t = R M_{t-1} + T$.
+        covariance: `(6, 6)` covariance of the registration, $(\delta\omega, \delta T)$.
+        num_matches: valid temporal matches entering RANSAC.
+        num_inliers: RANSAC inliers (or accepted ICP pairs when `used_icp`).
+        used_icp: the ICP fallback ran.
+        residual: RMS registration residual.
+        result: the registration's `RESULTS` code.
+    """
+
+    rotation: Float[Array, "3 3"]
+    translation: Float[Array, "3"]
+    covariance: Float[Array, "6 6"]
+    num_matches: Int[Array, ""]
+    num_inliers: Int[Array, ""]
+    used_icp: Bool[Array, ""]
+    residual: Float[Array, ""]
+    result: RESULTS
+
+
+def _usable(camera, pixels, mask, params):
+    points, cov = camera.triangulate(pixels, params.pixel_variance)
+    ok = mask & camera.valid_disparity(pixels)
+    ok &= (points[:, 2] >= params.min_depth) & (points[:, 2] <= params.max_depth)
+    return points, cov, ok
+
+
+def stereo_step(
+    camera: StereoCamera,
+    matched_previous: Float[Array, "n 3"],
+    matched_current: Float[Array, "n 3"],
+    match_mask: Bool[Array, " n"],
+    cloud_previous: Float[Array, "n 3"],
+    cloud_previous_mask: Bool[Array, " n"],
+    cloud_current: Float[Array, "n 3"],
+    cloud_current_mask: Bool[Array, " n"],
+    key: PRNGKeyArray,
+    params: StepParameters = StepParameters(),
+    *,
+    objective: str = "ml",
+    solver: str = "auto",
+) -> StereoStep:
+    r"""Motion between two stereo frames from matched pixel triples (pure; jit/vmap).
+
+    Args:
+        camera: the rectified `StereoCamera`.
+        matched_previous, matched_current: `(n, 3)` matched pixel triples $(u_l, v, u_r)$ at
+            $t-1$ and $t$ (padded to `n`, static).
+        match_mask: `(n,)` valid matches.
+        cloud_previous, cloud_current: `(n, 3)` all stereo features of each frame (for ICP).
+        cloud_previous_mask, cloud_current_mask: their valid entries.
+        key: PRNG key of RANSAC.
+        params: `StepParameters`.
+        objective: `"ml"`, `"mahalanobis"` or `"euclidean"` (static).
+        solver: registration solver (static; see `jaxego.register`).
+
+    Returns:
+        `StereoStep` (finite values and a non-successful `result` when nothing can be estimated).
+    """
+    src, src_cov, ok_src = _usable(camera, matched_previous, match_mask, params)
+    dst, dst_cov, ok_dst = _usable(camera, matched_current, match_mask, params)
+    matched = ok_src & ok_dst
+    ransac = ransac_rigid(
+        src,
+        dst,
+        src_cov,
+        dst_cov,
+        matched,
+        key,
+        num_hypotheses=params.num_hypotheses,
+        threshold=params.ransac_threshold,
+        refits=params.ransac_refits,
+    )
+    use_icp = ransac.num_inliers < params.min_matches
+
+    def from_ransac():
+        return src, src_cov, dst, dst_cov, ransac.inliers
+
+    def from_icp():  # paper B: too few matches ⇒ ICP on the two stereo clouds
+        cloud_p, cloud_p_cov, ok_p = _usable(camera, cloud_previous, cloud_previous_mask, params)
+        cloud_c, cloud_c_cov, ok_c = _usable(camera, cloud_current, cloud_current_mask, params)
+        start_ok = ransac.num_inliers >= 3
+        fallback = icp(
+            cloud_p,
+            cloud_c,
+            ok_p,
+            ok_c,
+            jnp.where(start_ok, ransac.rotation, jnp.eye(3, dtype=src.dtype)),
+            jnp.where(start_ok, ransac.translation, 0.0),
+            max_distance=params.icp_max_distance,
+            num_iterations=params.icp_iterations,
+        )
+        j = fallback.correspondence
+        return cloud_p, cloud_p_cov, cloud_c[j], cloud_c_cov[j], fallback.pairs
+
+    reg_src, reg_src_cov, reg_dst, reg_dst_cov, reg_mask = jax.lax.cond(
+        use_icp, from_icp, from_ransac
+    )
+    sol = register(
+        reg_src,
+        reg_dst,
+        reg_src_cov,
+        reg_dst_cov,
+        objective=objective,
+        solver=solver,
+        mask=reg_mask,
+        throw=False,
+    )
+    return StereoStep(
+        rotation=sol.rotation,
+        translation=sol.translation,
+        covariance=sol.covariance,
+        num_matches=jnp.sum(matched),
+        num_inliers=jnp.sum(reg_mask),
+        used_icp=use_icp,
+        residual=sol.residual,
+        result=sol.result,
+    )
+
+
+_stereo_step_jit = eqx.filter_jit(stereo_step)
+
+
+class StereoOdometryResult(NamedTuple):
+    """A stereo odometry run.
+
+    Attributes:
+        trajectory: poses of the (rectified) left camera, first frame = identity, in metres
+            (`Trajectory`; the camera's length unit times `metres_per_unit`).
+        steps: stacked `StereoStep` of the `N - 1` frame pairs (camera's length unit).
+        num_keypoints: `(N,)` SIFT keypoints in each left image.
+        num_stereo: `(N,)` stereo features (left keypoints with a right match).
+        num_temporal: `(N - 1,)` temporal matches before depth gating and RANSAC.
+    """
+
+    trajectory: Trajectory
+    steps: StereoStep
+    num_keypoints: np.ndarray
+    num_stereo: np.ndarray
+    num_temporal: np.ndarray
+
+
+def _pad(pixels: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray]:
+    out = np.zeros((capacity, 3))
+    # padding: a harmless triple with positive disparity (masked out anyway)
+    out[:, 0], out[:, 2] = 1.0, 0.0
+    k = min(len(pixels), capacity)
+    out[:k] = pixels[:k]
+    mask = np.zeros(capacity, bool)
+    mask[:k] = True
+    return out, mask
+
+
+def _motion_matrix(rotation, translation) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(rotation, np.float64)
+    m[:3, 3] = np.asarray(translation, np.float64)
+    return m
+
+
+def frame_features(
+    frames: Iterable[tuple[np.ndarray, np.ndarray]],
+    *,
+    disparity_offset: float = 0.0,
+    feature_params: FeatureParameters = FeatureParameters(),
+    capacity: int = 1024,
+    progress: bool = False,
+) -> list[StereoFeatures]:
+    """Stereo features of every frame (host-side), $u_r$ corrected by `disparity_offset`.
+
+    At most `capacity` features per frame are kept (the static padding of `stereo_step`).
+    """
+    iterator = iter(frames)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = iter(tqdm(iterator, desc="stereo features", unit="frame"))
+    out = []
+    for left, right in iterator:
+        feats = stereo_features(left, right, feature_params)
+        pixels = feats.pixels.copy()
+        pixels[:, 2] -= disparity_offset
+        out.append(feats._replace(pixels=pixels).take(slice(0, capacity)))
+    return out
+
+
+def stereo_odometry(
+    frames: Iterable[tuple[np.ndarray, np.ndarray]] | list[StereoFeatures],
+    camera: StereoCamera,
+    *,
+    objective: str = "ml",
+    solver: str = "auto",
+    timestamps: np.ndarray | None = None,
+    disparity_offset: float = 0.0,
+    feature_params: FeatureParameters = FeatureParameters(),
+    step_params: StepParameters = StepParameters(),
+    capacity: int = 1024,
+    metres_per_unit: float = 1e-3,
+    key: PRNGKeyArray | None = None,
+    progress: bool = False,
+) -> StereoOdometryResult:
+    """Run the stereo front end and frame-to-frame registration over a sequence.
+
+    Args:
+        frames: iterable of rectified `(left, right)` image pairs, or the list of
+            `StereoFeatures` that `frame_features` made of them (to share the front end
+            between objectives).
+        camera: the rectified `StereoCamera` (length unit of its baseline, mm in presets).
+        objective: `"ml"`, `"mahalanobis"` or `"euclidean"`.
+        solver: registration solver (see `jaxego.register`).
+        timestamps: `(N,)` seconds (default `0, 1, …`).
+        disparity_offset: right minus left principal point, px (Middlebury's `doffs`; 0 for
+            OpenCV-rectified pairs); subtracted from $u_r$ before triangulation.
+        feature_params, step_params: front end and step settings.
+        capacity: static padding of features per frame (extra features are dropped).
+        metres_per_unit: scale from the camera's unit to the trajectory's metres.
+        key: PRNG key for RANSAC (default `PRNGKey(0)`).
+        progress: show a tqdm progress bar.
+
+    Returns:
+        `StereoOdometryResult`.
+    """
+    if objective not in ("ml", "mahalanobis", "euclidean"):
+        raise ValueError(f"objective must be 'ml', 'mahalanobis' or 'euclidean'; got {objective!r}")
+    if isinstance(frames, list) and frames and isinstance(frames[0], StereoFeatures):
+        features = frames
+    else:
+        features = frame_features(
+            frames,
+            disparity_offset=disparity_offset,
+            feature_params=feature_params,
+            capacity=capacity,
+            progress=progress,
+        )
+    n = len(features)
+    if n < 2:
+        raise ValueError(f"stereo odometry needs at least two frames; got {n}")
+    if max(len(f.pixels) for f in features) > capacity:
+        raise ValueError(f"a frame has more than capacity={capacity} features")
+    key = jax.random.PRNGKey(0) if key is None else key
+    dtype = jnp.asarray(camera.focal_px).dtype
+    as_j = lambda a: jnp.asarray(a, dtype)
+    poses = [np.eye(4)]
+    steps, temporal = [], []
+    for previous, feats in zip(features[:-1], features[1:]):
+        i_prev, i_cur = match_features(previous, feats, feature_params)
+        temporal.append(len(i_prev))
+        mp, mm = _pad(previous.pixels[i_prev], capacity)
+        mc, _ = _pad(feats.pixels[i_cur], capacity)
+        cp, cpm = _pad(previous.pixels, capacity)
+        cc, ccm = _pad(feats.pixels, capacity)
+        key, sub = jax.random.split(key)
+        step = _stereo_step_jit(
+            camera,
+            as_j(mp),
+            as_j(mc),
+            jnp.asarray(mm),
+            as_j(cp),
+            jnp.asarray(cpm),
+            as_j(cc),
+            jnp.asarray(ccm),
+            sub,
+            step_params,
+            objective=objective,
+            solver=solver,
+        )
+        steps.append(step)
+        motion = _motion_matrix(step.rotation, step.translation)
+        poses.append(poses[-1] @ np.linalg.inv(motion))
+    mats = np.stack(poses)
+    mats[:, :3, 3] *= metres_per_unit
+    stamps = np.arange(n, dtype=np.float64) if timestamps is None else np.asarray(timestamps)
+    if stamps.shape != (n,):
+        raise ValueError(f"timestamps must have shape ({n},); got {stamps.shape}")
+    trajectory = Trajectory.from_matrices(jnp.asarray(mats, dtype), stamps)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *steps)
+    return StereoOdometryResult(
+        trajectory,
+        stacked,
+        np.array([f.num_keypoints for f in features]),
+        np.array([len(f.pixels) for f in features]),
+        np.array(temporal),
+    )
