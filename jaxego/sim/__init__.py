@@ -15,6 +15,7 @@ from ._planar_stereo import (
     render_lab_sequence as render_lab_sequence,
     render_stereo_pair as render_stereo_pair,
     render_view as render_view,
+    write_rendered_sequence as write_rendered_sequence,
 )
 from ._robot import (
     DifferentialDrive as DifferentialDrive,

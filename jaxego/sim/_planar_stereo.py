@@ -232,15 +232,26 @@ def lab_room(
     *,
     outline: np.ndarray | None = None,
     height: float = 2500.0,
+    camera_height: float = 500.0,
+    floor_texture: np.ndarray | None = None,
 ) -> list[TexturedPlane]:
-    """Textured vertical walls along a closed polygon around the lab circle's axis (mm).
+    """Textured vertical walls along a closed polygon around the lab circle's axis, and a
+    textured floor (mm).
+
+    The floor matters beyond realism: with vertical walls alone the vertical translation is
+    unobservable for the ICP fallback's plane distances.
 
     Args:
         textures: one grey image per wall (default `default_textures()`), each stretched over
             its wall's full width and height.
         outline: `(n, 2)` wall corners `(x, z)` in order (default `LAB_ROOM_OUTLINE_MM`); wall
             `i` runs from corner `i` to corner `i + 1`.
-        height: wall height, centred on the camera height (y = 0).
+        height: wall height, from the floor up.
+        camera_height: height of the camera above the floor (the floor is the plane
+            `y = camera_height`; y points down).
+        floor_texture: grey image stretched over the outline's bounding square (default: the
+            first wall texture turned by 90°; a repeat of a wall's content, which the ratio
+            tests reject where both are in view).
     """
     outline = LAB_ROOM_OUTLINE_MM if outline is None else np.asarray(outline, np.float64)
     textures = default_textures() if textures is None else textures
@@ -251,13 +262,26 @@ def lab_room(
             f"lab_room needs one texture per wall ({len(outline)}); got {len(textures)}"
         )
     planes = []
+    top = camera_height - height
     for i, tex in enumerate(textures):
         tex = np.asarray(tex, np.uint8)
         th, tw = tex.shape
         a, b = outline[i], outline[(i + 1) % len(outline)]
-        start = np.array([a[0], -height / 2, a[1]])
+        start = np.array([a[0], top, a[1]])
         along = np.array([b[0] - a[0], 0.0, b[1] - a[1]])
         planes.append(TexturedPlane(tex, start, along / tw, np.array([0.0, height / th, 0.0])))
+    floor = np.ascontiguousarray(np.rot90(textures[0])) if floor_texture is None else floor_texture
+    floor = np.asarray(floor, np.uint8)
+    fh, fw = floor.shape
+    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    planes.append(
+        TexturedPlane(
+            floor,
+            np.array([lo[0], camera_height, lo[1]]),
+            np.array([(hi[0] - lo[0]) / fw, 0.0, 0.0]),
+            np.array([0.0, 0.0, (hi[1] - lo[1]) / fh]),
+        )
+    )
     return planes
 
 
@@ -299,3 +323,21 @@ def render_lab_sequence(
         ]
     )
     return RenderedSequence(frames, poses, overlaps)
+
+
+def write_rendered_sequence(directory, sequence: RenderedSequence, camera: StereoCamera):
+    """Write a rendered sequence as a rectified-pair folder (`jaxego.io.read_rectified_pairs`)
+    plus `groundtruth.txt`: the left camera's true poses, TUM format, metres, timestamps
+    `0, 1, …` as in `times.txt`. Returns the folder's `Path`.
+    """
+    import jax.numpy as jnp
+
+    from ..io import write_rectified_pairs, write_tum
+    from ..trajectory import Trajectory
+
+    root = write_rectified_pairs(directory, [(f.left, f.right) for f in sequence.frames], camera)
+    poses = sequence.poses.copy()
+    poses[:, :3, 3] *= 1e-3
+    stamps = np.arange(len(poses), dtype=np.float64)
+    write_tum(root / "groundtruth.txt", Trajectory.from_matrices(jnp.asarray(poses), stamps))
+    return root

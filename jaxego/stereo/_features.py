@@ -67,17 +67,24 @@ class StereoFeatures(NamedTuple):
             epipolar residual, from which `estimate_pixel_variance` reads the keypoint noise.
         descriptors: `(n, 128)` float32 SIFT descriptors of the left keypoints.
         num_keypoints: SIFT keypoints found in the left image (paper B Table 2, "Aver. SIFT No").
+        cloud: `(m, 3)` pixel triples of a dense stereo cloud (grid of the semi-global
+            disparity), the 3D points of the ICP fallback; `(0, 3)` when not computed.
     """
 
     pixels: np.ndarray
     row_offsets: np.ndarray
     descriptors: np.ndarray
     num_keypoints: int
+    cloud: np.ndarray = np.zeros((0, 3))
 
     def take(self, index) -> "StereoFeatures":
         """The features at `index` (int array, slice or bool mask)."""
         return StereoFeatures(
-            self.pixels[index], self.row_offsets[index], self.descriptors[index], self.num_keypoints
+            self.pixels[index],
+            self.row_offsets[index],
+            self.descriptors[index],
+            self.num_keypoints,
+            self.cloud,
         )
 
 
@@ -165,7 +172,14 @@ def _epipolar_right(left_xy, left_desc, right_image, params):
     return rows, right_xy[cols, 0], left_xy[rows, 1] - right_xy[cols, 1]
 
 
-def _sgbm_right(left_xy, left_image, right_image, params):
+def dense_disparity(
+    left: np.ndarray, right: np.ndarray, params: FeatureParameters = FeatureParameters()
+) -> np.ndarray:
+    """Dense disparity of a rectified pair by OpenCV semi-global matching, px (`nan`: none).
+
+    Returns:
+        `(H, W)` float64 disparity $u_l - u_r$ defined on the left image.
+    """
     cv2 = _cv2()
     num_disp = int(np.ceil(params.max_disparity / 16.0) * 16)
     sgbm = cv2.StereoSGBM_create(
@@ -179,29 +193,50 @@ def _sgbm_right(left_xy, left_image, right_image, params):
         speckleRange=2,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
-    disp = sgbm.compute(_as_gray(left_image, "left"), _as_gray(right_image, "right"))
+    disp = sgbm.compute(_as_gray(left, "left"), _as_gray(right, "right"))
     disp = disp.astype(np.float64) / 16.0
-    disp[disp < params.min_disparity] = np.nan
-    h, w = disp.shape
-    u, v = left_xy[:, 0], left_xy[:, 1]
+    disp[(disp < params.min_disparity) | (disp > params.max_disparity)] = np.nan
+    return disp
+
+
+def bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of `image` at sub-pixel `(u, v)`; `nan` if a neighbour is."""
+    h, w = image.shape
     u0 = np.clip(np.floor(u).astype(int), 0, w - 2)
     v0 = np.clip(np.floor(v).astype(int), 0, h - 2)
     a, b = u - u0, v - v0
-    d = (
-        (1 - a) * (1 - b) * disp[v0, u0]
-        + a * (1 - b) * disp[v0, u0 + 1]
-        + (1 - a) * b * disp[v0 + 1, u0]
-        + a * b * disp[v0 + 1, u0 + 1]
+    return (
+        (1 - a) * (1 - b) * image[v0, u0]
+        + a * (1 - b) * image[v0, u0 + 1]
+        + (1 - a) * b * image[v0 + 1, u0]
+        + a * b * image[v0 + 1, u0 + 1]
     )
-    ok = np.isfinite(d) & (d <= params.max_disparity)
-    rows = np.flatnonzero(ok)
-    return rows, u[rows] - d[rows], np.zeros(len(rows))
+
+
+def dense_cloud_pixels(disparity: np.ndarray, max_points: int) -> np.ndarray:
+    """Pixel triples `(u, v, u - d)` of a dense disparity map on a regular grid whose stride
+    keeps at most `max_points` of them (the cloud of the ICP fallback)."""
+    h, w = disparity.shape
+    stride = max(1, int(np.ceil(np.sqrt(h * w / max_points))))
+    vv, uu = np.mgrid[stride // 2 : h : stride, stride // 2 : w : stride]
+    d = disparity[vv, uu]
+    ok = np.isfinite(d)
+    u, v = uu[ok].astype(np.float64), vv[ok].astype(np.float64)
+    return np.column_stack([u, v, u - d[ok]])[:max_points]
+
+
+def _sgbm_right(left_xy, disparity, params):
+    d = bilinear(disparity, left_xy[:, 0], left_xy[:, 1])
+    rows = np.flatnonzero(np.isfinite(d))
+    return rows, left_xy[rows, 0] - d[rows], np.zeros(len(rows))
 
 
 def stereo_features(
     left: np.ndarray,
     right: np.ndarray,
     params: FeatureParameters = FeatureParameters(),
+    *,
+    cloud_points: int = 0,
 ) -> StereoFeatures:
     """SIFT features of the left image with their right-image match (rectified pair).
 
@@ -209,6 +244,8 @@ def stereo_features(
         left, right: `(H, W)` or `(H, W, 3)` rectified images of the same size (uint8, or
             floats in [0, 1] or [0, 255]).
         params: `FeatureParameters`.
+        cloud_points: also return a dense cloud of at most this many pixel triples on a grid
+            of the semi-global disparity (`cloud`; for the ICP fallback). 0: no cloud.
 
     Returns:
         `StereoFeatures` (possibly empty: `pixels` of shape `(0, 3)`).
@@ -217,10 +254,12 @@ def stereo_features(
     if left_g.shape != right_g.shape:
         raise ValueError(f"left and right images differ in size: {left_g.shape} vs {right_g.shape}")
     left_xy, left_desc = detect_sift(left_g, params)
+    disparity = None
     if params.stereo_method == "epipolar":
         rows, u_right, dv = _epipolar_right(left_xy, left_desc, right_g, params)
     elif params.stereo_method == "sgbm":
-        rows, u_right, dv = _sgbm_right(left_xy, left_g, right_g, params)
+        disparity = dense_disparity(left_g, right_g, params)
+        rows, u_right, dv = _sgbm_right(left_xy, disparity, params)
     else:
         raise ValueError(
             f"stereo_method must be 'epipolar' or 'sgbm'; got {params.stereo_method!r}"
@@ -228,7 +267,14 @@ def stereo_features(
     pixels = np.zeros((len(rows), 3))
     if len(rows):
         pixels = np.column_stack([left_xy[rows, 0], left_xy[rows, 1], u_right])
-    return StereoFeatures(pixels, np.asarray(dv, np.float64), left_desc[rows], len(left_xy))
+    cloud = np.zeros((0, 3))
+    if cloud_points > 0:
+        if disparity is None:
+            disparity = dense_disparity(left_g, right_g, params)
+        cloud = dense_cloud_pixels(disparity, cloud_points)
+    return StereoFeatures(
+        pixels, np.asarray(dv, np.float64), left_desc[rows], len(left_xy), cloud
+    )
 
 
 def estimate_pixel_variance(features: StereoFeatures, *, floor: float = 0.01) -> float:

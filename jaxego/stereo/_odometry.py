@@ -4,9 +4,11 @@ Per frame: stereo features of the rectified pair (`stereo_features`), temporal m
 previous frame (`match_features`), then one compiled step (`stereo_step`): triangulate both
 frames with the stereo error model (first-order covariances), RANSAC on the 3D
 correspondences, and registration of the inliers with the chosen objective — or, when fewer
-than `min_matches` inliers remain, ICP on the two stereo clouds followed by the same
-registration on ICP's pairs (paper B: "if the number of matched SIFT features is less than 10,
-we should use the Iterative Closest Point algorithm directly on the 3D points").
+than `min_matches` inliers remain, point-to-plane ICP on the two frames' dense stereo clouds,
+started from RANSAC's hypothesis or the previous step's motion (paper B: "if the number of
+matched SIFT features is less than 10, we should use the Iterative Closest Point algorithm
+directly on the 3D points"); its motion and covariance are the step's (the objective plays no
+part there: nearest neighbours are not corresponding points).
 
 The registration gives $M_t = R M_{t-1} + T$ (points of frame $t-1$ into frame $t$), so the
 camera pose composes on SE(3) as $P_t = P_{t-1}\,[R\,|\,T]^{-1}$ (paper B's eq. 16 written
@@ -52,7 +54,7 @@ class StepParameters(eqx.Module):
     num_hypotheses: int = eqx.field(static=True, default=256)
     ransac_refits: int = eqx.field(static=True, default=2)
     icp_iterations: int = eqx.field(static=True, default=30)
-    min_matches: int = eqx.field(static=True, default=10)
+    min_matches: int | Int[Array, ""] = 10
 
 
 class StereoStep(eqx.Module):
@@ -64,8 +66,8 @@ class StereoStep(eqx.Module):
         num_matches: valid temporal matches entering RANSAC.
         num_inliers: RANSAC inliers (or accepted ICP pairs when `used_icp`).
         used_icp: the ICP fallback ran.
-        residual: RMS registration residual.
-        result: the registration's `RESULTS` code.
+        residual: RMS registration residual (ICP: RMS point-to-plane distance).
+        result: the registration's `RESULTS` code (ICP: `too_few_points` below six pairs).
     """
 
     rotation: Float[Array, "3 3"]
@@ -96,6 +98,8 @@ def stereo_step(
     cloud_current_mask: Bool[Array, " n"],
     key: PRNGKeyArray,
     params: StepParameters = StepParameters(),
+    prior_rotation: Float[Array, "3 3"] | None = None,
+    prior_translation: Float[Array, "3"] | None = None,
     *,
     objective: str = "ml",
     solver: str = "auto",
@@ -107,10 +111,14 @@ def stereo_step(
         matched_previous, matched_current: `(n, 3)` matched pixel triples $(u_l, v, u_r)$ at
             $t-1$ and $t$ (padded to `n`, static).
         match_mask: `(n,)` valid matches.
-        cloud_previous, cloud_current: `(n, 3)` all stereo features of each frame (for ICP).
+        cloud_previous, cloud_current: `(n, 3)` pixel triples of each frame's stereo cloud
+            (dense, `StereoFeatures.cloud`, or the features themselves) for ICP.
         cloud_previous_mask, cloud_current_mask: their valid entries.
         key: PRNG key of RANSAC.
         params: `StepParameters`.
+        prior_rotation, prior_translation: start of ICP when RANSAC has fewer than three
+            inliers (default identity; the host loop passes the previous step's motion — a
+            constant-velocity prior).
         objective: `"ml"`, `"mahalanobis"` or `"euclidean"` (static).
         solver: registration solver (static; see `jaxego.register`).
 
@@ -133,48 +141,55 @@ def stereo_step(
     )
     use_icp = ransac.num_inliers < params.min_matches
 
+    eye = jnp.eye(3, dtype=src.dtype)
+    r_prior = eye if prior_rotation is None else prior_rotation
+    t_prior = jnp.zeros(3, src.dtype) if prior_translation is None else prior_translation
+
     def from_ransac():
-        return src, src_cov, dst, dst_cov, ransac.inliers
+        sol = register(
+            src,
+            dst,
+            src_cov,
+            dst_cov,
+            objective=objective,
+            solver=solver,
+            mask=ransac.inliers,
+            throw=False,
+        )
+        return (sol.rotation, sol.translation, sol.covariance, sol.residual, sol.result,
+                ransac.num_inliers)  # fmt: skip
 
     def from_icp():  # paper B: too few matches ⇒ ICP on the two stereo clouds
-        cloud_p, cloud_p_cov, ok_p = _usable(camera, cloud_previous, cloud_previous_mask, params)
-        cloud_c, cloud_c_cov, ok_c = _usable(camera, cloud_current, cloud_current_mask, params)
+        cloud_p, _, ok_p = _usable(camera, cloud_previous, cloud_previous_mask, params)
+        cloud_c, _, ok_c = _usable(camera, cloud_current, cloud_current_mask, params)
         start_ok = ransac.num_inliers >= 3
         fallback = icp(
             cloud_p,
             cloud_c,
             ok_p,
             ok_c,
-            jnp.where(start_ok, ransac.rotation, jnp.eye(3, dtype=src.dtype)),
-            jnp.where(start_ok, ransac.translation, 0.0),
+            jnp.where(start_ok, ransac.rotation, r_prior),
+            jnp.where(start_ok, ransac.translation, t_prior),
             max_distance=params.icp_max_distance,
             num_iterations=params.icp_iterations,
         )
-        j = fallback.correspondence
-        return cloud_p, cloud_p_cov, cloud_c[j], cloud_c_cov[j], fallback.pairs
+        count = jnp.sum(fallback.pairs)
+        result = RESULTS.where(count >= 6, RESULTS.successful, RESULTS.too_few_points)
+        return (fallback.rotation, fallback.translation, fallback.covariance, fallback.rms,
+                result, count)  # fmt: skip
 
-    reg_src, reg_src_cov, reg_dst, reg_dst_cov, reg_mask = jax.lax.cond(
+    rotation, translation, covariance, residual, result, count = jax.lax.cond(
         use_icp, from_icp, from_ransac
     )
-    sol = register(
-        reg_src,
-        reg_dst,
-        reg_src_cov,
-        reg_dst_cov,
-        objective=objective,
-        solver=solver,
-        mask=reg_mask,
-        throw=False,
-    )
     return StereoStep(
-        rotation=sol.rotation,
-        translation=sol.translation,
-        covariance=sol.covariance,
+        rotation=rotation,
+        translation=translation,
+        covariance=covariance,
         num_matches=jnp.sum(matched),
-        num_inliers=jnp.sum(reg_mask),
+        num_inliers=count,
         used_icp=use_icp,
-        residual=sol.residual,
-        result=sol.result,
+        residual=residual,
+        result=result,
     )
 
 
@@ -211,6 +226,11 @@ def _pad(pixels: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray]:
     return out, mask
 
 
+def _cloud_of(features: StereoFeatures) -> np.ndarray:
+    """The ICP cloud of a frame: its dense cloud, or its stereo features when it has none."""
+    return features.cloud if len(features.cloud) else features.pixels
+
+
 def _motion_matrix(rotation, translation) -> np.ndarray:
     m = np.eye(4)
     m[:3, :3] = np.asarray(rotation, np.float64)
@@ -228,7 +248,9 @@ def frame_features(
 ) -> list[StereoFeatures]:
     """Stereo features of every frame (host-side), $u_r$ corrected by `disparity_offset`.
 
-    At most `capacity` features per frame are kept (the static padding of `stereo_step`).
+    At most `capacity` features per frame are kept (the static padding of `stereo_step`), and
+    a dense stereo cloud of at most `capacity` points (semi-global matching on a grid) is made
+    for the ICP fallback.
     """
     iterator = iter(frames)
     if progress:
@@ -237,10 +259,11 @@ def frame_features(
         iterator = iter(tqdm(iterator, desc="stereo features", unit="frame"))
     out = []
     for left, right in iterator:
-        feats = stereo_features(left, right, feature_params)
-        pixels = feats.pixels.copy()
+        feats = stereo_features(left, right, feature_params, cloud_points=capacity)
+        pixels, cloud = feats.pixels.copy(), feats.cloud.copy()
         pixels[:, 2] -= disparity_offset
-        out.append(feats._replace(pixels=pixels).take(slice(0, capacity)))
+        cloud[:, 2] -= disparity_offset
+        out.append(feats._replace(pixels=pixels, cloud=cloud).take(slice(0, capacity)))
     return out
 
 
@@ -302,13 +325,14 @@ def stereo_odometry(
     as_j = lambda a: jnp.asarray(a, dtype)
     poses = [np.eye(4)]
     steps, temporal = [], []
+    prior = (jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype))
     for previous, feats in zip(features[:-1], features[1:]):
         i_prev, i_cur = match_features(previous, feats, feature_params)
         temporal.append(len(i_prev))
         mp, mm = _pad(previous.pixels[i_prev], capacity)
         mc, _ = _pad(feats.pixels[i_cur], capacity)
-        cp, cpm = _pad(previous.pixels, capacity)
-        cc, ccm = _pad(feats.pixels, capacity)
+        cp, cpm = _pad(_cloud_of(previous), capacity)
+        cc, ccm = _pad(_cloud_of(feats), capacity)
         key, sub = jax.random.split(key)
         step = _stereo_step_jit(
             camera,
@@ -321,10 +345,13 @@ def stereo_odometry(
             jnp.asarray(ccm),
             sub,
             step_params,
+            prior[0],
+            prior[1],
             objective=objective,
             solver=solver,
         )
         steps.append(step)
+        prior = (step.rotation, step.translation)
         motion = _motion_matrix(step.rotation, step.translation)
         poses.append(poses[-1] @ np.linalg.inv(motion))
     mats = np.stack(poses)
