@@ -139,3 +139,20 @@ def test_register_pixels_flags_bad_pixels_and_variance():
         assert np.all(np.isfinite(np.asarray(leaf)))
     with raises_bad_input(r"pixel_variance must be a scalar or shape \(3,\)"):
         jaxego.register_pixels(CAMERA, s.pixels_src, s.pixels_dst, jnp.ones(4))
+
+
+def test_iteration_cap_keeps_the_last_iterate():
+    """optimistix reports its cap as `nonlinear_max_steps_reached`: the result is flagged but
+    keeps the last Gauss–Newton iterate (it once fell back to the identity, which the stereo
+    front end exposed in float32). A few steps from the closed form land near the converged
+    ML optimum."""
+    pair = stereo_pair()
+    args = (pair.src, pair.dst, pair.src_cov, pair.dst_cov)
+    capped = jaxego.register(*args, objective="ml", mask=pair.mask, max_steps=3, throw=False)
+    assert capped.result == RESULTS.nonlinear_max_steps_reached
+    full = jitted_register("ml", "joint")(*args, pair.mask)
+    assert full.result == RESULTS.successful
+    gap = float(jnp.linalg.norm(capped.translation - full.translation))
+    print(gap, capped.num_steps)
+    assert gap < 0.02 * float(jnp.linalg.norm(full.translation))
+    assert int(capped.num_steps) == 3
