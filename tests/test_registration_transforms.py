@@ -114,20 +114,16 @@ def test_register_pixels_gradient_matches_finite_differences():
 def test_jacfwd_equals_jacrev_closed_form():
     p = stereo_pair(17, 10, 0.5, 12)
     f = lambda src: jaxego.register(src, p.dst, mask=p.mask, throw=False).translation
-    np.testing.assert_allclose(jax.jacfwd(f)(p.src), jax.jacrev(f)(p.src), atol=1e-10)
+    # jitted: eager op-by-op dispatch of the two Jacobians took ~100 s on 2 CPU cores
+    fwd, rev = jax.jit(jax.jacfwd(f))(p.src), jax.jit(jax.jacrev(f))(p.src)
+    np.testing.assert_allclose(fwd, rev, atol=1e-10)
 
 
 def test_float32_smoke():
     p = stereo_pair(18, 10, 0.1, 12)
     cast = lambda x: jnp.asarray(x, jnp.float32)
-    sol = jaxego.register(
-        cast(p.src),
-        cast(p.dst),
-        cast(p.src_cov),
-        cast(p.dst_cov),
-        objective="ml",
-        mask=p.mask,
-        throw=False,
+    sol = jitted_register("ml", "joint")(
+        cast(p.src), cast(p.dst), cast(p.src_cov), cast(p.dst_cov), p.mask
     )
     ref = jitted_register("ml", "joint")(p.src, p.dst, p.src_cov, p.dst_cov, p.mask)
     assert sol.translation.dtype == jnp.float32

@@ -33,8 +33,8 @@ def test_nees_inside_its_band_after_calibrating_kappa(world):
     params = recommended_parameters()
     k_cal, k_test = jr.split(jr.PRNGKey(11))
     kappa = calibrate_kappa(
-        jr.split(k_cal, 150), scene, shape, params, statistic="median", bounds=(0.01, 3.0),
-        num_iterations=9,
+        jr.split(k_cal, 100), scene, shape, params, statistic="median", bounds=(0.01, 3.0),
+        num_iterations=7,
     )
     tuned = eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa))
     test_keys = jr.split(k_test, NUM_TRIALS)  # independent of the calibration keys
