@@ -106,7 +106,8 @@ def _ransac(src, dst, src_cov, dst_cov, mask, key):
 
 def test_ransac_finds_the_inliers_and_the_motion():
     pair, dst, truly_in, rotation, translation = _correspondences(0)
-    batch, res = _ransac(pair.src, dst, pair.src_cov, pair.dst_cov, pair.mask, jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(1)
+    batch, res = _ransac(pair.src, dst, pair.src_cov, pair.dst_cov, pair.mask, key)
     assert res.result == jaxego.RESULTS.successful
     inl, truth = np.asarray(res.inliers), np.asarray(truly_in)
     assert np.mean(inl[truth]) > 0.95  # recall
@@ -139,7 +140,8 @@ def test_mahalanobis_distance_equals_numpy_reference():
     src, dst = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
     r = np.asarray(from_euler(0.1, -0.2, 0.3))
     t = np.array([0.5, 0.0, -0.2])
-    got = stereo.mahalanobis_distances(*(jnp.asarray(x) for x in (r, t, src, dst, src_cov, dst_cov)))
+    args = (r, t, src, dst, src_cov, dst_cov)
+    got = stereo.mahalanobis_distances(*(jnp.asarray(x) for x in args))
     v = dst - src @ r.T - t
     s = r @ src_cov @ r.T + dst_cov
     want = np.einsum("ni,ni->n", v, np.linalg.solve(s, v[..., None])[..., 0])

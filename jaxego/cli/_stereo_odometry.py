@@ -28,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     import dataclasses
+
     import jax
 
     # float64: the per-frame cost is the SIFT front end, and float32 Gauss–Newton on whitened
@@ -85,9 +86,11 @@ def run(args: argparse.Namespace) -> dict:
             info["drift_deg"] = drift.rotation_deg
             info["ground_truth_motion_m"] = drift.ground_truth_translation
             info["rpe_rmse_m"] = float(rpe.translation.rmse)
+            true_mm = 1e3 * drift.ground_truth_translation
+            rpe_mm = 1e3 * info["rpe_rmse_m"]
             print(f"  drift over {drift.num_frames} frames: {1e3 * drift.translation:.2f} mm, "
-                  f"{drift.rotation_deg:.3f}° (true motion {1e3 * drift.ground_truth_translation:.2f}"
-                  f" mm); frame-to-frame RPE RMSE {1e3 * float(rpe.translation.rmse):.2f} mm")  # fmt: skip
+                  f"{drift.rotation_deg:.3f}° (true motion {true_mm:.2f} mm); "
+                  f"frame-to-frame RPE RMSE {rpe_mm:.2f} mm")  # fmt: skip
         if args.output is None:
             path = out / f"trajectory_{obj}.txt"
         elif len(objectives) == 1:
@@ -98,19 +101,27 @@ def run(args: argparse.Namespace) -> dict:
         written[obj] = run_.trajectory
         summary[obj] = info
         print(f"  wrote {path}")
-    png = plot_stereo_trajectories(written, out / "trajectory.png", ground_truth=_relative(truth),
+    span = (float(sequence.timestamps[0]), float(sequence.timestamps[-1]))
+    png = plot_stereo_trajectories(written, out / "trajectory.png",
+                                   ground_truth=_relative(truth, span),
                                    title=str(args.directory))  # fmt: skip
     print(f"wrote {png}")
     return summary
 
 
-def _relative(truth):
-    """Ground truth re-based on its first pose (the estimates start at the identity)."""
+def _relative(truth, span):
+    """Ground truth over the sequence's time `span`, re-based on its first pose there (the
+    estimates start at the identity)."""
     if truth is None:
         return None
     import numpy as np
 
     from ..trajectory import Trajectory
 
+    t = truth.timestamps
+    inside = np.nonzero((t >= span[0] - 0.02) & (t <= span[1] + 0.02))[0]
+    if len(inside) < 2:
+        return None
+    truth = truth.take(inside)
     m = np.asarray(truth.matrices(), np.float64)
     return Trajectory.from_matrices(np.linalg.inv(m[0]) @ m, truth.timestamps)

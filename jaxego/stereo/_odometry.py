@@ -322,7 +322,10 @@ def stereo_odometry(
         raise ValueError(f"a frame has more than capacity={capacity} features")
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = jnp.asarray(camera.focal_px).dtype
-    as_j = lambda a: jnp.asarray(a, dtype)
+
+    def as_j(a):
+        return jnp.asarray(a, dtype)
+
     poses = [np.eye(4)]
     steps, temporal = [], []
     prior = (jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype))

@@ -135,7 +135,8 @@ def ransac_rigid(
         sol = register(
             src, dst, src_cov, dst_cov, objective="ml", mask=inliers, max_steps=8, throw=False
         )
-        ok = (sol.result == RESULTS.successful) | (sol.result == RESULTS.nonlinear_max_steps_reached)
+        capped = sol.result == RESULTS.nonlinear_max_steps_reached
+        ok = (sol.result == RESULTS.successful) | capped
         better = ok & (msac_cost(sol.rotation, sol.translation) <= msac_cost(rotation, translation))
         rotation = jnp.where(better, sol.rotation, rotation)
         translation = jnp.where(better, sol.translation, translation)
