@@ -1,3 +1,13 @@
+import os
+
+# The suite is compile-bound (hundreds of small jit programs, each compiled once): XLA's CPU
+# backend at optimisation level 0 compiles ~25 % faster, and the notebooks' kernels inherit it.
+# Results agree with the optimised build to rounding (the chunked-run test allows 1e-6 mm).
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
+
 import jax
 import jax.random as jr
 import pytest

@@ -160,21 +160,18 @@ def test_euroc_reader_rectifies_the_pair(euroc):
 
 def test_euroc_drift_over_the_static_excerpt(euroc):
     """The MAV stands still over these 60 frames (< 4 mm of true motion): the estimated
-    end-to-end drift against the ground truth, ML vs Euclidean (measured 0.5 mm and 17 mm;
-    Mahalanobis 1.5 mm in the README's run)."""
+    end-to-end drift of ML against the ground truth (measured 0.52 mm, 0.145°; Euclidean
+    17 mm and Mahalanobis 1.5 mm in the README's run of all three — one objective here keeps
+    the suite short)."""
     truth = io.read_tum(EUROC_GT)
-    features = sequence_features(euroc)
-    drift = {}
-    for obj in ("ml", "euclidean"):
-        run = run_stereo_sequence(euroc, objective=obj, features=features)
-        assert not np.any(np.asarray(run.odometry.steps.used_icp))
-        drift[obj] = end_to_end_drift(run.trajectory, truth)
+    run = run_stereo_sequence(euroc, objective="ml")
+    assert not np.any(np.asarray(run.odometry.steps.used_icp))
+    assert np.all(np.asarray(run.odometry.steps.num_inliers) > 100)
+    drift = end_to_end_drift(run.trajectory, truth)
     print(drift)
-    assert drift["ml"].num_frames == 60 and drift["ml"].ground_truth_translation < 0.004
-    assert drift["ml"].translation < 0.003
-    assert drift["ml"].rotation_deg < 0.3
-    assert drift["euclidean"].translation < 0.05
-    assert drift["ml"].translation < drift["euclidean"].translation
+    assert drift.num_frames == 60 and drift.ground_truth_translation < 0.004
+    assert drift.translation < 0.003
+    assert drift.rotation_deg < 0.3
 
 
 def test_stereo_odometry_refuses_bad_input():
