@@ -1,16 +1,22 @@
 import os
-
-# The suite is compile-bound (hundreds of small jit programs, each compiled once): XLA's CPU
-# backend at optimisation level 0 compiles ~25 % faster, and the notebooks' kernels inherit it.
-# Results agree with the optimised build to rounding (the chunked-run test allows 1e-6 mm).
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
+from pathlib import Path
 
 import jax
 import jax.random as jr
 import pytest
+
+# A persistent compilation cache shared by the xdist workers and the notebook kernels the suite
+# starts (they inherit the environment): a program compiled once — the same kernel used by tests
+# on both workers, or by a test and a notebook — is read back instead of compiled again. The
+# suite is compile-bound. Results are unchanged (the cache stores the compiled executable).
+_CACHE = str(Path(__file__).resolve().parent.parent / ".jax_test_cache")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
 
 jax.config.update("jax_enable_x64", True)
 # Rank promotion stays "allow": geometry kernels broadcast point sets `(n, 3)` against one pose

@@ -147,8 +147,7 @@ def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
               params=MatchParameters(kappa_rule="likelihood", cell_variance=True, n_sigma=3.0))  # fmt: skip
     whole = run_egomotion(prof, inc, cov, **kw)
     chunks = run_egomotion(prof, inc, cov, chunk_size=16, **kw)  # 39 steps: 16 + 16 + 7 (padded)
-    # mm: chunking changes only rounding (fusion boundaries differ between the two programs)
-    np.testing.assert_allclose(chunks.poses, whole.poses, atol=1e-6)
+    np.testing.assert_allclose(chunks.poses, whole.poses, atol=1e-9)
     np.testing.assert_array_equal(chunks.match_results, whole.match_results)
 
 
