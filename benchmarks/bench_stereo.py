@@ -96,7 +96,7 @@ def main():
     t_batch = _timing.median_time(
         lambda: jax.block_until_ready(batched(*problem_args, keys)), repeats=3
     )
-    np_args = [np.asarray(x) for x in (pair.src, dst, pair.src_cov, pair.dst_cov, pair.mask)]
+    np_args = [np.array(x) for x in (pair.src, dst, pair.src_cov, pair.dst_cov, pair.mask)]
     rng = np.random.default_rng(0)
     t_np = _timing.median_time(lambda: numpy_ransac(*np_args, rng), repeats=3)
     res = ours(pair.src, dst, pair.src_cov, pair.dst_cov, pair.mask, key)
