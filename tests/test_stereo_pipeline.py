@@ -181,3 +181,11 @@ def test_stereo_odometry_refuses_bad_input():
         stereo.stereo_odometry([(img, img)] * 2, cam, objective="icp")
     with pytest.raises(ValueError, match="at least two frames"):
         stereo.stereo_odometry([(img, img)], cam)
+    with pytest.raises(ValueError, match="pixel_variance"):
+        stereo.stereo_odometry([(img, img)] * 2, cam,
+                               step_params=stereo.StepParameters(pixel_variance=-0.5))  # fmt: skip
+    bad_range = stereo.StepParameters(min_depth=5e3, max_depth=1e3)
+    with pytest.raises(ValueError, match="min_depth < max_depth"):
+        stereo.stereo_odometry([(img, img)] * 2, cam, step_params=bad_range)
+    with pytest.raises(ValueError, match="capacity"):
+        stereo.stereo_odometry([(img, img)] * 2, cam, capacity=2)

@@ -61,13 +61,7 @@ def sequence_features(
 
 def pooled_pixel_variance(features: list[StereoFeatures], *, floor: float = 0.01) -> float:
     """`estimate_pixel_variance` over the epipolar residuals of all frames together."""
-    pooled = StereoFeatures(
-        np.zeros((0, 3)),
-        np.concatenate([f.row_offsets for f in features]),
-        np.zeros((0, 128), np.float32),
-        0,
-    )
-    return estimate_pixel_variance(pooled, floor=floor)
+    return estimate_pixel_variance(features, floor=floor)
 
 
 def to_body_frame(trajectory: Trajectory, body_from_camera: np.ndarray | None) -> Trajectory:

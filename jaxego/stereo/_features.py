@@ -277,7 +277,9 @@ def stereo_features(
     )
 
 
-def estimate_pixel_variance(features: StereoFeatures, *, floor: float = 0.01) -> float:
+def estimate_pixel_variance(
+    features: StereoFeatures | list[StereoFeatures], *, floor: float = 0.01
+) -> float:
     r"""Keypoint noise variance (px²) from the epipolar residuals of left–right matches.
 
     In a rectified pair a correct match has $v_l = v_r$, so $v_l - v_r$ is the difference of two
@@ -286,10 +288,11 @@ def estimate_pixel_variance(features: StereoFeatures, *, floor: float = 0.01) ->
     read from the images themselves (no ground truth). Needs `"epipolar"` matching.
 
     Args:
-        features: `StereoFeatures` of one or more pairs (concatenate `row_offsets` for more).
+        features: `StereoFeatures` of one pair, or a list of them (residuals pooled).
         floor: smallest variance returned, px².
     """
-    dv = np.asarray(features.row_offsets, np.float64)
+    many = features if isinstance(features, list) else [features]
+    dv = np.concatenate([np.asarray(f.row_offsets, np.float64) for f in many])
     if len(dv) < 10 or not np.any(dv):
         raise ValueError(
             f"need >= 10 epipolar ('epipolar' method) matches to estimate the pixel noise; got "

@@ -226,6 +226,18 @@ def _pad(pixels: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray]:
     return out, mask
 
 
+def _check_step_parameters(params: StepParameters) -> None:
+    """Boundary checks of the traced settings (inside `jit` they would only flag every step)."""
+    var = np.asarray(params.pixel_variance)
+    if not (np.all(np.isfinite(var)) and np.all(var > 0)):
+        raise ValueError(f"pixel_variance must be positive and finite; got {var}")
+    lo, hi = float(params.min_depth), float(params.max_depth)
+    if not 0 <= lo < hi:
+        raise ValueError(f"need 0 <= min_depth < max_depth; got {lo}, {hi}")
+    if not float(params.ransac_threshold) > 0 or not float(params.icp_max_distance) > 0:
+        raise ValueError("ransac_threshold and icp_max_distance must be positive")
+
+
 def _cloud_of(features: StereoFeatures) -> np.ndarray:
     """The ICP cloud of a frame: its dense cloud, or its stereo features when it has none."""
     return features.cloud if len(features.cloud) else features.pixels
@@ -305,6 +317,9 @@ def stereo_odometry(
     """
     if objective not in ("ml", "mahalanobis", "euclidean"):
         raise ValueError(f"objective must be 'ml', 'mahalanobis' or 'euclidean'; got {objective!r}")
+    _check_step_parameters(step_params)
+    if capacity < 3:
+        raise ValueError(f"capacity must be at least 3 (registration needs 3 points); got {capacity}")
     if isinstance(frames, list) and frames and isinstance(frames[0], StereoFeatures):
         features = frames
     else:
