@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._numerics import safe_norm
+from .._numerics import fast_arctan2, materialize
 from ..sensors import AbstractSensorModel, RangeProfile
 
 
@@ -72,28 +72,37 @@ def _ray_segment_range(ux, uy, px, py, qx, qy):
     return jnp.where(hit, rho, 1.0), hit
 
 
+_NONE_BELOW, _NONE_ABOVE = -(2**30), 2**30  # sentinels of `_nearest_filled`
+
+
 def _nearest_filled(
     filled: Bool[Array, "m"], circular: bool, max_hole: int
 ) -> tuple[Int[Array, "m"], Int[Array, "m"]]:
     """For each bin, the nearest filled bin at most `max_hole` bins below it and above it
     (indices, or -1 / m when there is none within reach). Circular grids look across the
-    wrap. O(M · max_hole) in static shifts — on CPU much cheaper than a cumulative max.
+    wrap. A sliding-window max / min of width `max_hole` (`lax.reduce_window`, O(M ·
+    max_hole)): XLA keeps its output in memory, whereas a chain of shifted selects is fused
+    into every gather that reads it and re-evaluated there element by element.
     """
     m = filled.shape[0]
-    idx = jnp.arange(m)
-    below = jnp.full((m,), -1, dtype=idx.dtype)
-    above = jnp.full((m,), m, dtype=idx.dtype)
-    for s in range(max_hole, 0, -1):  # nearer shifts overwrite farther ones
-        if circular:
-            from_below, from_above = jnp.roll(filled, s), jnp.roll(filled, -s)
-            below = jnp.where(from_below, jnp.mod(idx - s, m), below)
-            above = jnp.where(from_above, jnp.mod(idx + s, m), above)
-        else:
-            pad = jnp.zeros((s,), dtype=bool)
-            from_below = jnp.concatenate([pad, filled[: m - s]])
-            from_above = jnp.concatenate([filled[s:], pad])
-            below = jnp.where(from_below, idx - s, below)
-            above = jnp.where(from_above, idx + s, above)
+    idx = jnp.arange(m, dtype=jnp.int32)
+    h = min(max_hole, m - 1) if circular else max_hole  # a circle has m - 1 other bins
+    if circular:  # the wrapped neighbours, with indices continued past the ends
+        lo_src = jnp.concatenate([jnp.where(filled, idx, _NONE_BELOW)[m - h :] - m,
+                                  jnp.where(filled, idx, _NONE_BELOW)])  # fmt: skip
+        hi_src = jnp.concatenate([jnp.where(filled, idx, _NONE_ABOVE),
+                                  jnp.where(filled, idx, _NONE_ABOVE)[:h] + m])  # fmt: skip
+    else:
+        lo_src = jnp.concatenate([jnp.full((h,), _NONE_BELOW, jnp.int32),
+                                  jnp.where(filled, idx, _NONE_BELOW)])  # fmt: skip
+        hi_src = jnp.concatenate([jnp.where(filled, idx, _NONE_ABOVE),
+                                  jnp.full((h,), _NONE_ABOVE, jnp.int32)])  # fmt: skip
+    # windows of the h bins strictly below / above each bin
+    below = jax.lax.reduce_window(lo_src, jnp.int32(_NONE_BELOW), jax.lax.max, (h,), (1,), "VALID")
+    above = jax.lax.reduce_window(hi_src, jnp.int32(_NONE_ABOVE), jax.lax.min, (h,), (1,), "VALID")
+    below, above = below[:m], above[1:]
+    below = jnp.where(below >= idx - h, jnp.mod(below, m) if circular else below, -1)
+    above = jnp.where(above <= idx + h, jnp.mod(above, m) if circular else above, m)
     return below, above
 
 
@@ -142,12 +151,12 @@ def predicted_view(
     r = previous.ranges(sensor)
     phi = previous.bearings
     cos, sin = jnp.cos(phi), jnp.sin(phi)
-    points = r[:, None] * jnp.stack([cos, sin], axis=-1)
     # which consecutive previous points are one surface (independent of the candidate)
-    same_next = valid & jnp.roll(valid, -1)
     r_ng = jax.lax.stop_gradient(r)
+    px_ng, py_ng = r_ng * cos, r_ng * sin
+    same_next = valid & jnp.roll(valid, -1)
     threshold = max_gap + gap_ratio * jnp.maximum(r_ng, jnp.roll(r_ng, -1))
-    gap_next = safe_norm(jax.lax.stop_gradient(jnp.roll(points, -1, axis=0) - points))
+    gap_next = jnp.hypot(jnp.roll(px_ng, -1) - px_ng, jnp.roll(py_ng, -1) - py_ng)
     same_next = same_next & (gap_next < threshold)
     if not circular:
         same_next = same_next.at[-1].set(False)
@@ -157,8 +166,9 @@ def predicted_view(
     rho_sq = rel_x**2 + rel_y**2
     seen = valid & (rho_sq > (1e-9 * (1.0 + jnp.abs(r))) ** 2)
     rho = jnp.sqrt(jnp.where(seen, rho_sq, 1.0))
-    alpha = jnp.arctan2(jnp.where(seen, rel_y, 0.0), jnp.where(seen, rel_x, 1.0))
-    k = (jnp.mod(alpha - theta_centre - phi_min + 0.5 * step, 2 * jnp.pi) - 0.5 * step) / step
+    alpha = fast_arctan2(jnp.where(seen, rel_y, 0.0), jnp.where(seen, rel_x, 1.0))
+    turn = (alpha - theta_centre - phi_min + 0.5 * step) / (2 * jnp.pi)
+    k = ((turn - jnp.floor(turn)) * (2 * jnp.pi) - 0.5 * step) / step  # bearing wrapped to one turn
     k = jax.lax.stop_gradient(k)
     bins = jnp.clip(jnp.floor(k + 0.5).astype(jnp.int32), 0, None)
     if circular:
@@ -175,35 +185,43 @@ def predicted_view(
     filled = winner >= 0
     w = jnp.where(filled, winner, 0)
     b_f = jnp.arange(m).astype(dtype)
+    # per-point quantities are gathered as rows of packed tables (one gather per index)
+    point_table = jnp.stack([k, in_grid.astype(dtype)], axis=-1)  # per candidate
+    surface_table = jnp.stack([same_prev, same_next], axis=-1)  # per previous profile
 
-    def offset(j):  # signed offset of point j's bearing from each bin centre, in bins
-        d = k[j] - b_f
+    def offset(k_j):  # signed offset of a point's bearing from each bin centre, in bins
+        d = k_j - b_f
         if circular:
-            d = jnp.mod(d + 0.5 * m, m) - 0.5 * m
+            d = d - m * jnp.floor((d + 0.5 * m) / m)  # wrapped to [-m/2, m/2)
         return d
 
     # filled bins: the neighbour on the other side of the bin-centre ray — j-1 when the
     # winner lies counter-clockwise of the centre, j+1 otherwise (checked, not assumed)
-    off_w = offset(w)
+    off_w = offset(point_table[w, 0])
     use_prev = off_w >= 0
     cand = jnp.where(use_prev, w - 1, w + 1)
     cand = jnp.mod(cand, m) if circular else jnp.clip(cand, 0, m - 1)
-    same = jnp.where(use_prev, same_prev[w], same_next[w])  # in-range and one surface
-    straddles = same & in_grid[cand] & (offset(cand) * off_w <= 0)
+    at_w = surface_table[w]
+    same = jnp.where(use_prev, at_w[:, 0], at_w[:, 1])  # in-range and one surface
+    at_cand = point_table[cand]
+    straddles = same & (at_cand[:, 1] > 0) & (offset(at_cand[:, 0]) * off_w <= 0)
     # 2. empty bins: the nearest filled bins on both sides
     below, above = _nearest_filled(filled, circular, max_hole_bins)
     has_both = (below >= 0) & (above < m)
     j_lo = winner[jnp.clip(below, 0, m - 1)]
     j_hi = winner[jnp.clip(above, 0, m - 1)]
-    gap = safe_norm(jax.lax.stop_gradient(points[j_hi] - points[j_lo]))
-    hole_threshold = max_gap + gap_ratio * jnp.maximum(r_ng[j_lo], r_ng[j_hi])
-    hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
     # the two source readings of every bin: (P, Q) = (winner, neighbour) or (lo, hi)
     p_idx = jnp.where(filled, w, jnp.where(has_both, j_lo, 0))
     q_idx = jnp.where(filled, cand, jnp.where(has_both, j_hi, 0))
+    p_idx, q_idx = materialize((p_idx, q_idx))
+    source_table = jnp.stack([cos, sin, d_prev, r_ng], axis=-1)
+    at_p, at_q = source_table[p_idx], source_table[q_idx]
+    cp, sp, d_p, r_p_ng = at_p[:, 0], at_p[:, 1], at_p[:, 2], at_p[:, 3]
+    cq, sq, d_q, r_q_ng = at_q[:, 0], at_q[:, 1], at_q[:, 2], at_q[:, 3]
+    gap = jax.lax.stop_gradient(jnp.hypot(r_q_ng * cq - r_p_ng * cp, r_q_ng * sq - r_p_ng * sp))
+    hole_threshold = max_gap + gap_ratio * jnp.maximum(r_p_ng, r_q_ng)
+    hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
     pair_ok = jnp.where(filled, straddles, hole_ok)
-    cp, sp, cq, sq = cos[p_idx], sin[p_idx], cos[q_idx], sin[q_idx]
-    d_p, d_q = d_prev[p_idx], d_prev[q_idx]
 
     def predict(d_p, d_q, pos, th):
         # measurement predicted in each bin, as a function of the two source measurements
@@ -239,8 +257,9 @@ def predicted_view(
         gx, _ = tangent(zeros, zeros, eye[0], no_th)
         gy, _ = tangent(zeros, zeros, eye[1], no_th)
         gt, _ = tangent(zeros, zeros, no_pos, jnp.ones_like(theta_centre))
-        g = jnp.stack([gx, gy, gt], axis=-1)
-        variance = variance + jnp.einsum("bi,ij,bj->b", g, cell_covariance, g)
+        c = cell_covariance
+        variance = variance + (gx * gx * c[0, 0] + gy * gy * c[1, 1] + gt * gt * c[2, 2]
+                               + 2 * (gx * gy * c[0, 1] + gx * gt * c[0, 2] + gy * gt * c[1, 2]))
     valid = filled | use_seg
     values = jnp.where(valid, values, 1.0)
     variance = jnp.where(valid, variance, 1.0)
