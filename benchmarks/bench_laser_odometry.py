@@ -5,7 +5,8 @@ window filter and the two comparison methods, and prints Kümmerle et al.'s tran
 rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 − t1| ≤ 5 s)
 next to the published figures, with the wall time of a second (compiled) run.
 
-    python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--x64]
+    python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
+        [--x64]
 """
 
 import argparse
@@ -26,6 +27,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scans", type=int, default=None)
     ap.add_argument("--methods", default="proposed,without_kalman,without_uncertainty")
+    ap.add_argument("--k", default="1", help="window sizes for the proposed method, e.g. 1,3,5")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -43,13 +45,19 @@ def main():
           {k: round(float(v), 6) for k, v in vars(noise).items()})  # fmt: skip
     rows = {"odometry": log.laser_poses}
     times = {}
-    for method in args.methods.split(","):
-        first = laser_odometry(log, noise=noise, method=method)
-        second = laser_odometry(log, noise=noise, method=method, lattice_shape=first.lattice_shape)
-        rows[method] = second.poses
-        times[method] = (first.seconds, second.seconds)
-        print(f"{method}: first run {first.seconds:.1f} s, compiled run {second.seconds:.1f} s "
-              f"({1e3 * second.seconds / log.num_scans:.2f} ms/scan), {first.lattice_shape}")  # fmt: skip
+    runs = [(m, 1) for m in args.methods.split(",") if m != "proposed"]
+    if "proposed" in args.methods.split(","):
+        runs = [("proposed", int(k)) for k in args.k.split(",")] + runs
+    for method, k in runs:
+        name = method if k == 1 else f"{method} (k = {k})"
+        first = laser_odometry(log, noise=noise, method=method, k=k)
+        second = laser_odometry(log, noise=noise, method=method, k=k,
+                                lattice_shape=first.lattice_shape)  # fmt: skip
+        rows[name] = second.poses
+        times[name] = (first.seconds, second.seconds)
+        per_scan = 1e3 * second.seconds / log.num_scans
+        print(f"{name}: first run {first.seconds:.1f} s, compiled run {second.seconds:.1f} s "
+              f"({per_scan:.2f} ms/scan), {first.lattice_shape}")
     ts = log.timestamps
     inside = (rel.t1 >= ts[0]) & (rel.t2 <= ts[-1]) & (rel.t2 >= ts[0]) & (rel.t1 <= ts[-1])
     rel = rel.take(np.nonzero(inside)[0])
@@ -62,7 +70,8 @@ def main():
         f = lambda s, scale=1.0: f"{scale * float(s.mean):.3f} ± {scale * float(s.std):.3f}"  # noqa: E731
         deg = 180 / np.pi
         print(f"| {name} | {f(e.translation)} [{float(e.translation.max):.2f}] | "
-              f"{f(e.rotation, deg)} | {f(e.local_translation)} | {f(e.local_rotation, deg)} |")  # fmt: skip
+              f"{f(e.rotation, deg)} | {f(e.local_translation)} | "
+              f"{f(e.local_rotation, deg)} |")
         out[name] = {"all": e.translation.as_dict(), "all_rotation": e.rotation.as_dict(),
                      "local": e.local_translation.as_dict(),
                      "local_rotation": e.local_rotation.as_dict(),
