@@ -50,8 +50,8 @@ def fast_arctan2(y: Float[Array, "..."], x: Float[Array, "..."]) -> Float[Array,
     nearest $c_i = \tan(i\pi/16)$:
     $\arctan(l/h) = i\pi/16 + \arctan z$, $z = (l - c_i h)/(h + c_i l)$, $|z| \le \tan(\pi/32)$,
     where the 8-term Taylor series is exact to float64 rounding (truncation < 1e-17); the
-    octant and quadrant follow from $|y| > |x|$, $x < 0$ and the sign of $y$. Error ≤ 4 ulp
-    of π (float64 and float32; tested against NumPy). $(0, 0) \mapsto 0$.
+    octant and quadrant follow from $|y| > |x|$, $x < 0$ and the sign of $y$. Error ≤ 2 ulp
+    of π (float64 and float32; tested against NumPy, 1 ulp measured). $(0, 0) \mapsto 0$.
     """
     dtype = jnp.result_type(y, x)
     ax, ay = jnp.abs(x), jnp.abs(y)
@@ -80,10 +80,11 @@ def materialize(tree):
 
     XLA's CPU backend fuses elementwise producers into the gathers that consume them and then
     evaluates them one gathered element at a time, unvectorised (`lax.optimization_barrier`
-    is removed before fusion there). Passing gather indices through a `while_loop` whose trip
-    count (always 1) the compiler cannot fold keeps their computation in its own vectorised
-    fusion (measured: laser scan matches 1.5× faster). Indices carry no gradient, so the
-    loop does not stand in the way of reverse-mode differentiation; float arrays are refused.
+    is removed before fusion there). Passing gather indices through a one-trip `fori_loop`
+    whose trip count is data-dependent keeps their computation out of the consumers' fusions.
+    No loop is left in the optimised HLO, only the fusion boundary (measured: laser scan
+    matches 1.5× faster). Indices carry no gradient, so the loop does not stand in the way
+    of reverse-mode differentiation; float arrays are refused.
     """
     leaves = jax.tree_util.tree_leaves(tree)
     if not leaves:
@@ -91,8 +92,8 @@ def materialize(tree):
     for x in leaves:
         if not (jnp.issubdtype(x.dtype, jnp.integer) or x.dtype == jnp.bool_):
             raise TypeError(f"materialize takes integer or bool arrays, got {x.dtype}")
-    probe = jnp.ravel(leaves[0])[:1]
-    # always 1 (no index exceeds the dtype's maximum), but not a constant XLA can fold
+    probe = jnp.ravel(leaves[0])[:1].astype(jnp.int32)
+    # always 1 (no int32 exceeds the int32 maximum), but computed from data
     trips = 1 + jnp.sum(probe > jnp.iinfo(jnp.int32).max, dtype=jnp.int32)
     return jax.lax.fori_loop(0, trips, lambda _, x: x, tree)
 

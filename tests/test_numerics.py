@@ -39,6 +39,8 @@ def test_materialize_is_the_identity_under_jit_vmap_and_grad():
     out = jax.jit(jax.vmap(materialize))((idx, mask))
     assert np.array_equal(np.asarray(out[0]), np.asarray(idx))
     assert np.array_equal(np.asarray(out[1]), np.asarray(mask))
+    # a bool first leaf too (strict dtype promotion in the tests)
+    assert np.array_equal(np.asarray(jax.jit(materialize)(mask)), np.asarray(mask))
 
     # gathers through materialised indices differentiate like plain ones
     def f(table, i):
@@ -71,7 +73,7 @@ def test_nearest_filled_matches_loop_reference():
     for m in (2, 5, 12, 37):
         filled = rng.uniform(size=(16, m)) < rng.uniform(0.05, 0.9, size=(16, 1))
         for circular in (True, False):
-            for h in (1, 3, 8):
+            for h in (0, 1, 3, 8):
                 h_ref = min(h, m - 1) if circular else h  # a circle has m - 1 other bins
                 below, above = search(jnp.asarray(filled), circular, h)
                 for f, lo, hi in zip(filled, np.asarray(below), np.asarray(above)):

@@ -87,6 +87,8 @@ def _nearest_filled(
     m = filled.shape[0]
     idx = jnp.arange(m, dtype=jnp.int32)
     h = min(max_hole, m - 1) if circular else max_hole  # a circle has m - 1 other bins
+    if h < 1:  # no hole filling
+        return jnp.full((m,), -1, jnp.int32), jnp.full((m,), m, jnp.int32)
     if circular:  # the wrapped neighbours, with indices continued past the ends
         lo_src = jnp.concatenate([jnp.where(filled, idx, _NONE_BELOW)[m - h :] - m,
                                   jnp.where(filled, idx, _NONE_BELOW)])  # fmt: skip
