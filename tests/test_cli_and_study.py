@@ -41,10 +41,12 @@ def test_cli_registration_study_writes_figures_and_tables(tmp_path):
     rc = main(
         [
             "registration-study",
+            # the kernel of notebook 01's study (30 trials, padded to 300 points, every
+            # method): compiled once for both through the suite's persistent cache
             "--trials",
-            "4",
+            "30",
             "--points",
-            "10,12",
+            "10,300",
             "--variances",
             "0.5",
             "--out",

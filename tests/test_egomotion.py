@@ -103,6 +103,7 @@ def test_vmap_over_runs_equals_loop():
 
 
 def test_gradient_of_trajectory_loss_through_matcher_and_filter():
+    # d loss / d (κ, χ² level, the filter's match correlation ρ) against finite differences
     run = _run(seed=3, T=5, bump=False)
     sensor = jaxego.sensors.paper_a_omnistereo()
 
@@ -110,13 +111,16 @@ def test_gradient_of_trajectory_loss_through_matcher_and_filter():
         params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
                                         n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
         sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, sensor=sensor,
-                                   k=2, params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5))
+                                   k=2, params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5),
+                                   match_correlation=theta[2])  # fmt: skip
         e = sol.poses[1:] - run.true_relative[1:]
         return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
 
-    theta = jnp.asarray([0.4, 0.99])
-    g = np.asarray(jax.jit(jax.grad(loss))(theta))
-    fd = finite_difference_grad(jax.jit(loss), theta, eps=1e-6)
+    theta = jnp.asarray([0.4, 0.99, 0.2])
+    # one compiled function for the gradient and the finite differences (compile-bound test)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(value_and_grad(theta)[1])
+    fd = finite_difference_grad(lambda x: value_and_grad(x)[0], theta, eps=1e-6)
     assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0)
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
 

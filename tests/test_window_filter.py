@@ -4,7 +4,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 import numpy as np
 import pytest
 
@@ -148,3 +147,48 @@ def test_invalid_match_covariance_is_refused_at_the_boundary():
     mv2[3, 1] = False
     sol = _filter(2)(*map(jnp.asarray, (mm, bad, mv2, odo, oc)))
     assert np.all(np.isfinite(np.asarray(sol.poses)))
+
+
+def _inflated(mc, mv, k, rho):
+    """The reference's input for the equicorrelated-match model: each of the m matches a
+    step fuses (j ≤ number of slots before the step, existing and valid) has its covariance
+    multiplied by 1 + (m − 1)ρ."""
+    out = mc.copy()
+    for t in range(1, mc.shape[0]):
+        n = min(t - 1, k)
+        m = sum(bool(mv[t, j]) and t - 1 - j >= 0 for j in range(n + 1))
+        out[t] *= 1.0 + rho * max(m - 1, 0)
+    return out
+
+
+@functools.cache
+def _filter_rho(k):
+    return jax.jit(lambda rho, *a: window_filter(*a, k=k, match_correlation=rho))
+
+
+def test_match_correlation_equals_reference_with_inflated_match_covariances():
+    k, rho = 3, 0.3
+    drop = {(2, 0), (5, k), (6, 1)}
+    poses, mm, mc, mv, odo, oc = _synthetic(T=9, k=k, drop=drop)
+    sol = _filter_rho(k)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    r_poses, r_covs, r_egos, _, _ = ref.run(mm, _inflated(mc, mv, k, rho), mv, odo, oc, k)
+    np.testing.assert_allclose(np.asarray(sol.poses), r_poses, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sol.covariances), r_covs, rtol=1e-5,
+                               atol=1e-8 * np.abs(r_covs).max())  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.ego_motions), r_egos, rtol=1e-6, atol=1e-6)
+    # ρ = 0 is the independent-match filter, and a larger ρ gives larger covariances
+    base = _filter(k)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    zero = _filter_rho(k)(jnp.asarray(0.0), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    np.testing.assert_allclose(np.asarray(zero.covariances), np.asarray(base.covariances),
+                               rtol=1e-12, atol=0)  # fmt: skip
+    tr = lambda s: np.trace(np.asarray(s.ego_covariances[-1]))
+    assert tr(sol) > 1.3 * tr(base)
+
+
+@pytest.mark.parametrize("rho", [-0.1, 1.0, float("nan")])
+def test_match_correlation_outside_its_range_is_refused(rho):
+    poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
+    with pytest.raises(ValueError, match=r"match_correlation must lie in \[0, 1\)"):
+        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, match_correlation=rho)
+    with pytest.raises(Exception, match=r"match_correlation must lie in \[0, 1\)"):
+        _filter_rho(2)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))

@@ -31,7 +31,8 @@ COMMANDS = {
 REPRODUCTIONS = {
     "registration-study": ["--trials", "60", "--points", "10,20,50,100,200,300"],
     "scan-match-study": ["--trials", "40", "--calibration", "40"],
-    "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8"],
+    "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8",
+                        "--calibration-trials", "6"],
     "laser-odometry": ["--scans", "600"],
     "stereo-lab-study": ["--steps", "10", "--frames", "8"],
 }

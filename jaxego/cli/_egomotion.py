@@ -9,6 +9,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=60, help="room runs per method (Table I)")
     p.add_argument("--steps", type=int, default=12, help="scans per room run")
     p.add_argument("--chunk", type=int, default=10, help="runs per vmapped chunk (saved)")
+    p.add_argument("--calibration-trials", type=int, default=40,
+                   help="room runs (own keys) that calibrate the filter's match correlation ρ")
+    p.add_argument("--match-correlation", type=float, default=None,
+                   help="use this ρ instead of calibrating it")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/egomotion_study"))
     p.add_argument("--no-progress", action="store_true")
@@ -32,7 +36,9 @@ def run(args: argparse.Namespace) -> dict:
     final = {n: np.asarray(cor[n][-1]).tolist() for n in
              ("truth", "dead reckoning", "proposed", "without_uncertainty")}  # fmt: skip
     rows = table_one(jr.PRNGKey(args.seed + 1), num_trials=args.trials, chunk=args.chunk,
-                     num_steps=args.steps, out_dir=out, progress=not args.no_progress)  # fmt: skip
+                     num_steps=args.steps, calibration_trials=args.calibration_trials,
+                     match_correlation=args.match_correlation, out_dir=out,
+                     progress=not args.no_progress)  # fmt: skip
     md = table_one_markdown(rows)
     (out / "table1.md").write_text(md)
     summary = {"corridor_final_poses": final, "table1": rows}

@@ -31,9 +31,13 @@ from ._scan_match_study import (
 )
 from ._egomotion_study import (
     PAPER_A_TABLE_I as PAPER_A_TABLE_I,
+    STUDY_LATTICE as STUDY_LATTICE,
+    STUDY_MATCH_CORRELATION as STUDY_MATCH_CORRELATION,
+    calibrate_match_correlation as calibrate_match_correlation,
     corridor_experiment as corridor_experiment,
     method_parameters as method_parameters,
     room_trials as room_trials,
+    study_room as study_room,
     table_one as table_one,
     table_one_markdown as table_one_markdown,
 )

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .._custom_types import ScalarLike
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 from ..scan_matching import (
@@ -35,7 +36,12 @@ from ..scan_matching import (
     scan_match,
 )
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._window_filter import check_motion_inputs, init_window, window_step
+from ._window_filter import (
+    check_match_correlation,
+    check_motion_inputs,
+    init_window,
+    window_step,
+)
 
 METHODS = ("proposed", "without_uncertainty", "without_kalman")
 #: number of previous profiles of paper A's ref. [7]
@@ -91,7 +97,8 @@ def initial_carry(first_values, first_valid, *, k: int, method: str):
 
 
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
-                    observation_model="se2", fuse_odometry=False):  # fmt: skip
+                    observation_model="se2", fuse_odometry=False,
+                    match_correlation=0.0):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
@@ -143,6 +150,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             new, out = window_step(
                 state, res.mean, res.covariance, ok, u, uc,
                 observation_model=observation_model, fuse_odometry=fuse_odometry,
+                match_correlation=match_correlation,
             )  # fmt: skip
             y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                  out.pose_covariance, res.result._value, out.used[: k + 1],
@@ -242,6 +250,7 @@ def run_egomotion(
     lattice_shape: LatticeShape | None = None,
     observation_model: str = "se2",
     fuse_odometry: bool = False,
+    match_correlation: ScalarLike = 0.0,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -260,6 +269,10 @@ def run_egomotion(
             (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
         observation_model: `"se2"` or `"linear"` (proposed method).
         fuse_odometry: also fuse odometry in the filter (proposed method).
+        match_correlation: traced ρ ∈ [0, 1) of the filter's equicorrelated-match model
+            (proposed method; 0 = the paper's independent matches): the m matches fused in a
+            step have their covariances inflated by 1 + (m − 1)ρ.
+            `experiments.calibrate_match_correlation` chooses ρ from simulated runs.
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -271,7 +284,8 @@ def run_egomotion(
 
     Raises:
         ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
-            timestamps, a chunk_size that is not a positive int.
+            timestamps, a chunk_size that is not a positive int, a match_correlation
+            outside [0, 1).
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
             symmetric PSD (value checks, `eqx.error_if`).
     """
@@ -310,10 +324,12 @@ def run_egomotion(
         jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
         odometry, odometry_cov,
     )  # fmt: skip
+    match_correlation = check_match_correlation(match_correlation)
     grid = (profiles.bearing_min, profiles.bearing_step)
     config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
                   lattice_shape=lattice_shape, observation_model=observation_model,
-                  fuse_odometry=fuse_odometry)  # fmt: skip
+                  fuse_odometry=fuse_odometry,
+                  match_correlation=match_correlation)  # fmt: skip
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method)
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
     if chunk_size is None:

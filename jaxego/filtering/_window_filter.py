@@ -18,6 +18,14 @@ $j$ of the observation arrays is the match against scan $t - 1 - j$):
   the basis and the others update it; with static shapes this is done with an `active` mask
   (inactive slots have zero mean, identity covariance and no cross-covariance), and equals a
   filter whose state grows (tested against one).
+- **Correlated matches.** The paper treats the $k + 1$ matches as independent, but they share
+  the current scan (its noise, its odometry-based priors) and overlapping previous scans, so
+  fusing them as independent makes the covariance too small. `match_correlation` ρ models
+  them as equicorrelated: each of the $m$ matches fused in a step has its covariance
+  inflated by $1 + (m - 1)\rho$ — exact for the mean of $m$ equal-variance measurements with
+  a common correlation ρ (whose variance is $\sigma^2 (1 + (m-1)\rho) / m$), an
+  approximation here. Without odometry fusion a constant inflation leaves the mean
+  unchanged; ρ is chosen by `experiments.calibrate_match_correlation`.
 - **Failed matches** (`valid = False`) are skipped; when the match that initialises the new slot
   failed, the odometry prediction $X_{t-1} \oplus u_t$ (covariance through the Jacobians plus the
   odometry's) takes its place. Outputs say which observations were used.
@@ -35,8 +43,10 @@ References:
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._custom_types import ScalarLike
 from .._numerics import is_psd3, psd_solve, symmetrize, wrap_angle
 from ..geometry import se2_between, se2_compose
 
@@ -114,6 +124,7 @@ def window_step(
     *,
     observation_model: str = "se2",
     fuse_odometry: bool = False,
+    match_correlation: ScalarLike = 0.0,
 ) -> tuple[WindowState, WindowStep]:
     """One filter step for a new scan (see the module docstring).
 
@@ -126,6 +137,9 @@ def window_step(
         odometry_covariance: its covariance.
         observation_model: static, `"se2"` or `"linear"`.
         fuse_odometry: static, also fuse the odometry as an observation.
+        match_correlation: traced ρ ∈ [0, 1): the common correlation of the step's matches;
+            each of the m used match covariances is inflated by 1 + (m − 1)ρ (0: the paper's
+            independent matches; see the module docstring).
 
     Returns:
         `(new_state, step_outputs)`.
@@ -135,11 +149,14 @@ def window_step(
     if observation_model not in ("se2", "linear"):
         raise ValueError(f"observation_model must be 'se2' or 'linear', got {observation_model!r}")
     n = jnp.sum(state.active)  # active slots before the step
+    # equicorrelated matches: inflate each of the m fused covariances by 1 + (m - 1)ρ
+    num_fused = jnp.sum(match_valid & (jnp.arange(k + 1) <= n))
+    extra = jnp.maximum(num_fused - 1, 0).astype(dtype)
+    inflation = 1.0 + jnp.asarray(match_correlation, dtype) * extra
+    match_covariances = match_covariances * inflation
     full = n == k
     old = state.poses
     zero3 = jnp.zeros((3,), dtype)
-    # pose of scan t-1 in the old basis, and the odometry prediction of scan t
-    prev_old = jnp.where(state.active[0], old[0], zero3)
     # 1. the observation that initialises the new slot: the match against the old basis
     #    (scan t-1-n), or the odometry prediction when that match is missing
     idx_b = jnp.minimum(n, k)
@@ -206,7 +223,6 @@ def window_step(
     mask = jnp.repeat(used, 3).astype(dtype)
     innovation = _wrap3(z - h).reshape(-1) * mask
     jac = jac * mask[:, None]
-    eye_obs = jnp.eye(3 * (k + 1), dtype=dtype)
     r_big = jax.scipy.linalg.block_diag(*[r[i] for i in range(k + 1)])
     r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
     s_cov = symmetrize(jac @ pred_cov @ jac.T + r_big)
@@ -299,6 +315,17 @@ def check_motion_inputs(match_means, match_covariances, match_valid, odometry, o
     return match_means, odometry
 
 
+def check_match_correlation(rho):
+    """ρ must lie in [0, 1): a `ValueError` for a concrete value, `eqx.error_if` when traced."""
+    if isinstance(rho, jax.core.Tracer):
+        bad = ~((rho >= 0) & (rho < 1))
+        return eqx.error_if(rho, bad, "match_correlation must lie in [0, 1)")
+    value = float(np.asarray(rho))
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"match_correlation must lie in [0, 1), got {value}")
+    return rho
+
+
 def window_filter(
     match_means: Float[Array, "T k1 3"],
     match_covariances: Float[Array, "T k1 3 3"],
@@ -309,6 +336,7 @@ def window_filter(
     k: int,
     observation_model: str = "se2",
     fuse_odometry: bool = False,
+    match_correlation: ScalarLike = 0.0,
 ) -> WindowFilterSolution:
     """Run the window filter over given matches (one `lax.scan`).
 
@@ -322,6 +350,8 @@ def window_filter(
         k: static window size (≥ 1).
         observation_model: `"se2"` (exact EKF) or `"linear"` (the paper's I/0 form).
         fuse_odometry: also fuse odometry as an observation.
+        match_correlation: traced ρ of the equicorrelated-match inflation (see
+            `window_step`; 0 = independent matches).
 
     Returns:
         `WindowFilterSolution`.
@@ -345,6 +375,7 @@ def window_filter(
     match_means, odometry = check_motion_inputs(
         match_means, match_covariances, match_valid, odometry, odometry_covariances
     )
+    match_correlation = check_match_correlation(match_correlation)
     dtype = match_means.dtype
     state0 = init_window(k, dtype)
     # matches against scans before scan 0 do not exist
@@ -356,7 +387,7 @@ def window_filter(
         mm, mc, mv, u, uc = xs
         new, out = window_step(
             state, mm, mc, mv, u, uc, observation_model=observation_model,
-            fuse_odometry=fuse_odometry,
+            fuse_odometry=fuse_odometry, match_correlation=match_correlation,
         )  # fmt: skip
         return new, out
 
