@@ -30,6 +30,8 @@ def main():
     ap.add_argument("--k", default="1", help="window sizes for the proposed method, e.g. 1,3,5")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--keyframes", default=None, metavar="M,DEG",
+                    help="also run the proposed method with these keyframe thresholds")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
@@ -48,11 +50,20 @@ def main():
     runs = [(m, 1) for m in args.methods.split(",") if m != "proposed"]
     if "proposed" in args.methods.split(","):
         runs = [("proposed", int(k)) for k in args.k.split(",")] + runs
+    keyframes = None
+    if args.keyframes:
+        dist, deg = (float(v) for v in args.keyframes.split(","))
+        keyframes = (dist, np.radians(deg))
+        runs += [("proposed+keyframes", int(k)) for k in args.k.split(",")]
     for method, k in runs:
         name = method if k == 1 else f"{method} (k = {k})"
-        first = laser_odometry(log, noise=noise, method=method, k=k)
+        kw = {}
+        if method == "proposed+keyframes":
+            method, kw = "proposed", {"keyframes": keyframes}
+            name = f"proposed (k = {k}, keyframes {args.keyframes})"
+        first = laser_odometry(log, noise=noise, method=method, k=k, **kw)
         second = laser_odometry(log, noise=noise, method=method, k=k,
-                                lattice_shape=first.lattice_shape)  # fmt: skip
+                                lattice_shape=first.lattice_shape, **kw)  # fmt: skip
         rows[name] = second.poses
         times[name] = (first.seconds, second.seconds)
         per_scan = 1e3 * second.seconds / log.num_scans

@@ -11,7 +11,7 @@ import pytest
 
 import jaxego
 from jaxego import sim
-from jaxego.experiments import recommended_parameters
+from jaxego.experiments import recommended_parameters, study_room
 from jaxego.filtering import plan_egomotion_lattice
 
 from .helpers import finite_difference_grad, raises_bad_input
@@ -146,3 +146,60 @@ def test_bad_input():
                              **kw)  # fmt: skip
     shape = plan_egomotion_lattice(run.odometry_cov, bearing_step=2 * math.pi / M)
     assert shape.n_u >= 3 and shape.n_theta >= 3
+
+
+@functools.cache
+def _jitted_keyframes(k=3):
+    params = recommended_parameters(0.4)
+    return jax.jit(
+        lambda profiles, odo, cov, distance, angle: jaxego.run_egomotion(
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
+            params=params, lattice_shape=SHAPE, keyframes=(distance, angle),
+        )
+    )  # fmt: skip
+
+
+def test_keyframes_with_zero_thresholds_equal_the_every_scan_run():
+    run = _run()
+    base = _jitted("proposed")(run.profiles, run.odometry, run.odometry_cov)
+    kf = _jitted_keyframes()(run.profiles, run.odometry, run.odometry_cov, 0.0, 0.0)
+    assert np.all(np.asarray(kf.keyframes)) and np.all(np.asarray(base.keyframes))
+    for name in ("poses", "covariances", "ego_motions", "ego_covariances", "window_ego_motions"):
+        np.testing.assert_allclose(np.asarray(getattr(kf, name)), np.asarray(getattr(base, name)),
+                                   rtol=1e-12, atol=1e-9, err_msg=name)  # fmt: skip
+
+
+def test_keyframes_hold_the_window_while_the_robot_stands_still():
+    # 3 steps of 150 mm, 4 scans standing still, 2 more steps: the standing scans are matched
+    # against the keyframe but never enter the window
+    jax.config.update("jax_enable_x64", True)
+    steps = jnp.asarray([150.0] * 3 + [0.0] * 4 + [150.0] * 2)
+    controls = jnp.stack([steps, jnp.zeros_like(steps)], -1)
+    start = jnp.asarray(sim.room_loop(num=200))[0]  # the cluttered room: well conditioned
+    run = sim.simulate_run(
+        jr.PRNGKey(4), study_room(), start, controls, jaxego.sensors.paper_a_omnistereo(), ROBOT,
+        num_bearings=M,
+    )  # fmt: skip
+    cov = run.odometry_cov + jnp.eye(3) * jnp.asarray([4.0, 4.0, 1e-6])  # standing: tiny prior
+    sol = _jitted_keyframes()(run.profiles, run.odometry, cov, 50.0, 0.05)
+    key = np.asarray(sol.keyframes)
+    np.testing.assert_array_equal(key, [True] * 4 + [False] * 4 + [True] * 2)
+    poses = np.asarray(sol.poses)
+    # the standing scans sit on the keyframe's pose (each is the keyframe ⊕ one match), within
+    # 3σ of their covariance relative to it
+    rel = np.asarray(jaxego.geometry.se2_between(jnp.asarray(poses[3]), jnp.asarray(poses[4:8])))
+    sig = np.sqrt(np.diagonal(np.asarray(sol.ego_covariances[4:8]), axis1=-2, axis2=-1))
+    assert np.all(np.abs(rel) < 3.0 * sig), (rel, sig)
+    # their ego-motions are the differences of the estimated poses, the first is the filter's
+    ego = np.asarray(sol.ego_motions)
+    np.testing.assert_allclose(ego[5:8], np.asarray(jaxego.geometry.se2_between(
+        jnp.asarray(poses[4:7]), jnp.asarray(poses[5:8]))), atol=1e-9)  # fmt: skip
+    err = np.linalg.norm(poses[-1, :2] - np.asarray(run.true_relative[-1, :2]))
+    assert err < 15.0, err  # measured 4.3 mm (every scan in the window: 12.6 mm)
+    assert np.all(np.isfinite(np.asarray(sol.covariances)))
+    with raises_bad_input("keyframe thresholds must be finite"):
+        jaxego.run_egomotion(run.profiles, run.odometry, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
+                             lattice_shape=SHAPE, keyframes=(-1.0, 0.1))  # fmt: skip
+    with raises_bad_input("only supported for method='proposed'"):
+        jaxego.run_egomotion(run.profiles, run.odometry, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
+                             lattice_shape=SHAPE, keyframes=(1.0, 0.1), method="without_kalman")  # fmt: skip

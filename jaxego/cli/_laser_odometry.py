@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--relations", type=Path, default=None, help="Kümmerle relations file")
     p.add_argument("--k", type=int, default=1, help="window size (k + 1 matches per scan)")
     p.add_argument("--method", choices=METHODS, default="proposed")
+    p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
+                   help="a scan enters the window only after moving this far from the last "
+                        "keyframe (e.g. 0.2,5); default every scan")  # fmt: skip
     p.add_argument("--scans", type=int, default=None, help="only the first N scans")
     p.add_argument("--chunk", type=int, default=1024, help="scans per compiled chunk")
     p.add_argument("--x64", action="store_true", help="float64 (default: JAX's, float32)")
@@ -47,8 +50,12 @@ def run(args: argparse.Namespace) -> dict:
         log = log.take(slice(0, args.scans))
     print(f"{log_path}: {log.num_scans} {log.message} scans of {log.num_beams} beams, "
           f"max range {log.max_range:.2f} m")  # fmt: skip
+    keyframes = None
+    if args.keyframes:
+        dist, deg = (float(v) for v in args.keyframes.split(","))
+        keyframes = (dist, np.radians(deg))
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk,
-                         progress=not args.no_progress)  # fmt: skip
+                         keyframes=keyframes, progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip

@@ -62,6 +62,8 @@ class EgoMotionSolution(eqx.Module):
         match_used: `(T, k + 1)` which matches entered the estimate.
         initialised_from_odometry: `(T,)` the filter's new slot came from odometry (its
             initialising match failed) — or, for the baselines, the match failed.
+        keyframes: `(T,)` the scan entered the window and the match history (always, unless
+            `run_egomotion(keyframes=...)` is given; scan 0 is one).
     """
 
     ego_motions: Float[Array, "T 3"]
@@ -72,6 +74,7 @@ class EgoMotionSolution(eqx.Module):
     match_results: Int[Array, "T k1"]
     match_used: Bool[Array, "T k1"]
     initialised_from_odometry: Bool[Array, " T"]
+    keyframes: Bool[Array, " T"]
 
 
 def _compose_cov(a, ca, b, cb):
@@ -81,9 +84,11 @@ def _compose_cov(a, ca, b, cb):
     return se2_compose(a, b), 0.5 * (c + c.T)
 
 
-def initial_carry(first_values, first_valid, *, k: int, method: str):
+def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=None):
     """The scan carry before scan 1: an empty window (or zero poses) and a history holding
-    scan 0 (private tuple; see `egomotion_steps`).
+    scan 0 (private tuple; see `egomotion_steps`); with `keyframes`, also the odometry since
+    the last keyframe (zero), the previous scan's global pose (the identity) and whether it
+    was a keyframe (scan 0 is).
     """
     dtype = first_values.dtype
     depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS)
@@ -92,13 +97,16 @@ def initial_carry(first_values, first_valid, *, k: int, method: str):
             jnp.zeros((depth, m), bool).at[0].set(first_valid),
             jnp.zeros((depth,), bool).at[0].set(True))  # fmt: skip
     if method == "proposed":
+        if keyframes is not None:
+            zero3, zero33 = jnp.zeros((3,), dtype), jnp.zeros((3, 3), dtype)
+            return (init_window(k, dtype), hist, zero3, zero33, zero3, jnp.asarray(True))
         return (init_window(k, dtype), hist)
     return (jnp.zeros((depth, 3), dtype), jnp.zeros((3, 3), dtype), hist)
 
 
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
                     observation_model="se2", fuse_odometry=False,
-                    match_correlation=0.0):  # fmt: skip
+                    match_correlation=0.0, keyframes=None):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
@@ -154,8 +162,32 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             )  # fmt: skip
             y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                  out.pose_covariance, res.result._value, out.used[: k + 1],
-                 out.initialised_from_odometry)  # fmt: skip
+                 out.initialised_from_odometry, jnp.asarray(True))  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
+
+        if keyframes is not None:
+            every_scan = body
+            min_distance, min_angle = (jnp.asarray(v, dtype) for v in keyframes)
+
+            def body(carry, x):  # noqa: F811 — the keyframe variant wraps the per-scan body
+                state, hist, u_acc, uc_acc, prev_pose, prev_was_key = carry
+                cur_v, cur_ok, u, uc = x
+                # odometry from the last keyframe (the window's newest slot) to this scan;
+                # u_acc is zero right after a keyframe, so the composition is exact there
+                u_key, uc_key = _compose_cov(u_acc, uc_acc, u, uc)
+                (new, new_hist), y = every_scan((state, hist), (cur_v, cur_ok, u_key, uc_key))
+                from_key = y[0]  # estimated motion from the last keyframe
+                is_key = (jnp.hypot(from_key[0], from_key[1]) >= min_distance) | (
+                    jnp.abs(from_key[2]) >= min_angle
+                )
+                pick = lambda a, b: jnp.where(is_key, a, b)
+                state = jax.tree_util.tree_map(pick, new, state)
+                hist = jax.tree_util.tree_map(pick, new_hist, hist)
+                ego = jnp.where(prev_was_key, from_key, se2_between(prev_pose, y[3]))
+                u_acc = jnp.where(is_key, 0.0, u_key)
+                uc_acc = jnp.where(is_key, 0.0, uc_key)
+                y = (ego, *y[1:8], is_key)
+                return (state, hist, u_acc, uc_acc, y[3], is_key), y
 
     else:
         num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
@@ -179,7 +211,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             used = jnp.zeros((k + 1,), bool).at[: min(num_prev, k + 1)].set(
                 hex_[: min(num_prev, k + 1)] & ok
             )
-            y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok)
+            y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
+                 jnp.asarray(True))  # fmt: skip
             return (gposes, gc, push(hist, cur_v, cur_ok)), y
 
     return jax.lax.scan(body, carry, xs)
@@ -251,6 +284,7 @@ def run_egomotion(
     observation_model: str = "se2",
     fuse_odometry: bool = False,
     match_correlation: ScalarLike = 0.0,
+    keyframes: tuple[ScalarLike, ScalarLike] | None = None,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -273,6 +307,17 @@ def run_egomotion(
             (proposed method; 0 = the paper's independent matches): the m matches fused in a
             step have their covariances inflated by 1 + (m − 1)ρ.
             `experiments.calibrate_match_correlation` chooses ρ from simulated runs.
+        keyframes: `None` (every scan enters the window: the paper), or `(min_distance,
+            min_angle)` (the profiles' length unit, radians; proposed method): a scan enters
+            the window and the match history only once its estimated motion from the last
+            keyframe reaches either; the scans in between are matched against the keyframes
+            (prior: the odometry composed since the last keyframe) and get a pose, but do not
+            move the window — so standing still or creeping adds no drift. With keyframes,
+            `ego_motions[t]` is the filter's motion from scan t-1 when that is a keyframe,
+            else the motion between the estimated poses of scans t-1 and t;
+            `ego_covariances[t]` is the covariance of scan t's motion from its keyframe, and
+            `window_ego_motions` are between keyframes. Thresholds (0, 0) make every scan a
+            keyframe (the same results as `None`).
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -285,7 +330,8 @@ def run_egomotion(
     Raises:
         ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
             timestamps, a chunk_size that is not a positive int, a match_correlation
-            outside [0, 1).
+            outside [0, 1), keyframe thresholds that are not two non-negative numbers (or
+            keyframes with a baseline method).
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
             symmetric PSD (value checks, `eqx.error_if`).
     """
@@ -325,12 +371,24 @@ def run_egomotion(
         odometry, odometry_cov,
     )  # fmt: skip
     match_correlation = check_match_correlation(match_correlation)
+    if keyframes is not None:
+        if method != "proposed":
+            raise ValueError("keyframes are only supported for method='proposed'")
+        if len(keyframes) != 2:
+            raise ValueError(f"keyframes must be (min_distance, min_angle), got {keyframes!r}")
+        if not any(isinstance(v, jax.core.Tracer) for v in keyframes):
+            kf = np.asarray(keyframes, np.float64)
+            if not np.all(np.isfinite(kf) & (kf >= 0)):
+                raise ValueError(f"keyframe thresholds must be finite and ≥ 0, got {keyframes!r}")
+        # traced thresholds: one compiled chunk serves every setting
+        keyframes = tuple(jnp.asarray(v, profiles.values.dtype) for v in keyframes)
     grid = (profiles.bearing_min, profiles.bearing_step)
     config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
                   lattice_shape=lattice_shape, observation_model=observation_model,
                   fuse_odometry=fuse_odometry,
-                  match_correlation=match_correlation)  # fmt: skip
-    carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method)
+                  match_correlation=match_correlation, keyframes=keyframes)  # fmt: skip
+    carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
+                           keyframes=keyframes)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
     if chunk_size is None:
         _, ys = egomotion_steps(carry0, xs, **config)
@@ -338,7 +396,7 @@ def run_egomotion(
         ys = _run_chunked(carry0, xs, config, chunk_size, progress)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
-    ego, ego_cov, win, poses, covs, codes, used, from_odo = ys
+    ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key = ys
     return EgoMotionSolution(
         ego_motions=ego,
         ego_covariances=ego_cov,
@@ -348,6 +406,7 @@ def run_egomotion(
         match_results=codes,
         match_used=used,
         initialised_from_odometry=from_odo,
+        keyframes=is_key.at[0].set(True),
     )
 
 

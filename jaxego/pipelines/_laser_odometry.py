@@ -210,6 +210,7 @@ def laser_odometry(
     params: MatchParameters | None = None,
     noise: OdometryNoise | None = None,
     lattice_shape: LatticeShape | None = None,
+    keyframes: tuple[float, float] | None = None,
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -223,6 +224,8 @@ def laser_odometry(
         params: default `laser_match_parameters()`.
         noise: default `calibrate_odometry_noise(log)`.
         lattice_shape: default `plan_laser_lattice`.
+        keyframes: `(min_distance_m, min_angle_rad)`: only scans that moved this far from the
+            last keyframe enter the window (see `run_egomotion`); default every scan.
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
@@ -241,6 +244,7 @@ def laser_odometry(
     sol = run_egomotion(prof, jnp.asarray(inc, dtype), jnp.asarray(cov, dtype), sensor=sensor,
                         k=k, params=params, method=method, lattice_shape=lattice_shape,
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
+                        keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
                         progress=progress)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
