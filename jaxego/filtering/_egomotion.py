@@ -13,6 +13,10 @@ Three methods (static `method`):
 - `"without_kalman"` (ref. [8]): the response-weighted pose and covariance of the summed Diff
   against the last k profiles; accumulated with covariance propagation.
 
+Beyond the paper, the proposed method can keep *keyframes* (`keyframes=(distance, angle)`): a
+scan enters the window and the history only once its estimated motion from the last keyframe
+reaches either threshold; the others are matched against the keyframes and get a pose.
+
 Conventions: `odometry[t]` is the motion from scan t-1 to scan t in frame t-1 (row 0 unused);
 poses are relative to the first scan's frame (pose 0 is the identity, with zero covariance).
 """
