@@ -197,6 +197,8 @@ def test_keyframes_hold_the_window_while_the_robot_stands_still():
     err = np.linalg.norm(poses[-1, :2] - np.asarray(run.true_relative[-1, :2]))
     assert err < 15.0, err  # measured 4.3 mm (every scan in the window: 12.6 mm)
     assert np.all(np.isfinite(np.asarray(sol.covariances)))
+    with pytest.raises(Exception, match="keyframe thresholds must be finite"):  # traced
+        _jitted_keyframes()(run.profiles, run.odometry, cov, -1.0, 0.05)
     with raises_bad_input("keyframe thresholds must be finite"):
         jaxego.run_egomotion(run.profiles, run.odometry, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
                              lattice_shape=SHAPE, keyframes=(-1.0, 0.1))  # fmt: skip

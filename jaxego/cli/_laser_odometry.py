@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
-                        "keyframe (e.g. 0.2,5); default every scan")  # fmt: skip
+                        "keyframe (e.g. 0.2,10); default every scan")  # fmt: skip
     p.add_argument("--scans", type=int, default=None, help="only the first N scans")
     p.add_argument("--chunk", type=int, default=1024, help="scans per compiled chunk")
     p.add_argument("--x64", action="store_true", help="float64 (default: JAX's, float32)")

@@ -380,12 +380,17 @@ def run_egomotion(
             raise ValueError("keyframes are only supported for method='proposed'")
         if len(keyframes) != 2:
             raise ValueError(f"keyframes must be (min_distance, min_angle), got {keyframes!r}")
+        message = "keyframe thresholds must be finite and ≥ 0"
         if not any(isinstance(v, jax.core.Tracer) for v in keyframes):
             kf = np.asarray(keyframes, np.float64)
             if not np.all(np.isfinite(kf) & (kf >= 0)):
-                raise ValueError(f"keyframe thresholds must be finite and ≥ 0, got {keyframes!r}")
+                raise ValueError(f"{message}, got {keyframes!r}")
         # traced thresholds: one compiled chunk serves every setting
         keyframes = tuple(jnp.asarray(v, profiles.values.dtype) for v in keyframes)
+        if any(isinstance(v, jax.core.Tracer) for v in keyframes):
+            kf = jnp.stack(keyframes)
+            bad = ~jnp.all(jnp.isfinite(kf) & (kf >= 0))
+            keyframes = (eqx.error_if(keyframes[0], bad, message), keyframes[1])
     grid = (profiles.bearing_min, profiles.bearing_step)
     config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
                   lattice_shape=lattice_shape, observation_model=observation_model,
