@@ -199,9 +199,9 @@ def test_keyframes_hold_the_window_while_the_robot_stands_still():
     assert np.all(np.isfinite(np.asarray(sol.covariances)))
     with pytest.raises(Exception, match="keyframe thresholds must be finite"):  # traced
         _jitted_keyframes()(run.profiles, run.odometry, cov, -1.0, 0.05)
+    kw = dict(sensor=jaxego.sensors.paper_a_omnistereo(), lattice_shape=SHAPE)
     with raises_bad_input("keyframe thresholds must be finite"):
-        jaxego.run_egomotion(run.profiles, run.odometry, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
-                             lattice_shape=SHAPE, keyframes=(-1.0, 0.1))  # fmt: skip
+        jaxego.run_egomotion(run.profiles, run.odometry, cov, keyframes=(-1.0, 0.1), **kw)
     with raises_bad_input("only supported for method='proposed'"):
-        jaxego.run_egomotion(run.profiles, run.odometry, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
-                             lattice_shape=SHAPE, keyframes=(1.0, 0.1), method="without_kalman")  # fmt: skip
+        jaxego.run_egomotion(run.profiles, run.odometry, cov, keyframes=(1.0, 0.1),
+                             method="without_kalman", **kw)  # fmt: skip
