@@ -183,6 +183,14 @@ def cholesky3(a: Float[Array, "... 3 3"]) -> Float[Array, "... 3 3"]:
     )
 
 
+def is_positive_definite3(a: Float[Array, "... 3 3"]) -> Bool[Array, "..."]:
+    """True where a symmetric 3×3 matrix is positive definite (leading minors; no LAPACK)."""
+    a = jax.lax.stop_gradient(a)
+    m1 = a[..., 0, 0]
+    m2 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    return (m1 > 0) & (m2 > 0) & (det3(a) > 0)
+
+
 def forward_substitute3(
     l: Float[Array, "... 3 3"], b: Float[Array, "... 3 k"]
 ) -> Float[Array, "... 3 k"]:
@@ -267,3 +275,24 @@ def is_psd3(cov: Float[Array, "... 3 3"]) -> Bool[Array, "..."]:
     )
     m2 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
     return sym & (a[..., 0, 0] > 0) & (m2 > 0) & (det3(a) > 0)
+
+
+def sum_outer(x: Float[Array, "n a"], y: Float[Array, "n b"]) -> Float[Array, "a b"]:
+    r"""$\sum_i x_i y_i^T$ as a broadcast product and sum (a batched tiny `dot` is slow on CPU)."""
+    return jnp.sum(x[:, :, None] * y[:, None, :], axis=0)
+
+
+def small_matmul(a: Float[Array, "... m k"], b: Float[Array, "... k n"]) -> Float[Array, "... m n"]:
+    """`a @ b` for a small static contraction size `k`, as `k` broadcast multiply-adds.
+
+    XLA's CPU backend runs batched tiny `dot`s (3×3 rotations applied to many points, under
+    `vmap` and inside optimisation loops) as one small matrix product per batch element; as
+    elementwise arithmetic they fuse with their neighbours and vectorise over the batch.
+    """
+    k = a.shape[-1]
+    if b.shape[-2] != k:
+        raise ValueError(f"small_matmul: contraction sizes differ, {a.shape} @ {b.shape}")
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, k):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out

@@ -1,12 +1,16 @@
-"""Small numerical kernels against NumPy: the vectorised arctan2, the index materialiser and
-the predicted view's nearest-filled-bin search."""
+"""Small numerical kernels against NumPy: the vectorised arctan2, the index materialiser, the
+predicted view's nearest-filled-bin search, the unrolled small matrix products and Horn's
+eigen-solver-free rotation."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxego._numerics import fast_arctan2, materialize
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from jaxego._numerics import fast_arctan2, materialize, small_matmul, sum_outer
+from jaxego.registration._closed_form import horn_rotation
 from jaxego.scan_matching._predicted_view import _nearest_filled
 
 
@@ -80,3 +84,51 @@ def test_nearest_filled_matches_loop_reference():
                     want_lo, want_hi = _nearest_filled_reference(f, circular, h_ref)
                     assert np.array_equal(lo, want_lo), (m, circular, h, f)
                     assert np.array_equal(hi, want_hi), (m, circular, h, f)
+
+
+def test_small_matmul_and_sum_outer_equal_numpy():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(7, 4, 3)), rng.normal(size=(7, 3, 5))
+    np.testing.assert_allclose(small_matmul(jnp.asarray(a), jnp.asarray(b)), a @ b, atol=1e-13)
+    x, y = rng.normal(size=(20, 3)), rng.normal(size=(20, 6))
+    np.testing.assert_allclose(sum_outer(jnp.asarray(x), jnp.asarray(y)), x.T @ y, atol=1e-12)
+    # mismatched contraction sizes: jaxtyping's check (tests) or the function's own ValueError
+    with pytest.raises((TypeError, ValueError)):
+        small_matmul(jnp.asarray(a), jnp.asarray(a))
+
+
+def _svd_rotation(src_c, dst_c):
+    """Float64 Kabsch with the reflection guard: argmax_R Σ d_i^T R s_i."""
+    u, _, vt = np.linalg.svd(np.einsum("bni,bnj->bij", src_c, dst_c))
+    v = np.swapaxes(vt, -1, -2)
+    d = np.sign(np.linalg.det(v @ np.swapaxes(u, -1, -2)))
+    signs = np.stack([np.ones_like(d), np.ones_like(d), d], -1)
+    return v @ (signs[:, :, None] * np.swapaxes(u, -1, -2))
+
+
+@pytest.mark.parametrize(
+    "num_points, spread, noise",
+    [(3, 300.0, 1.0), (12, 300.0, 1.0), (50, 1000.0, 1e4), (12, 1e-3, 1e-6)],
+    ids=["minimal-sets", "few-points", "pure-noise", "tiny-scale"],
+)
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_horn_rotation_matches_svd_reference(num_points, spread, noise, dtype):
+    # the characteristic-quartic solver + Newton polish is as accurate as an SVD / eigh,
+    # including near-collinear minimal sets (close top eigenvalues) and pure noise
+    rng = np.random.default_rng(0)
+    batch = 1000
+    src = rng.normal(size=(batch, num_points, 3)) * spread
+    truth = ScipyRotation.random(batch, random_state=1).as_matrix()
+    dst = np.einsum("bij,bnj->bni", truth, src) + rng.normal(size=src.shape) * noise
+    src_c = src - src.mean(1, keepdims=True)
+    dst_c = dst - dst.mean(1, keepdims=True)
+    got = jax.jit(jax.vmap(horn_rotation))(
+        jnp.asarray(src_c, dtype), jnp.asarray(dst_c, dtype)
+    )
+    assert got.dtype == dtype
+    ref = _svd_rotation(src_c, dst_c)
+    delta = np.einsum("bji,bjk->bik", ref, np.asarray(got, np.float64))
+    angle_deg = np.degrees(ScipyRotation.from_matrix(delta).magnitude())
+    # measured worst cases: 2e-11° (float64), 0.03° (float32, minimal sets), 1e-4° otherwise
+    bound = {np.float64: 1e-8, np.float32: 0.1 if num_points == 3 else 1e-3}[dtype]
+    assert np.all(np.isfinite(angle_deg)) and angle_deg.max() < bound

@@ -4,8 +4,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import masked_mean
-from ..geometry import quaternion_to_matrix
+from .._numerics import (
+    det3,
+    is_positive_definite3,
+    masked_mean,
+    small_matmul,
+    spd_solve3,
+    sum_outer,
+)
+from ..geometry import quaternion_to_matrix, so3_exp
 from ._problem import RegistrationProblem, refine_rotation_implicitly
 
 
@@ -22,39 +29,128 @@ def centred(problem: RegistrationProblem):
     )
 
 
+#: Newton steps on the characteristic quartic (from above, monotone; see `horn_quaternion`).
+HORN_NEWTON_STEPS = 30
+
+
+def horn_matrix(m: Float[Array, "... 3 3"]) -> Float[Array, "... 4 4"]:
+    r"""Horn's symmetric, traceless 4×4 matrix $N(M)$: $q^T N q = \mathrm{tr}(R(q) M)$."""
+    sxx, sxy, sxz = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    syx, syy, syz = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    szx, szy, szz = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    rows = [
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ]
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+
+
+def _cofactors4(a: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
+    r"""Cofactor matrix $C_{ij} = (-1)^{i+j}\det(\text{minor}_{ij})$ of 4×4 matrices."""
+    keep = [[r for r in range(4) if r != i] for i in range(4)]
+    rows = [
+        jnp.stack([(-1) ** (i + j) * det3(a[..., keep[i], :][..., keep[j]]) for j in range(4)], -1)
+        for i in range(4)
+    ]
+    return jnp.stack(rows, -2)
+
+
+def horn_quaternion(
+    m: Float[Array, "... 3 3"], upper_bound: Float[Array, "..."]
+) -> Float[Array, "... 4"]:
+    r"""Unit quaternion (wxyz) maximising $\mathrm{tr}(R(q) M)$: Horn's top eigenvector of $N(M)$.
+
+    Without an eigen-solver (batched `eigh` on CPU is one LAPACK call per 4×4 matrix, ~5× the
+    cost of this): the largest root $\lambda_1$ of the characteristic quartic
+    $\lambda^4 + c_2\lambda^2 + c_1\lambda + c_0$, $c_2 = -2\|M\|_F^2$, $c_1 = -8\det M$,
+    $c_0 = \det N$ (Horn 1987, eqs. 38–41), is found by Newton's method started *above* it —
+    all roots are real, so the iterates decrease monotonically to $\lambda_1$ (the "QCP" scheme
+    of Theobald 2005) — and the eigenvector is the largest column of the adjugate of
+    $N - \lambda_1 I$, which has rank one. Bounds: $\lambda_1 \le \sigma_1 + \sigma_2 + \sigma_3
+    \le \min(\sqrt3\|M\|_F,\ \tfrac12\sum_i(|s_i|^2 + |d_i|^2))$, the second given as
+    `upper_bound` (exact for noise-free data). 30 steps converge (to 1e-15 relative, tested)
+    even for pure-noise point sets; callers polish the rotation with a Newton step on SO(3).
+    Values only (no gradient).
+
+    References:
+        B. K. P. Horn, JOSA A 4(4), 1987; D. L. Theobald, Acta Cryst. A 61, 2005.
+    """
+    m = jax.lax.stop_gradient(m)
+    # scaled to unit Frobenius norm: the quartic's coefficients are O(1) (no float32 overflow)
+    scale = jnp.sqrt(jnp.sum(m * m, axis=(-1, -2)))
+    safe_scale = jnp.where(scale > 0, scale, 1.0)
+    m = m / safe_scale[..., None, None]
+    n = horn_matrix(m)
+    c2 = -2 * jnp.sum(m * m, axis=(-1, -2))
+    c1 = -8 * det3(m)
+    c0 = jnp.sum(n[..., 0, :] * _cofactors4(n)[..., 0, :], -1)
+    lam = jnp.minimum(jax.lax.stop_gradient(upper_bound) / safe_scale, jnp.sqrt(-1.5 * c2))
+
+    def newton(lam, _):
+        p = ((lam * lam + c2) * lam + c1) * lam + c0
+        dp = (4 * lam * lam + 2 * c2) * lam + c1
+        ok = dp > 0
+        return lam - jnp.where(ok, p / jnp.where(ok, dp, 1.0), 0.0), None
+
+    lam, _ = jax.lax.scan(newton, lam, None, length=HORN_NEWTON_STEPS, unroll=5)
+    adj = _cofactors4(n - lam[..., None, None] * jnp.eye(4, dtype=m.dtype))  # symmetric
+    norms = jnp.sum(adj * adj, axis=-1)
+    q = jnp.take_along_axis(adj, jnp.argmax(norms, -1)[..., None, None], axis=-2)[..., 0, :]
+    size = jnp.sqrt(jnp.sum(q * q, -1, keepdims=True))
+    identity = jnp.zeros_like(q).at[..., 0].set(1.0)
+    return jnp.where(size > 0, q / jnp.where(size > 0, size, 1.0), identity)
+
+
 def horn_rotation(src_c: Float[Array, "n 3"], dst_c: Float[Array, "n 3"]) -> Float[Array, "3 3"]:
     r"""Rotation maximising $\sum_i d_i^T R s_i$ for centred points (Horn 1987).
 
-    The optimal unit quaternion is the eigenvector of the largest eigenvalue of Horn's
-    symmetric 4×4 matrix $N(M)$, $M = \sum_i s_i d_i^T$. Always a proper rotation (no reflection
-    case, unlike a plain SVD). Not differentiated directly: see `closed_form_rotation`.
+    Always a proper rotation (no reflection case, unlike a plain SVD). Not differentiated
+    directly: see `closed_form_rotation`.
 
     References:
         B. K. P. Horn, "Closed-form solution of absolute orientation using unit quaternions",
         JOSA A 4(4), 1987.
     """
-    m = src_c.T @ dst_c
-    sxx, sxy, sxz = m[0, 0], m[0, 1], m[0, 2]
-    syx, syy, syz = m[1, 0], m[1, 1], m[1, 2]
-    szx, szy, szz = m[2, 0], m[2, 1], m[2, 2]
-    n = jnp.array(
-        [
-            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-        ],
-        dtype=m.dtype,
-    )
-    _, vecs = jnp.linalg.eigh(jax.lax.stop_gradient(n))
-    return quaternion_to_matrix(vecs[:, -1])
+    m = jax.lax.stop_gradient(sum_outer(src_c, dst_c))
+    bound = 0.5 * (jnp.sum(src_c * src_c) + jnp.sum(dst_c * dst_c))
+    rotation = quaternion_to_matrix(horn_quaternion(m, bound))
+    for _ in range(POLISH_STEPS):
+        rotation = newton_step_trace(m, rotation)
+    return rotation
+
+
+#: Newton steps on SO(3) after the quartic (they restore backward-stable accuracy when the
+#: top eigenvalues of N are close — near-collinear minimal sets — where the quartic's root is
+#: ill-conditioned: worst case over 4000 noisy 3-point sets 3e-8° → 2e-11° in float64, 20° →
+#: 0.03° in float32; `eigh`: 2e-10°, 0.02°).
+POLISH_STEPS = 2
+
+
+def newton_step_trace(m: Float[Array, "3 3"], rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    r"""One Newton step of $\max_R \mathrm{tr}(R M)$ over $R \leftarrow \exp([\omega]_\times) R$.
+
+    With $K = R M$: gradient $a = (K_{23} - K_{32}, K_{31} - K_{13}, K_{12} - K_{21})$,
+    Hessian $\tfrac12(K + K^T) - \mathrm{tr}(K) I$ (negative definite near the maximum);
+    the step is skipped where it is not (far from the maximum). Values only.
+    """
+    k = small_matmul(rotation, m)
+    a = jnp.stack([k[1, 2] - k[2, 1], k[2, 0] - k[0, 2], k[0, 1] - k[1, 0]])
+    neg_hess = jnp.trace(k) * jnp.eye(3, dtype=k.dtype) - 0.5 * (k + k.T)
+    ok = is_positive_definite3(neg_hess)
+    omega = spd_solve3(jnp.where(ok, neg_hess, jnp.eye(3, dtype=k.dtype)), a[:, None])[:, 0]
+    return small_matmul(so3_exp(jnp.where(ok, omega, 0.0)), rotation)
 
 
 def closed_form_rotation(problem: RegistrationProblem) -> Float[Array, "3 3"]:
     """Horn's rotation for the centred problem, carrying implicit-function derivatives."""
     _, _, src_c, dst_c = centred(problem)
+    m = sum_outer(src_c, dst_c)
     rotation = horn_rotation(src_c, dst_c)
-    cost = lambda r: jnp.sum((dst_c - src_c @ r.T) ** 2)
+    # Σ|d_i − R s_i|² = Σ|d_i|² + Σ|s_i|² − 2 tr(R M) for a rotation R: the same gradient and
+    # Hessian on SO(3) as the per-point sum, from 3×3 algebra only
+    cost = lambda r: -2.0 * jnp.sum(r * m.T)
     return refine_rotation_implicitly(cost, rotation)
 
 
@@ -62,4 +158,4 @@ def solve_closed_form(problem: RegistrationProblem):
     r"""Euclidean optimum: Horn's rotation and $T = \bar M_t - R \bar M_{t-1}$."""
     src_bar, dst_bar, _, _ = centred(problem)
     rotation = closed_form_rotation(problem)
-    return rotation, dst_bar - rotation @ src_bar, jnp.array(0)
+    return rotation, dst_bar - small_matmul(rotation, src_bar[:, None])[:, 0], jnp.array(0)

@@ -1,7 +1,9 @@
 r"""Exact joint minimisation of $E(R, T)$ over SE(3)'s tangent with optimistix (beyond paper B).
 
-The increment $y = (\delta\omega, \delta T)$ parameterises $R = \exp([\delta\omega]_\times) R_0$,
-$T = T_0 + \delta T$ around the closed-form start $(R_0, T_0)$. Whitened residuals
+The increment $y = (\delta\omega, \tau)$ parameterises $R = \exp([\delta\omega]_\times) R_0$,
+$T = T_0 + \ell\tau$ around the closed-form start $(R_0, T_0)$, with $\ell$ the RMS spread of the
+source points: both blocks are dimensionless, so `rtol`/`atol` mean the same in any length unit
+(and stay above float32 rounding for points metres away in millimetres). Whitened residuals
 $r_i = L_i(R)^{-1} v_i$ with $S_i(R) = L_i L_i^T$ make $\sum_i |r_i|^2 = E(R, T)$ exactly, also
 when $S_i$ depends on $R$ (ML, Mahalanobis). Solved by `optx.least_squares` with
 Gauss–Newton by default (from the closed-form start it converges in a handful of steps; in
@@ -14,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import whiten3
+from .._numerics import masked_mean, small_matmul, whiten3
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._problem import RegistrationProblem
@@ -35,11 +37,12 @@ def solve_joint(
     """Returns `(rotation, translation, num_steps, result)`."""
     r0 = jax.lax.stop_gradient(r0)
     t0 = jax.lax.stop_gradient(t0)
+    scale = jax.lax.stop_gradient(_point_scale(problem))
 
     def residuals(y, args):
         src, dst, aux, mask = args
-        rotation = so3_exp(y[:3]) @ r0
-        v = dst - src @ rotation.T - (t0 + y[3:])
+        rotation = small_matmul(so3_exp(y[:3]), r0)
+        v = dst - small_matmul(src, rotation.T) - (t0 + scale * y[3:])
         s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
         r = whiten3(s, v[..., None])[..., 0]
         return jnp.where(mask[:, None], r, 0.0)
@@ -55,4 +58,13 @@ def solve_joint(
         throw=False,
     )
     y = sol.value
-    return so3_exp(y[:3]) @ r0, t0 + y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
+    rotation = small_matmul(so3_exp(y[:3]), r0)
+    return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
+
+
+def _point_scale(problem: RegistrationProblem):
+    """RMS distance of the valid source points from their centroid (> 0 for a solvable problem)."""
+    centred = jnp.where(problem.mask[:, None], problem.src - masked_mean(problem.src, problem.mask), 0.0)
+    count = jnp.maximum(jnp.sum(problem.mask), 1).astype(centred.dtype)
+    ms = jnp.sum(centred * centred) / count
+    return jnp.sqrt(jnp.where(ms > 0, ms, 1.0))

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import sqrtm_spd
+from .._numerics import small_matmul, sqrtm_spd
 
 
 class AbstractRegistrationObjective(eqx.Module):
@@ -57,7 +57,7 @@ class MaximumLikelihood(AbstractRegistrationObjective):
 
     def innovation_covariance(self, rotation, aux):
         src_cov, dst_cov = aux[0], aux[1]
-        return rotation @ src_cov @ rotation.T + dst_cov
+        return small_matmul(small_matmul(rotation, src_cov), rotation.T) + dst_cov
 
 
 class Mahalanobis(AbstractRegistrationObjective):
@@ -91,9 +91,9 @@ class Mahalanobis(AbstractRegistrationObjective):
 
     def innovation_covariance(self, rotation, aux):
         src_sqrt, dst_sqrt = aux[0], aux[1]
-        d = dst_sqrt - rotation @ src_sqrt @ rotation.T
+        d = dst_sqrt - small_matmul(small_matmul(rotation, src_sqrt), rotation.T)
         mean_var = (jnp.sum(src_sqrt * src_sqrt) + jnp.sum(dst_sqrt * dst_sqrt)) / 6.0
-        return d @ d.T + self.floor * mean_var * jnp.eye(3, dtype=rotation.dtype)
+        return small_matmul(d, d.T) + self.floor * mean_var * jnp.eye(3, dtype=rotation.dtype)
 
 
 _OBJECTIVES = {"euclidean": Euclidean, "ml": MaximumLikelihood, "mahalanobis": Mahalanobis}

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import psd_inv, psd_solve, spd_solve3, symmetrize
+from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ..sensors import StereoCamera
@@ -40,10 +40,10 @@ class _LMState(eqx.Module):
 
 def _point_residual(camera, weights_sqrt, rotation, translation, pix_src, pix_dst, m, x):
     """Whitened 6-vector of one point; `m = (δω, δT)` perturbs the motion."""
-    r = so3_exp(m[:3]) @ rotation
+    r = small_matmul(so3_exp(m[:3]), rotation)
     t = translation + m[3:]
     r_src = (camera.project(x) - pix_src) * weights_sqrt
-    r_dst = (camera.project(r @ x + t) - pix_dst) * weights_sqrt
+    r_dst = (camera.project(small_matmul(r, x[:, None])[:, 0] + t) - pix_dst) * weights_sqrt
     return jnp.concatenate([r_src, r_dst])
 
 
@@ -62,7 +62,15 @@ def _blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, mas
             g = jax.grad(c)(z)
             return h[:6, :6], h[:6, 6:], h[6:, 6:], g[:6], g[6:], res
         jm, jx = jax.jacfwd(f, argnums=(0, 1))(zero, x)
-        return jm.T @ jm, jm.T @ jx, jx.T @ jx, jm.T @ res, jx.T @ res, res
+        jmt, jxt = jm.T, jx.T
+        return (
+            small_matmul(jmt, jm),
+            small_matmul(jmt, jx),
+            small_matmul(jxt, jx),
+            small_matmul(jmt, res[:, None])[:, 0],
+            small_matmul(jxt, res[:, None])[:, 0],
+            res,
+        )
 
     u, w, v, gm, gx, res = jax.vmap(one)(pix_src, pix_dst, points)
     m3 = mask[:, None, None]
@@ -83,10 +91,10 @@ def _schur_step(u, w, v, gm, gx, damping):
     v_d = v + damping * (jnp.diagonal(v, axis1=-2, axis2=-1)[..., None] * eye3)
     v_inv_wt = spd_solve3(v_d, jnp.swapaxes(w, -1, -2))  # (n, 3, 6)
     v_inv_gx = spd_solve3(v_d, gx[..., None])[..., 0]
-    reduced = symmetrize(u_d - jnp.einsum("nij,njk->ik", w, v_inv_wt))
-    rhs = -gm + jnp.einsum("nij,nj->i", w, v_inv_gx)
+    reduced = symmetrize(u_d - jnp.sum(small_matmul(w, v_inv_wt), axis=0))
+    rhs = -gm + jnp.sum(small_matmul(w, v_inv_gx[..., None])[..., 0], axis=0)
     dm = psd_solve(reduced, rhs)
-    dx = -v_inv_gx - jnp.einsum("nij,j->ni", v_inv_wt, dm)
+    dx = -v_inv_gx - jnp.sum(v_inv_wt * dm, axis=-1)
     return dm, dx, reduced
 
 
@@ -200,7 +208,7 @@ def register_pixels(
             exact=False,
         )
         dm, dx, _ = _schur_step(u, w, v, gm, gx, s.damping)
-        r_new = so3_exp(dm[:3]) @ s.rotation
+        r_new = small_matmul(so3_exp(dm[:3]), s.rotation)
         t_new = s.translation + dm[3:]
         x_new = s.points + jnp.where(use[:, None], dx, 0.0)
         c_new = total_cost(r_new, t_new, x_new)
@@ -244,7 +252,7 @@ def register_pixels(
     u, w, v, gm, gx = jax.tree.map(lambda a, b: jnp.where(ok, a, b), exact[:5], gn[:5])
     dm, _, _ = _schur_step(u, w, v, gm, gx, 0.0)
     _, _, reduced_gn = _schur_step(*jax.lax.stop_gradient(gn[:5]), 0.0)
-    rotation = so3_exp(dm[:3]) @ r_bar
+    rotation = small_matmul(so3_exp(dm[:3]), r_bar)
     translation = t_bar + dm[3:]
     covariance = psd_inv(reduced_gn)
     cost = jax.lax.stop_gradient(state.cost)

@@ -16,13 +16,16 @@ from .._numerics import (
     get_epsilon,
     is_positive_definite,
     masked_mean,
+    psd_inv,
     psd_solve,
+    small_matmul,
     spd_solve3,
+    sum_outer,
     symmetrize,
 )
 from .._results import RESULTS
 from ..geometry import hat, so3_exp
-from ._objectives import AbstractRegistrationObjective
+from ._objectives import AbstractRegistrationObjective, Euclidean
 
 #: Relative eigenvalue threshold under which the centred point scatter counts as collinear.
 DEGENERACY_RTOL = 1e-8
@@ -154,7 +157,7 @@ def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[
     """
     p = jax.lax.stop_gradient(points)
     centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
-    c = centred.T @ centred
+    c = sum_outer(centred, centred)
     tr = jnp.trace(c)
     m2 = (
         c[0, 0] * c[1, 1]
@@ -179,7 +182,7 @@ def _stand_in(n: int, dtype) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:
 
 def innovations(problem: RegistrationProblem, rotation, translation) -> Float[Array, "n 3"]:
     """$v_i = M_t^i - R M_{t-1}^i - T$ (paper B eq. 4), zero at masked points."""
-    v = problem.dst - problem.src @ rotation.T - translation
+    v = problem.dst - small_matmul(problem.src, rotation.T) - translation
     return jnp.where(problem.mask[:, None], v, 0.0)
 
 
@@ -192,6 +195,8 @@ def objective_cost(
 ) -> Float[Array, ""]:
     r"""$E(R, T) = \sum_i v_i^T S_i(R)^{-1} v_i$ over valid points (paper B eqs. 1, 7)."""
     v = innovations(problem, rotation, translation)
+    if isinstance(objective, Euclidean):
+        return jnp.sum(v * v)
     s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
     w = spd_solve3(s, v[..., None])[..., 0]
     return jnp.sum(jnp.where(problem.mask, jnp.sum(v * w, -1), 0.0))
@@ -218,27 +223,60 @@ def estimate_covariance(
     $B = \sum J_i^T W_i C_i W_i J_i$ and $\mathrm{Cov} = A^{-1} B A^{-1}$, where
     $J_i = \partial v_i/\partial(\delta\omega, \delta T) = [\,[R M_{t-1}^i]_\times,\ -I\,]$.
     For the ML objective this is $A^{-1}$ (the inverse Gauss–Newton Hessian). Without point
-    covariances, $C_i = \hat\sigma^2 I$ with $\hat\sigma^2 = \sum|v_i|^2 / (3n - 6)$.
+    covariances, $C_i = \hat\sigma^2 I$ with $\hat\sigma^2 = \sum|v_i|^2 / (3n - 6)$, and for the
+    Euclidean weights ($W_i = I$) then $\mathrm{Cov} = \hat\sigma^2 A^{-1}$.
     """
     dtype = problem.src.dtype
-    rotated = problem.src @ rotation.T
-    jac = jnp.concatenate(
-        [hat(rotated), -jnp.broadcast_to(jnp.eye(3, dtype=dtype), rotated.shape[:1] + (3, 3))], -1
-    )
-    jac = jnp.where(problem.mask[:, None, None], jac, 0.0)
-    s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-    w_jac = spd_solve3(s, jac)  # W_i J_i, (n, 3, 6)
-    info = jnp.einsum("nki,nkj->ij", jac, w_jac)
-    if problem.has_covariances:
-        c = rotation @ problem.src_cov @ rotation.T + problem.dst_cov
+    mask = problem.mask
+    eye = jnp.eye(3, dtype=dtype)
+    rotated = small_matmul(problem.src, rotation.T)
+    identity_weights = isinstance(objective, Euclidean)
+    if identity_weights:
+        weights = None
     else:
-        v = innovations(problem, rotation, translation)
-        dof = jnp.maximum(3 * jnp.sum(problem.mask) - 6, 1).astype(dtype)
-        sigma2 = jnp.sum(v * v) / dof
-        c = sigma2 * jnp.broadcast_to(jnp.eye(3, dtype=dtype), s.shape)
-    meat = jnp.einsum("nki,nkl,nlj->ij", w_jac, c, w_jac)
-    a_inv_b = psd_solve(info, meat)
-    return symmetrize(psd_solve(info, a_inv_b.T))
+        s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+        weights = jnp.where(mask[:, None, None], spd_solve3(s, jnp.broadcast_to(eye, s.shape)), 0.0)
+    info = _normal_matrix(rotated, mask, weights)
+    if problem.has_covariances:
+        c = small_matmul(small_matmul(rotation, problem.src_cov), rotation.T) + problem.dst_cov
+        wcw = c if identity_weights else small_matmul(small_matmul(weights, c), weights)
+        meat = _normal_matrix(rotated, mask, symmetrize(wcw))
+        a_inv_b = psd_solve(info, meat)
+        return symmetrize(psd_solve(info, a_inv_b.T))
+    v = innovations(problem, rotation, translation)
+    dof = jnp.maximum(3 * jnp.sum(mask) - 6, 1).astype(dtype)
+    sigma2 = jnp.sum(v * v) / dof
+    if identity_weights:
+        return sigma2 * psd_inv(info)
+    meat = _normal_matrix(rotated, mask, small_matmul(weights, weights))
+    return symmetrize(psd_solve(info, psd_solve(info, sigma2 * meat).T))
+
+
+def _normal_matrix(
+    rotated: Float[Array, "n 3"], mask: Bool[Array, "n"], g: Float[Array, "n 3 3"] | None
+) -> Float[Array, "6 6"]:
+    r"""$\sum_i J_i^T G_i J_i$ for $J_i = [\,[r_i]_\times,\ -I\,]$ ($G_i = I$ when `g` is None).
+
+    Blocks: $-\sum [r]_\times G [r]_\times$, $\sum [r]_\times G$ and $\sum G$ (the Jacobian
+    is never formed); with $G = I$ the first is $\sum (|r|^2 I - r r^T)$.
+    """
+    dtype = rotated.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    w = mask.astype(dtype)
+    r = rotated * w[:, None]
+    if g is None:
+        a11 = jnp.sum(r * r) * eye - sum_outer(r, r)
+        a12 = hat(jnp.sum(r, axis=0))
+        a22 = jnp.sum(w) * eye
+    else:
+        g = g * w[:, None, None]
+        hg = small_matmul(hat(r), g)
+        a11 = -jnp.sum(small_matmul(hg, hat(r)), axis=0)
+        a12 = jnp.sum(hg, axis=0)
+        a22 = jnp.sum(g, axis=0)
+    top = jnp.concatenate([a11, a12], axis=1)
+    bottom = jnp.concatenate([a12.T, a22], axis=1)
+    return symmetrize(jnp.concatenate([top, bottom], axis=0))
 
 
 def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:

@@ -27,8 +27,12 @@ Solver = Literal["auto", "closed_form", "paper", "joint"]
 
 
 def default_tolerances(dtype) -> tuple[float, float]:
-    """(rtol, atol) for the iterative solvers: 1e-10 in float64, 1e-5 in float32."""
-    return (1e-10, 1e-10) if jnp.dtype(dtype) == jnp.float64 else (1e-5, 1e-5)
+    """(rtol, atol) for the iterative solvers: 1e-10 in float64, 1e-4 in float32.
+
+    In float32 the cost of a 3D ML problem is only known to ~1e-5 relative (millimetre
+    innovations of points metres away), so a 1e-5 cost tolerance can cycle on rounding noise.
+    """
+    return (1e-10, 1e-10) if jnp.dtype(dtype) == jnp.float64 else (1e-4, 1e-4)
 
 
 def register(
