@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from jaxego._numerics import fast_arctan2, materialize, small_matmul, sum_outer
@@ -122,9 +121,7 @@ def test_horn_rotation_matches_svd_reference(num_points, spread, noise, dtype):
     dst = np.einsum("bij,bnj->bni", truth, src) + rng.normal(size=src.shape) * noise
     src_c = src - src.mean(1, keepdims=True)
     dst_c = dst - dst.mean(1, keepdims=True)
-    got = jax.jit(jax.vmap(horn_rotation))(
-        jnp.asarray(src_c, dtype), jnp.asarray(dst_c, dtype)
-    )
+    got = jax.jit(jax.vmap(horn_rotation))(jnp.asarray(src_c, dtype), jnp.asarray(dst_c, dtype))
     assert got.dtype == dtype
     ref = _svd_rotation(src_c, dst_c)
     delta = np.einsum("bji,bjk->bik", ref, np.asarray(got, np.float64))

@@ -64,7 +64,9 @@ def solve_joint(
 
 def _point_scale(problem: RegistrationProblem):
     """RMS distance of the valid source points from their centroid (> 0 for a solvable problem)."""
-    centred = jnp.where(problem.mask[:, None], problem.src - masked_mean(problem.src, problem.mask), 0.0)
+    centred = jnp.where(
+        problem.mask[:, None], problem.src - masked_mean(problem.src, problem.mask), 0.0
+    )
     count = jnp.maximum(jnp.sum(problem.mask), 1).astype(centred.dtype)
     ms = jnp.sum(centred * centred) / count
     return jnp.sqrt(jnp.where(ms > 0, ms, 1.0))

@@ -20,10 +20,10 @@ from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ..sensors import StereoCamera
-from ._objectives import MaximumLikelihood
-from ._problem import RegistrationProblem, check_mask, check_points, make_problem
 from ._closed_form import solve_closed_form
 from ._joint import solve_joint
+from ._objectives import MaximumLikelihood
+from ._problem import RegistrationProblem, check_mask, check_points, make_problem
 from ._register import default_tolerances, finalize
 from ._solution import RegistrationSolution
 
