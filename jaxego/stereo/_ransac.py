@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from .._numerics import cholesky3, forward_substitute3, masked_mean
+from .._numerics import cholesky3, forward_substitute3, masked_mean, small_matmul
 from .._results import RESULTS
 from ..registration import register
 from ..registration._closed_form import horn_rotation
@@ -67,8 +67,8 @@ def mahalanobis_distances(
 ) -> Float[Array, " n"]:
     r"""$v_i^T S_i^{-1} v_i$ with $S_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$ (closed-form 3×3
     Cholesky; a non-SPD $S_i$ gives NaN, which the callers treat as an outlier)."""
-    v = dst - src @ rotation.T - translation
-    s = jnp.einsum("ij,njk,lk->nil", rotation, src_cov, rotation) + dst_cov
+    v = dst - small_matmul(src, rotation.T) - translation
+    s = small_matmul(small_matmul(rotation, src_cov), rotation.T) + dst_cov
     w = forward_substitute3(cholesky3(s), v[..., None])[..., 0]
     return jnp.sum(w * w, axis=-1)
 
