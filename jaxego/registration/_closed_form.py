@@ -1,4 +1,5 @@
-"""Closed-form Euclidean registration (Horn's unit-quaternion method) with implicit gradients."""
+"""Closed-form Euclidean registration (Horn's unit-quaternion method, its eigenvector from the
+characteristic quartic) with implicit gradients."""
 
 import jax
 import jax.numpy as jnp
