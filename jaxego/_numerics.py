@@ -273,8 +273,7 @@ def is_psd3(cov: Float[Array, "... 3 3"]) -> Bool[Array, "..."]:
     a = symmetrize(cov) + (1e-9 * tr + jnp.finfo(cov.dtype).tiny)[..., None, None] * jnp.eye(
         3, dtype=cov.dtype
     )
-    m2 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-    return sym & (a[..., 0, 0] > 0) & (m2 > 0) & (det3(a) > 0)
+    return sym & is_positive_definite3(a)
 
 
 def sum_outer(x: Float[Array, "n a"], y: Float[Array, "n b"]) -> Float[Array, "a b"]:

@@ -16,9 +16,10 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import masked_mean, small_matmul, whiten3
+from .._numerics import small_matmul, whiten3
 from .._results import RESULTS
 from ..geometry import so3_exp
+from ._closed_form import centred
 from ._problem import RegistrationProblem
 
 
@@ -64,9 +65,7 @@ def solve_joint(
 
 def _point_scale(problem: RegistrationProblem):
     """RMS distance of the valid source points from their centroid (> 0 for a solvable problem)."""
-    centred = jnp.where(
-        problem.mask[:, None], problem.src - masked_mean(problem.src, problem.mask), 0.0
-    )
-    count = jnp.maximum(jnp.sum(problem.mask), 1).astype(centred.dtype)
-    ms = jnp.sum(centred * centred) / count
+    _, _, src_c, _ = centred(problem)
+    count = jnp.maximum(jnp.sum(problem.mask), 1).astype(src_c.dtype)
+    ms = jnp.sum(src_c * src_c) / count
     return jnp.sqrt(jnp.where(ms > 0, ms, 1.0))
