@@ -156,13 +156,17 @@ def registration_study(
     camera: StereoCamera | None = None,
     depth_range: tuple[float, float] = (600.0, 6000.0),
     methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
+    batch_size: int = 10,
     progress: bool = True,
 ) -> RegistrationStudy:
     """Run paper B's Monte Carlo study: `num_trials` vmapped trials per (σ², n) cell.
 
     One kernel is compiled (point count and pixel variance are traced, the point set is padded
-    to `max(point_counts)`), then each grid cell is one vmapped call. All trials use
-    `throw=False`; failures are counted in `failure_rate`.
+    to `max(point_counts)`), then each grid cell is one call: `lax.map` over chunks of
+    `batch_size` trials, each chunk vmapped. The chunks matter for speed: a vmapped
+    iterative solve runs every lane until the slowest converges, so one slow trial costs its
+    chunk, not the whole cell (500 trials in chunks of 10 ran ~2× faster than one vmap of 500
+    in session 9). All trials use `throw=False`; failures are counted in `failure_rate`.
     """
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()
@@ -176,7 +180,13 @@ def registration_study(
         depth_range=depth_range,
         methods=tuple(methods),
     )
-    batched = jax.jit(jax.vmap(trial, in_axes=(0, None, None)))
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    batched = jax.jit(
+        lambda keys, n, var: jax.lax.map(
+            lambda key: trial(key, n, var), keys, batch_size=min(batch_size, num_trials)
+        )
+    )
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
     t0 = time.perf_counter()
     compiled = batched.lower(

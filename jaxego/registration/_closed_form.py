@@ -48,14 +48,30 @@ def horn_matrix(m: Float[Array, "... 3 3"]) -> Float[Array, "... 4 4"]:
     return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
 
 
-def _cofactors4(a: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
-    r"""Cofactor matrix $C_{ij} = (-1)^{i+j}\det(\text{minor}_{ij})$ of 4×4 matrices."""
-    keep = [[r for r in range(4) if r != i] for i in range(4)]
+def _adjugate_det4(a: Float[Array, "... 4 4"]) -> tuple[Float[Array, "... 4 4"], Float[Array, "..."]]:
+    r"""Adjugate $\mathrm{adj}(A)$ (so $A\,\mathrm{adj}(A) = \det A\, I$) and $\det A$ of 4×4 matrices.
+
+    Laplace expansion in complementary 2×2 minors of the top and bottom row pairs
+    ($s_k$, $c_k$): elementwise products of the 16 entries only — no gathers, few traced ops.
+    """
+    e = [[a[..., i, j] for j in range(4)] for i in range(4)]
+    (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = e
+    s0, s1, s2 = a00 * a11 - a10 * a01, a00 * a12 - a10 * a02, a00 * a13 - a10 * a03
+    s3, s4, s5 = a01 * a12 - a11 * a02, a01 * a13 - a11 * a03, a02 * a13 - a12 * a03
+    c5, c4, c3 = a22 * a33 - a32 * a23, a21 * a33 - a31 * a23, a21 * a32 - a31 * a22
+    c2, c1, c0 = a20 * a33 - a30 * a23, a20 * a32 - a30 * a22, a20 * a31 - a30 * a21
     rows = [
-        jnp.stack([(-1) ** (i + j) * det3(a[..., keep[i], :][..., keep[j]]) for j in range(4)], -1)
-        for i in range(4)
-    ]
-    return jnp.stack(rows, -2)
+        [a11 * c5 - a12 * c4 + a13 * c3, -a01 * c5 + a02 * c4 - a03 * c3,
+         a31 * s5 - a32 * s4 + a33 * s3, -a21 * s5 + a22 * s4 - a23 * s3],
+        [-a10 * c5 + a12 * c2 - a13 * c1, a00 * c5 - a02 * c2 + a03 * c1,
+         -a30 * s5 + a32 * s2 - a33 * s1, a20 * s5 - a22 * s2 + a23 * s1],
+        [a10 * c4 - a11 * c2 + a13 * c0, -a00 * c4 + a01 * c2 - a03 * c0,
+         a30 * s4 - a31 * s2 + a33 * s0, -a20 * s4 + a21 * s2 - a23 * s0],
+        [-a10 * c3 + a11 * c1 - a12 * c0, a00 * c3 - a01 * c1 + a02 * c0,
+         -a30 * s3 + a31 * s1 - a32 * s0, a20 * s3 - a21 * s1 + a22 * s0],
+    ]  # fmt: skip
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2), det
 
 
 def horn_quaternion(
@@ -86,7 +102,7 @@ def horn_quaternion(
     n = horn_matrix(m)
     c2 = -2 * jnp.sum(m * m, axis=(-1, -2))
     c1 = -8 * det3(m)
-    c0 = jnp.sum(n[..., 0, :] * _cofactors4(n)[..., 0, :], -1)
+    _, c0 = _adjugate_det4(n)
     lam = jnp.minimum(jax.lax.stop_gradient(upper_bound) / safe_scale, jnp.sqrt(-1.5 * c2))
 
     def newton(lam, _):
@@ -96,7 +112,7 @@ def horn_quaternion(
         return lam - jnp.where(ok, p / jnp.where(ok, dp, 1.0), 0.0), None
 
     lam, _ = jax.lax.scan(newton, lam, None, length=HORN_NEWTON_STEPS, unroll=5)
-    adj = _cofactors4(n - lam[..., None, None] * jnp.eye(4, dtype=m.dtype))  # symmetric
+    adj, _ = _adjugate_det4(n - lam[..., None, None] * jnp.eye(4, dtype=m.dtype))  # symmetric
     norms = jnp.sum(adj * adj, axis=-1)
     q = jnp.take_along_axis(adj, jnp.argmax(norms, -1)[..., None, None], axis=-2)[..., 0, :]
     size = jnp.sqrt(jnp.sum(q * q, -1, keepdims=True))
