@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 import jaxego
 
 from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
-from .helpers import random_rotation
+from .helpers import raises_bad_input, random_rotation
 
 
 def kabsch_numpy(src, dst):
@@ -274,6 +274,35 @@ def test_register_pixels_matches_scipy_bundle_adjustment():
     np.testing.assert_allclose(sol.rotation, r_ref, atol=1e-9)
     np.testing.assert_allclose(sol.translation, ref.x[3:6], atol=1e-6)
     np.testing.assert_allclose(sol.cost, 2 * ref.cost, rtol=1e-8)
+
+
+def test_register_pixels_from_an_initial_motion():
+    """`initial` replaces the internal 3D ML start: from a perturbed, slightly non-orthogonal
+    guess the LM reaches the same optimum as from the default start; non-finite guesses are
+    flagged; malformed ones raise."""
+    s = stereo_pair(5, 8, 0.5, 8)
+    default = jitted_register_pixels()(s.pixels_src, s.pixels_dst, jnp.asarray(0.5), s.mask)
+    f = jax.jit(
+        lambda r, t: jaxego.register_pixels(
+            CAMERA, s.pixels_src, s.pixels_dst, 0.5, mask=s.mask, initial=(r, t), throw=False
+        )
+    )
+    guess_r = 1.001 * np.asarray(jaxego.geometry.so3_exp(jnp.radians(jnp.array([2.0, -1.0, 1.5]))))
+    guess_r = guess_r @ np.asarray(s.rotation)
+    sol = f(jnp.asarray(guess_r), s.translation + jnp.array([20.0, -15.0, 30.0]))
+    assert sol.result == jaxego.RESULTS.successful
+    np.testing.assert_allclose(sol.rotation, default.rotation, atol=1e-9)
+    np.testing.assert_allclose(sol.translation, default.translation, atol=1e-6)
+    np.testing.assert_allclose(sol.cost, default.cost, rtol=1e-9)
+    bad = f(jnp.full((3, 3), jnp.nan), s.translation)
+    assert bad.result == jaxego.RESULTS.nonfinite_data
+    assert np.all(np.isfinite(bad.rotation)) and np.all(np.isfinite(bad.covariance))
+    with raises_bad_input("initial must be a pair"):
+        jaxego.register_pixels(CAMERA, s.pixels_src, s.pixels_dst, 0.5, initial=(jnp.eye(3),))
+    with raises_bad_input("initial must be"):
+        jaxego.register_pixels(
+            CAMERA, s.pixels_src, s.pixels_dst, 0.5, initial=(jnp.eye(4), jnp.zeros(3))
+        )
 
 
 def test_covariances_are_consistent_monte_carlo(getkey):

@@ -77,10 +77,20 @@ def registration_trial(
         depth_range=depth_range,
     )
     metrics = []
+    solutions = {}
     for _, objective, solver in methods:
         if solver == "pixels":
+            # started from this trial's 3D ML joint solution when the study has it (the same
+            # start register_pixels would compute itself)
+            ml = solutions.get(("ml", "joint"))
             sol = register_pixels(
-                camera, s.pixels_src, s.pixels_dst, pixel_variance, mask=s.mask, throw=False
+                camera,
+                s.pixels_src,
+                s.pixels_dst,
+                pixel_variance,
+                mask=s.mask,
+                initial=None if ml is None else (ml.rotation, ml.translation),
+                throw=False,
             )
         else:
             sol = register(
@@ -93,6 +103,7 @@ def registration_trial(
                 mask=s.mask,
                 throw=False,
             )
+        solutions[objective, solver] = sol
         err = jnp.concatenate(
             [so3_log(sol.rotation @ s.rotation.T), sol.translation - s.translation]
         )

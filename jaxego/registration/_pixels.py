@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
 from .._results import RESULTS
-from ..geometry import so3_exp
+from ..geometry import matrix_to_quaternion, quaternion_to_matrix, so3_exp
 from ..sensors import StereoCamera
 from ._closed_form import solve_closed_form
 from ._joint import solve_joint
@@ -98,6 +98,24 @@ def _schur_step(u, w, v, gm, gx, damping):
     return dm, dx, reduced
 
 
+def _check_initial(initial, dtype):
+    """Trace-time check of `register_pixels`'s `initial=(rotation, translation)`."""
+    try:
+        rotation, translation = initial
+    except (TypeError, ValueError):
+        raise ValueError("initial must be a pair (rotation (3, 3), translation (3,))") from None
+    rotation, translation = jnp.asarray(rotation), jnp.asarray(translation)
+    if rotation.shape != (3, 3) or translation.shape != (3,):
+        raise ValueError(
+            "initial must be (rotation (3, 3), translation (3,)), got shapes "
+            f"{rotation.shape} and {translation.shape}"
+        )
+    for name, x in (("rotation", rotation), ("translation", translation)):
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise ValueError(f"initial {name} must be floating, got dtype {x.dtype}")
+    return jax.lax.stop_gradient((rotation.astype(dtype), translation.astype(dtype)))
+
+
 def register_pixels(
     camera: StereoCamera,
     src_pixels: Float[Array, "n 3"],
@@ -107,12 +125,13 @@ def register_pixels(
     mask: Bool[Array, "n"] | None = None,
     max_steps: int = 30,
     rtol: float | None = None,
+    initial: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
     r"""Image-space ML registration from stereo pixel triples `(u_left, v, u_right)`.
 
-    Starts from the 3D ML joint registration of the triangulated points, then minimises the
-    reprojection error over motion and points (see module docstring). Same conventions as
+    Starts from the 3D ML joint registration of the triangulated points (or from `initial`),
+    then minimises the reprojection error over motion and points (see module docstring). Same conventions as
     `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
 
     Args:
@@ -122,6 +141,10 @@ def register_pixels(
         mask: `(n,)` bool of correspondences to use.
         max_steps: LM iteration cap (static).
         rtol: relative cost-decrease tolerance (default from dtype).
+        initial: optional start `(rotation (3, 3), translation (3,))` of the motion, e.g. an ML
+            joint `register` of the same points already at hand (skips that solve) or a motion
+            prior; the rotation is projected onto SO(3). Non-finite values flag
+            `nonfinite_data`. Not differentiated (the result's derivatives are implicit).
         throw: raise if the result is not successful.
 
     Returns:
@@ -155,20 +178,30 @@ def register_pixels(
     src_pts, src_cov = camera.triangulate(src_pixels, var)
     dst_pts, dst_cov = camera.triangulate(dst_pixels, var)
     problem, result = make_problem(src_pts, dst_pts, src_cov, dst_cov, use)
-    # start: 3D ML joint registration of the triangulated points (same problem, no re-validation)
     objective = MaximumLikelihood()
     aux = objective.precompute(problem.src_cov, problem.dst_cov)
-    r_cf, t_cf, _ = solve_closed_form(problem)
-    d_rtol, d_atol = default_tolerances(dtype)
-    r_init, t_init, _, _ = solve_joint(
-        objective, problem, aux, r_cf, t_cf, max_steps=50, rtol=d_rtol, atol=d_atol
-    )
+    if initial is None:
+        # 3D ML joint registration of the triangulated points (same problem, no re-validation)
+        r_cf, t_cf, _ = solve_closed_form(problem)
+        d_rtol, d_atol = default_tolerances(dtype)
+        r_init, t_init, _, _ = solve_joint(
+            objective, problem, aux, r_cf, t_cf, max_steps=50, rtol=d_rtol, atol=d_atol
+        )
+        bad_initial = jnp.array(False)
+    else:
+        r_init, t_init = _check_initial(initial, dtype)
+        bad_initial = ~(jnp.all(jnp.isfinite(r_init)) & jnp.all(jnp.isfinite(t_init)))
+        r_init = jnp.where(bad_initial, jnp.eye(3, dtype=dtype), r_init)
+        t_init = jnp.where(bad_initial, 0.0, t_init)
+        r_init = quaternion_to_matrix(matrix_to_quaternion(r_init))  # nearest rotation
     result = RESULTS.where(
         bad_var & ~nonfinite_var & (result == RESULTS.successful),
         RESULTS.invalid_covariance,
         result,
     )
-    result = RESULTS.where(jnp.any(mask & ~finite) | nonfinite_var, RESULTS.nonfinite_data, result)
+    result = RESULTS.where(
+        jnp.any(mask & ~finite) | nonfinite_var | bad_initial, RESULTS.nonfinite_data, result
+    )
     result = RESULTS.where(
         invalid_pixels & (result == RESULTS.successful), RESULTS.invalid_pixels, result
     )
