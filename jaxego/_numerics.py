@@ -1,5 +1,6 @@
 """Small numerical helpers: epsilons, NaN-free guards, SPD solves, matrix square roots."""
 
+import functools
 import math
 
 import jax
@@ -135,6 +136,7 @@ def psd_inv(a: Float[Array, "n n"]) -> Float[Array, "n n"]:
     return symmetrize(psd_solve(a, jnp.eye(a.shape[-1], dtype=a.dtype)))
 
 
+@functools.partial(jax.jit, static_argnames="num_iterations")  # traced once per shape
 def sqrtm_spd(a: Float[Array, "... 3 3"], num_iterations: int = 12) -> Float[Array, "... 3 3"]:
     """Symmetric square root of SPD 3×3 matrices by the scaled Denman–Beavers iteration.
 

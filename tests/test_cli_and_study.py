@@ -4,6 +4,7 @@ import json
 
 import jax.random as jr
 import numpy as np
+import pytest
 
 from jaxego.cli import main
 from jaxego.experiments import check_paper_claims, registration_study
@@ -34,6 +35,26 @@ def test_registration_study_aggregates_and_claims():
     assert np.all(st.mse_over_crlb_translation[0, :, 2] > 0.6)
     claims = check_paper_claims(st)
     assert any("beats Euclidean in translation in 100 %" in c for c in claims)
+
+
+def test_registration_study_chunks_equal_one_vmap():
+    """Trials run as `lax.map` over vmapped chunks (with a remainder chunk) give the same
+    numbers as one vmap over the whole cell (to rounding: the batch shape changes XLA's
+    vectorised evaluation order)."""
+    kwargs = dict(
+        num_trials=5,
+        point_counts=(8, 12),
+        pixel_variances=(0.5,),
+        methods=(("euclidean", "euclidean", "closed_form"),),
+        progress=False,
+    )
+    chunked = registration_study(jr.PRNGKey(2), batch_size=2, **kwargs)
+    whole = registration_study(jr.PRNGKey(2), batch_size=5, **kwargs)
+    for name in ("mean_translation_error", "mean_rotation_error", "mean_nees", "crlb_translation"):
+        np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-9)
+    assert np.all(chunked.mean_translation_error > 0)
+    with pytest.raises(ValueError, match="batch_size"):
+        registration_study(jr.PRNGKey(2), batch_size=0, **kwargs)
 
 
 def test_cli_registration_study_writes_figures_and_tables(tmp_path):

@@ -160,6 +160,7 @@ def newton_step_trace(m: Float[Array, "3 3"], rotation: Float[Array, "3 3"]) -> 
     return small_matmul(so3_exp(jnp.where(ok, omega, 0.0)), rotation)
 
 
+@jax.jit  # traced once per shape: registration calls it several times per problem
 def closed_form_rotation(problem: RegistrationProblem) -> Float[Array, "3 3"]:
     """Horn's rotation for the centred problem, carrying implicit-function derivatives."""
     _, _, src_c, dst_c = centred(problem)

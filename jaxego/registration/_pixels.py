@@ -11,6 +11,8 @@ at the estimate. Gradients: a last exact-Newton step (exact per-point Hessian bl
 `stop_gradient`-ed values attaches implicit-function derivatives.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -47,6 +49,7 @@ def _point_residual(camera, weights_sqrt, rotation, translation, pix_src, pix_ds
     return jnp.concatenate([r_src, r_dst])
 
 
+@functools.partial(jax.jit, static_argnames="exact")  # traced once per `exact` per shape
 def _blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, mask, *, exact: bool):
     """Per-point normal-equation blocks at m = 0: U_i (6×6), W_i (6×3), V_i (3×3), g_m, g_x."""
     dtype = points.dtype
