@@ -48,8 +48,10 @@ def horn_matrix(m: Float[Array, "... 3 3"]) -> Float[Array, "... 4 4"]:
     return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
 
 
-def _adjugate_det4(a: Float[Array, "... 4 4"]) -> tuple[Float[Array, "... 4 4"], Float[Array, "..."]]:
-    r"""Adjugate $\mathrm{adj}(A)$ (so $A\,\mathrm{adj}(A) = \det A\, I$) and $\det A$ of 4×4 matrices.
+def _adjugate_det4(
+    a: Float[Array, "... 4 4"],
+) -> tuple[Float[Array, "... 4 4"], Float[Array, "..."]]:
+    r"""Adjugate (so $A\,\mathrm{adj}(A) = \det A\, I$) and determinant of 4×4 matrices.
 
     Laplace expansion in complementary 2×2 minors of the top and bottom row pairs
     ($s_k$, $c_k$): elementwise products of the 16 entries only — no gathers, few traced ops.

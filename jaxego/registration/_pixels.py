@@ -134,8 +134,8 @@ def register_pixels(
     r"""Image-space ML registration from stereo pixel triples `(u_left, v, u_right)`.
 
     Starts from the 3D ML joint registration of the triangulated points (or from `initial`),
-    then minimises the reprojection error over motion and points (see module docstring). Same conventions as
-    `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
+    then minimises the reprojection error over motion and points (see module docstring). Same
+    conventions as `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
 
     Args:
         camera: the rectified stereo camera.
