@@ -288,7 +288,9 @@ def test_register_pixels_from_an_initial_motion():
         )
     )
     guess_r = 1.001 * np.asarray(jaxego.geometry.so3_exp(jnp.radians(jnp.array([2.0, -1.0, 1.5]))))
-    guess_r = guess_r @ np.asarray(s.rotation)
+    guess_r = guess_r @ np.asarray(s.rotation) + 0.01 * np.array(
+        [[0.3, -0.8, 0.1], [0.5, 0.2, -0.4], [-0.6, 0.7, 0.9]]
+    )  # not a rotation: replaced by its polar factor
     sol = f(jnp.asarray(guess_r), s.translation + jnp.array([20.0, -15.0, 30.0]))
     assert sol.result == jaxego.RESULTS.successful
     np.testing.assert_allclose(sol.rotation, default.rotation, atol=1e-9)

@@ -176,8 +176,8 @@ def registration_study(
     to `max(point_counts)`), then each grid cell is one call: `lax.map` over chunks of
     `batch_size` trials, each chunk vmapped. The chunks matter for speed: a vmapped
     iterative solve runs every lane until the slowest converges, so one slow trial costs its
-    chunk, not the whole cell (500 trials in chunks of 10 ran ~2× faster than one vmap of 500
-    in session 9). All trials use `throw=False`; failures are counted in `failure_rate`.
+    chunk, not the whole cell (500 trials in chunks of 10 ran ~2× faster than one vmap of
+    500). All trials use `throw=False`; failures are counted in `failure_rate`.
     """
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()

@@ -20,9 +20,9 @@ from jaxtyping import Array, Bool, Float
 
 from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
 from .._results import RESULTS
-from ..geometry import matrix_to_quaternion, quaternion_to_matrix, so3_exp
+from ..geometry import quaternion_to_matrix, so3_exp
 from ..sensors import StereoCamera
-from ._closed_form import solve_closed_form
+from ._closed_form import horn_quaternion, solve_closed_form
 from ._joint import solve_joint
 from ._objectives import MaximumLikelihood
 from ._problem import RegistrationProblem, check_mask, check_points, make_problem
@@ -146,8 +146,9 @@ def register_pixels(
         rtol: relative cost-decrease tolerance (default from dtype).
         initial: optional start `(rotation (3, 3), translation (3,))` of the motion, e.g. an ML
             joint `register` of the same points already at hand (skips that solve) or a motion
-            prior; the rotation is projected onto SO(3). Non-finite values flag
-            `nonfinite_data`. Not differentiated (the result's derivatives are implicit).
+            prior; the rotation is replaced by the nearest rotation (its polar factor).
+            Non-finite values flag `nonfinite_data`. Not differentiated (the result's
+            derivatives are implicit).
         throw: raise if the result is not successful.
 
     Returns:
@@ -196,7 +197,9 @@ def register_pixels(
         bad_initial = ~(jnp.all(jnp.isfinite(r_init)) & jnp.all(jnp.isfinite(t_init)))
         r_init = jnp.where(bad_initial, jnp.eye(3, dtype=dtype), r_init)
         t_init = jnp.where(bad_initial, 0.0, t_init)
-        r_init = quaternion_to_matrix(matrix_to_quaternion(r_init))  # nearest rotation
+        # nearest rotation (polar factor): Horn's q maximising tr(R(q) r_initᵀ) = <R, r_init>
+        bound = jnp.sqrt(3.0) * jnp.sqrt(jnp.sum(r_init * r_init))
+        r_init = quaternion_to_matrix(horn_quaternion(r_init.T, bound))
     result = RESULTS.where(
         bad_var & ~nonfinite_var & (result == RESULTS.successful),
         RESULTS.invalid_covariance,
