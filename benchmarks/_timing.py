@@ -23,6 +23,28 @@ def median_time(fn, *, repeats: int = 7, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
+def interleaved_medians(fns: dict, *, repeats: int = 21, warm: bool = True) -> dict:
+    """Median wall time (s) of each `fns[name]()`, the calls interleaved round by round.
+
+    On a shared machine whose speed drifts within seconds, interleaving makes the ratios of
+    the medians fairer than timing one function after the other. With `warm`, each timed call
+    follows an untimed one of the same function, so that every contender finds its data in
+    cache (as it would timed back to back); without it, each one runs after the others have
+    evicted its data.
+    """
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            if warm:
+                fn()
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def compile_time(jitted, *args) -> float:
     """Seconds to lower and compile a jitted function for `args`."""
     t0 = time.perf_counter()

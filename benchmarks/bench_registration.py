@@ -49,6 +49,7 @@ def main():
     ap.add_argument("--batch", type=int, default=500)
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--loop", type=int, default=100, help="problems timed in the Python-loop peers")
+    ap.add_argument("--repeats", type=int, default=21, help="interleaved rounds (closed form)")
     ap.add_argument("--study", action="store_true", help="also time the whole registration-study")
     args = ap.parse_args()
     print(_timing.environment())
@@ -64,18 +65,11 @@ def main():
     # ---- closed form -------------------------------------------------------------------
     closed = jax.jit(jax.vmap(lambda a, c, m: jaxego.register(a, c, mask=m, throw=False)))
     c_closed = _timing.compile_time(closed, src, dst, mask)
-    t_closed = _timing.median_time(lambda: jax.block_until_ready(closed(src, dst, mask))) / b
     loop = min(args.loop, b)
-    t_np = (
-        _timing.median_time(
-            lambda: [numpy_svd(np_src[i], np_dst[i]) for i in range(loop)], repeats=5
-        )
-        / loop
-    )
-    rows = [
-        ("jaxego closed form (vmap)", t_closed, f"compile {c_closed:.2f} s"),
-        ("NumPy SVD loop", t_np, ""),
-    ]
+    fns = {
+        "ours": lambda: jax.block_until_ready(closed(src, dst, mask)),
+        "numpy": lambda: [numpy_svd(np_src[i], np_dst[i]) for i in range(loop)],
+    }
     try:
         import open3d as o3d
 
@@ -88,20 +82,27 @@ def main():
             )
             for i in range(loop)
         ]
-        t_o3d = (
-            _timing.median_time(
-                lambda: [est.compute_transformation(s, d, corr) for s, d in clouds], repeats=5
-            )
-            / loop
-        )
-        rows.append((f"Open3D {o3d.__version__} point-to-point loop", t_o3d, ""))
+        fns["open3d"] = lambda: [est.compute_transformation(s, d, corr) for s, d in clouds]
         check = np.asarray(est.compute_transformation(*clouds[0], corr))
         r_ref, _ = numpy_svd(np_src[0], np_dst[0])
         assert np.allclose(check[:3, :3], r_ref, atol=1e-8), "Open3D and SVD disagree"
     except ImportError as e:  # libusb-1.0-0 missing, or open3d not installed
         print(f"Open3D skipped: {e}")
+    # interleaved rounds (the machine's speed drifts): warm (each call after an untimed one
+    # of its own, data in cache) and cold (each after the others, its data evicted)
+    rows = []
+    for warm in (True, False):
+        med = _timing.interleaved_medians(fns, repeats=args.repeats, warm=warm)
+        tag = "warm" if warm else "cold cache"
+        rows += [
+            (f"jaxego closed form (vmap), {tag}", med["ours"] / b, f"compile {c_closed:.2f} s"),
+            (f"NumPy SVD loop, {tag}", med["numpy"] / loop, ""),
+        ]
+        if "open3d" in med:
+            rows.append((f"Open3D {o3d.__version__} point-to-point loop, {tag}", med["open3d"] / loop, ""))
     print(f"\nclosed form, n = {n}, per registration")
-    _timing.report(rows, baseline=rows[0][0])
+    _timing.report(rows[: len(rows) // 2], baseline=rows[0][0])
+    _timing.report(rows[len(rows) // 2 :], baseline=rows[len(rows) // 2][0])
 
     # ---- joint ML ----------------------------------------------------------------------
     ml = jax.jit(

@@ -299,6 +299,26 @@ def is_psd3(cov: Float[Array, "... 3 3"]) -> Bool[Array, "..."]:
     return sym & is_positive_definite3(a)
 
 
+@jax.custom_jvp
+def fused_sums(terms: list[Float[Array, "n"]]) -> list[Float[Array, ""]]:
+    """Sums of several same-shape arrays in **one pass** (one variadic XLA reduction).
+
+    `[jnp.sum(t) for t in terms]` becomes one reduction per term, each re-reading (and
+    recomputing) its inputs; here XLA fuses every term's producers into a single loop over
+    the elements (28 moments of 100 point pairs under `vmap`: ~4× faster, measured).
+    Differentiable (the tangents are plain sums).
+    """
+    zeros = [jnp.zeros((), t.dtype) for t in terms]
+    add = lambda xs, ys: [x + y for x, y in zip(xs, ys)]
+    return jax.lax.reduce(list(terms), zeros, add, tuple(range(terms[0].ndim)))
+
+
+@fused_sums.defjvp
+def _fused_sums_jvp(primals, tangents):
+    (terms,), (dterms,) = primals, tangents
+    return fused_sums(terms), [jnp.sum(t) for t in dterms]
+
+
 def sum_outer(x: Float[Array, "n a"], y: Float[Array, "n b"]) -> Float[Array, "a b"]:
     r"""$\sum_i x_i y_i^T$ as a broadcast product and sum (a batched tiny `dot` is slow on CPU)."""
     return jnp.sum(x[:, :, None] * y[:, None, :], axis=0)

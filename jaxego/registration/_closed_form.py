@@ -1,5 +1,6 @@
 """Closed-form Euclidean registration (Horn's unit-quaternion method, its eigenvector from the
-characteristic quartic) with implicit gradients."""
+characteristic quartic) with implicit gradients.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -147,19 +148,28 @@ def horn_rotation(src_c: Float[Array, "n 3"], dst_c: Float[Array, "n 3"]) -> Flo
 POLISH_STEPS = 2
 
 
-def newton_step_trace(m: Float[Array, "3 3"], rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    r"""One Newton step of $\max_R \mathrm{tr}(R M)$ over $R \leftarrow \exp([\omega]_\times) R$.
+def trace_newton_increment(
+    m: Float[Array, "3 3"], rotation: Float[Array, "3 3"]
+) -> Float[Array, "3"]:
+    r"""Newton increment $\omega$ of $\max_R \mathrm{tr}(R M)$, $R \leftarrow \exp([\omega]_\times) R$.
 
     With $K = R M$: gradient $a = (K_{23} - K_{32}, K_{31} - K_{13}, K_{12} - K_{21})$,
     Hessian $\tfrac12(K + K^T) - \mathrm{tr}(K) I$ (negative definite near the maximum);
-    the step is skipped where it is not (far from the maximum). Values only.
+    zero where it is not (far from the maximum). Differentiable in `m`: at the maximum
+    ($a = 0$) its derivative is the implicit-function derivative of the optimum.
     """
     k = small_matmul(rotation, m)
     a = jnp.stack([k[1, 2] - k[2, 1], k[2, 0] - k[0, 2], k[0, 1] - k[1, 0]])
     neg_hess = jnp.trace(k) * jnp.eye(3, dtype=k.dtype) - 0.5 * (k + k.T)
     ok = is_positive_definite3(neg_hess)
     omega = spd_solve3(jnp.where(ok, neg_hess, jnp.eye(3, dtype=k.dtype)), a[:, None])[:, 0]
-    return small_matmul(so3_exp(jnp.where(ok, omega, 0.0)), rotation)
+    return jnp.where(ok, omega, 0.0)
+
+
+def newton_step_trace(m: Float[Array, "3 3"], rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    r"""One Newton step of $\max_R \mathrm{tr}(R M)$ (`trace_newton_increment`). Values only."""
+    m, rotation = jax.lax.stop_gradient((m, rotation))
+    return small_matmul(so3_exp(trace_newton_increment(m, rotation)), rotation)
 
 
 @jax.jit  # traced once per shape: registration calls it several times per problem

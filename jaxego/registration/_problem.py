@@ -148,16 +148,22 @@ def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
 
 
 def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[Array, ""]:
-    r"""Coincident or collinear points: the scatter's second eigenvalue is ~0.
+    """Coincident or collinear valid points (`scatter_is_degenerate` of their scatter)."""
+    p = jax.lax.stop_gradient(points)
+    centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
+    return scatter_is_degenerate(sum_outer(centred, centred))
 
-    Uses the invariants of the PSD scatter $C$ (no `eigvalsh`): with eigenvalues
+
+def scatter_is_degenerate(c: Float[Array, "3 3"]) -> Bool[Array, ""]:
+    r"""True where a centred point scatter $C$ is that of coincident or collinear points:
+    its second eigenvalue is ~0 relative to the first.
+
+    Uses the invariants of the PSD scatter (no `eigvalsh`): with eigenvalues
     $\lambda_1 \ge \lambda_2 \ge \lambda_3 \ge 0$, the sum of principal 2×2 minors
     $m_2 = \lambda_1\lambda_2 + \lambda_1\lambda_3 + \lambda_2\lambda_3$ lies in
     $[\lambda_1\lambda_2, 3\lambda_1\lambda_2]$, so $m_2/\mathrm{tr}(C)^2$ measures $\lambda_2/\lambda_1$.
     """
-    p = jax.lax.stop_gradient(points)
-    centred = jnp.where(mask[:, None], p - masked_mean(p, mask), 0.0)
-    c = sum_outer(centred, centred)
+    c = jax.lax.stop_gradient(c)
     tr = jnp.trace(c)
     m2 = (
         c[0, 0] * c[1, 1]
@@ -167,8 +173,8 @@ def _is_degenerate(points: Float[Array, "n 3"], mask: Bool[Array, "n"]) -> Bool[
         + c[1, 1] * c[2, 2]
         - c[1, 2] ** 2
     )
-    rtol = jnp.maximum(DEGENERACY_RTOL, 100 * get_epsilon(p.dtype))
-    return m2 <= rtol * jnp.maximum(tr * tr, jnp.finfo(p.dtype).tiny)
+    rtol = jnp.maximum(DEGENERACY_RTOL, 100 * get_epsilon(c.dtype))
+    return m2 <= rtol * jnp.maximum(tr * tr, jnp.finfo(c.dtype).tiny)
 
 
 def _stand_in(n: int, dtype) -> tuple[Float[Array, "n 3"], Bool[Array, "n"]]:

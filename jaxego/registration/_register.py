@@ -10,6 +10,7 @@ from .._results import RESULTS
 from ..geometry import matrix_to_quaternion
 from ._closed_form import solve_closed_form
 from ._joint import solve_joint
+from ._moments import register_euclidean_moments
 from ._objectives import AbstractRegistrationObjective, Euclidean, get_objective
 from ._paper_gn import solve_paper
 from ._problem import (
@@ -110,6 +111,8 @@ def register(
             f"solver='closed_form' solves only the euclidean objective, got {obj.name!r}; "
             "use solver='paper' or 'joint'"
         )
+    if solver == "closed_form" and src_cov is None:  # all it needs are the points' moments
+        return register_euclidean_moments(src, dst, mask, throw=throw)
     problem, result = make_problem(src, dst, src_cov, dst_cov, mask)
     d_rtol, d_atol = default_tolerances(problem.src.dtype)
     rtol = d_rtol if rtol is None else rtol
