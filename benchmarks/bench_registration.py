@@ -99,7 +99,9 @@ def main():
             (f"NumPy SVD loop, {tag}", med["numpy"] / loop, ""),
         ]
         if "open3d" in med:
-            rows.append((f"Open3D {o3d.__version__} point-to-point loop, {tag}", med["open3d"] / loop, ""))
+            rows.append(
+                (f"Open3D {o3d.__version__} point-to-point loop, {tag}", med["open3d"] / loop, "")
+            )
     print(f"\nclosed form, n = {n}, per registration")
     _timing.report(rows[: len(rows) // 2], baseline=rows[0][0])
     _timing.report(rows[len(rows) // 2 :], baseline=rows[len(rows) // 2][0])
