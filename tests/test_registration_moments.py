@@ -161,3 +161,9 @@ def test_moments_float32_cost_is_exact_pass():
     # the float32 rotation's own error (~1e-7 rad × 3 m) dominates the float32 residual
     assert 0.5 * np.sqrt((v * v).sum(1).mean()) < float(sol.residual) < 0.1
     assert sol.cost.dtype == jnp.float32 and sol.covariance.dtype == jnp.float32
+    # a masked NaN point leaves the float32 gradient finite
+    src32 = jnp.asarray(src, jnp.float32).at[5].set(jnp.nan)
+    mask = jnp.ones(50, bool).at[5].set(False)
+    loss = lambda d: jaxego.register(src32, d, mask=mask, throw=False).residual
+    g = jax.jit(jax.grad(loss))(jnp.asarray(dst, jnp.float32))
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)

@@ -153,9 +153,10 @@ def register_euclidean_moments(
     if jnp.dtype(dtype) == jnp.float64:
         sse = jnp.maximum(tr_ss + jnp.trace(c_dd) - 2.0 * jnp.sum(rotation * c_sd.T), 0.0)
     else:  # float32: an exact pass (see the module docstring)
-        v = dst - small_matmul(src, rotation.T) - translation
-        ok = mask & jnp.all(jnp.isfinite(v), -1)
-        sse = jnp.sum(jnp.where(ok[:, None], v, 0.0) ** 2)
+        ok = (mask & jnp.all(jnp.isfinite(src) & jnp.isfinite(dst), -1))[:, None]
+        # sanitised before use: a NaN left in a masked point would poison the gradient of R
+        v = jnp.where(ok, dst, 0.0) - small_matmul(jnp.where(ok, src, 0.0), rotation.T)
+        sse = jnp.sum(jnp.where(ok, v - translation, 0.0) ** 2)
         sse = jnp.where(unsolved, 0.0, sse)
     sigma2 = sse / jnp.maximum(3.0 * count - 6.0, 1.0)
     # A⁻¹ blockwise: Schur complement S = R (tr C_ss I − C_ss) Rᵀ, c = R s̄, A₁₂ = n [c]×
