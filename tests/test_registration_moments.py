@@ -132,7 +132,8 @@ def test_moments_gradients_match_finite_differences_and_are_nan_free():
     g = np.asarray(grad(jnp.asarray(x0)))
     idx = np.arange(9)
     fd = finite_difference_grad(lambda x: loss(jnp.asarray(x0).at[idx].set(x)), x0[idx], eps=1e-4)
-    np.testing.assert_allclose(g[idx], fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max())
+    # central differences at eps = 1e-4 on a loss of ~1e6 carry ~1e-4 absolute error here
+    np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-5 * np.abs(fd).max())
     assert np.all(g.reshape(-1, 3)[~mask[1]] == 0)  # padding carries no gradient
     # degenerate inputs: flagged, and the gradient is finite (zero through the fallback)
     line = jnp.stack([jnp.arange(N, dtype=float)] * 3, -1) * 10.0
