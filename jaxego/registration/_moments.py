@@ -107,8 +107,8 @@ def register_euclidean_moments(
 ) -> RegistrationSolution:
     r"""`register(src, dst, mask=mask)` (Euclidean, closed form, no covariances) from moments.
 
-    The same estimate, result codes and fallbacks as the general path (tested to ~1e-12 in
-    float64); the covariance is $\hat\sigma^2 A^{-1}$, $A = \sum_i J_i^TJ_i$ with
+    The same estimate, result codes and fallbacks as the general path (they agree to ~1e-11
+    relative in float64; tested at 1e-9); the covariance is $\hat\sigma^2 A^{-1}$, $A = \sum_i J_i^TJ_i$ with
     $J_i = [[R s_i]_\times, -I]$, inverted blockwise through its 3×3 Schur complement
     $R(\mathrm{tr}\,C_{ss} I - C_{ss})R^T$. Gradients: implicit-function derivatives through a
     last Newton step whose matrix carries them (no eigen-solver is differentiated).
