@@ -6,6 +6,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.stats
 import pytest
 
 import jaxego
@@ -120,6 +121,18 @@ def test_ransac_finds_the_inliers_and_the_motion():
     assert float(rotation_angle(res.rotation.T @ rotation)) < np.radians(0.3)
     # every run of the vmapped batch (other keys) finds the inliers too
     assert np.all(np.asarray(batch.num_inliers) > 0.9 * truth.sum())
+
+
+def test_minimal_samples_are_distinct_uniform_draws_from_the_pool():
+    pool = jnp.array([True, False, True, True, False, True, True, False, False, True])
+    draw = jax.jit(jax.vmap(lambda k: stereo.sample_without_replacement(k, pool, 3)))
+    s = np.asarray(draw(jax.random.split(jax.random.PRNGKey(0), 20000)))
+    assert np.all(np.asarray(pool)[s])
+    assert np.all((s[:, 0] != s[:, 1]) & (s[:, 0] != s[:, 2]) & (s[:, 1] != s[:, 2]))
+    # every one of the C(6, 3) = 20 triples equally likely: χ² test on the counts
+    triples, counts = np.unique(np.sort(s, 1), axis=0, return_counts=True)
+    assert len(triples) == 20
+    assert scipy.stats.chisquare(counts).pvalue > 1e-3
 
 
 def test_ransac_flags_too_few_points_with_finite_output():

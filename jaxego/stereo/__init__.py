@@ -23,5 +23,6 @@ from ._ransac import (
     RansacResult as RansacResult,
     mahalanobis_distances as mahalanobis_distances,
     ransac_rigid as ransac_rigid,
+    sample_without_replacement as sample_without_replacement,
     weighted_horn as weighted_horn,
 )

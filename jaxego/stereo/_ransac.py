@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from .._numerics import cholesky3, forward_substitute3, masked_mean, small_matmul
+from .._numerics import masked_mean
 from .._results import RESULTS
 from ..registration import register
 from ..registration._closed_form import horn_rotation
@@ -66,11 +66,65 @@ def mahalanobis_distances(
     dst_cov: Float[Array, "n 3 3"],
 ) -> Float[Array, " n"]:
     r"""$v_i^T S_i^{-1} v_i$ with $S_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$ (closed-form 3×3
-    Cholesky; a non-SPD $S_i$ gives NaN, which the callers treat as an outlier)."""
-    v = dst - small_matmul(src, rotation.T) - translation
-    s = small_matmul(small_matmul(rotation, src_cov), rotation.T) + dst_cov
-    w = forward_substitute3(cholesky3(s), v[..., None])[..., 0]
-    return jnp.sum(w * w, axis=-1)
+    Cholesky; a non-SPD $S_i$ gives NaN, which the callers treat as an outlier).
+
+    Written per component, over `(n,)` arrays of coordinates and covariance entries: XLA's CPU
+    backend vectorises that over the points (and over hypotheses under `vmap`), but not the
+    same algebra on `(n, 3, 3)` blocks (MSAC scoring of 256 hypotheses: see bench_stereo).
+    """
+    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+    p = [src[:, k] for k in range(3)]
+    c = [[0.5 * (src_cov[:, i, j] + src_cov[:, j, i]) for j in range(3)] for i in range(3)]
+    v = [dst[:, i] - (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]) - translation[i]
+         for i in range(3)]  # fmt: skip
+    rc = [[r[i][0] * c[0][j] + r[i][1] * c[1][j] + r[i][2] * c[2][j] for j in range(3)]
+          for i in range(3)]  # fmt: skip
+    d = [[0.5 * (dst_cov[:, i, j] + dst_cov[:, j, i]) for j in range(3)] for i in range(3)]
+    s = {
+        (i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2] + d[i][j]
+        for i in range(3)
+        for j in range(i + 1)
+    }
+    # S = L Lᵀ, w = L⁻¹ v
+    l00 = jnp.sqrt(s[0, 0])
+    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
+    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
+    l21 = (s[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
+    w0 = v[0] / l00
+    w1 = (v[1] - l10 * w0) / l11
+    w2 = (v[2] - l20 * w0 - l21 * w1) / l22
+    return w0 * w0 + w1 * w1 + w2 * w2
+
+
+def sample_without_replacement(
+    key: PRNGKeyArray, pool: Bool[Array, " n"], size: int
+) -> Int[Array, " size"]:
+    r"""`size` distinct indices drawn uniformly from the `True` entries of `pool`.
+
+    `size` is static and at most the number of those entries. Ranks
+    $r_j \sim U\{0, \dots, c - 1 - j\}$ ($c$ = pool size), each moved past the ranks already
+    taken (in increasing order), are a uniform draw of distinct ranks; the $r$-th entry
+    of the pool is where its running count first exceeds $r$. $O(\text{size} \cdot n)$
+    comparisons, no sort: `jax.random.choice(..., replace=False, p=...)` sorts $n$ Gumbel
+    keys per draw, which took 60 % of a 256-hypothesis RANSAC (measured).
+    """
+    count = jnp.sum(pool.astype(jnp.int32))
+    running = jnp.cumsum(pool.astype(jnp.int32))
+    taken = []
+    for j, k in enumerate(jax.random.split(key, size)):
+        rank = jax.random.randint(k, (), 0, count - j, dtype=jnp.int32)
+        for prev in _sorted_ranks(taken):
+            rank = rank + (rank >= prev).astype(rank.dtype)
+        taken.append(rank)
+    return jnp.stack([jnp.sum(running <= r) for r in taken])
+
+
+def _sorted_ranks(ranks: list) -> list:
+    """The (traced) ranks of a short static list in increasing order."""
+    if len(ranks) < 2:
+        return ranks
+    return list(jnp.sort(jnp.stack(ranks)))
 
 
 def ransac_rigid(
@@ -101,14 +155,12 @@ def ransac_rigid(
         `RansacResult`.
     """
     src, dst, src_cov, dst_cov = jax.lax.stop_gradient((src, dst, src_cov, dst_cov))
-    n = src.shape[0]
     count = jnp.sum(mask)
     enough = count >= 3
-    weights = jnp.where(enough, mask.astype(src.dtype), 1.0)
-    keys = jax.random.split(key, num_hypotheses)
-    samples = jax.vmap(
-        lambda k: jax.random.choice(k, n, (3,), replace=False, p=weights / jnp.sum(weights))
-    )(keys)
+    pool = jnp.where(enough, mask, True)  # too few: any three (the result is flagged)
+    samples = jax.vmap(lambda k: sample_without_replacement(k, pool, 3))(
+        jax.random.split(key, num_hypotheses)
+    )
     sample_mask = jnp.ones(3, bool)
 
     def fit(idx):
