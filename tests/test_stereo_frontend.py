@@ -161,6 +161,24 @@ def test_mahalanobis_distance_equals_numpy_reference():
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10)
 
 
+def test_point_normals_and_their_neighbour_search():
+    from jaxego.stereo._icp import _k_smallest, point_normals
+
+    rng = np.random.default_rng(8)
+    d2 = rng.random((40, 40))
+    got = np.asarray(jax.jit(lambda x: _k_smallest(x, 8))(jnp.asarray(d2)))
+    np.testing.assert_array_equal(got, np.argsort(d2, axis=1)[:, :8])
+    # points on the plane n·x = 500 (plus a masked outlier): every normal is ±n
+    n = np.array([1.0, 2.0, 2.0]) / 3.0
+    u, v = np.linalg.svd(n[None])[2][1:]
+    pts = 500 * n + rng.uniform(-300, 300, (60, 1)) * u + rng.uniform(-300, 300, (60, 1)) * v
+    pts[7] += 200 * n
+    mask = np.ones(60, bool)
+    mask[7] = False
+    normals = np.asarray(jax.jit(point_normals)(jnp.asarray(pts), jnp.asarray(mask)))
+    np.testing.assert_allclose(np.abs(normals[mask] @ n), 1.0, atol=1e-9)
+
+
 def test_icp_recovers_a_small_motion_without_correspondences():
     rng = np.random.default_rng(5)
     # a structured cloud (three planes, like walls and a floor), shuffled at t
