@@ -35,6 +35,26 @@ def test_ratio_matches_hand_case():
     assert rows.size == 0
 
 
+def test_ratio_matches_equal_a_sorting_reference_with_ties_and_gaps():
+    """The two-smallest partition agrees with a stable full sort (ties resolved to the lowest
+    column, like `argmin`), also with `inf` (non-candidate) entries and single columns."""
+
+    def by_sorting(d2, ratio):
+        order = np.argsort(d2, axis=1, kind="stable")
+        rows, best = np.arange(len(d2)), order[:, 0]
+        second = d2[rows, order[:, 1]] if d2.shape[1] > 1 else np.inf
+        ok = np.isfinite(d2[rows, best]) & (d2[rows, best] < ratio**2 * second)
+        ok &= np.argmin(d2, axis=0)[best] == rows
+        return rows[ok], best[ok]
+
+    rng = np.random.default_rng(12)
+    for _ in range(100):
+        d2 = np.round(rng.random(rng.integers(1, 25, 2)), 1)  # many ties
+        d2[rng.random(d2.shape) < 0.2] = np.inf
+        for got, want in zip(stereo.ratio_matches(d2, 0.8), by_sorting(d2, 0.8)):
+            np.testing.assert_array_equal(got, want)
+
+
 @pytest.fixture(scope="module")
 def middlebury():
     import cv2
