@@ -10,7 +10,7 @@ import pytest
 import jaxego
 from jaxego import RESULTS
 from jaxego.registration._closed_form import solve_closed_form
-from jaxego.registration._objectives import Euclidean
+from jaxego.registration._objectives import Euclidean, get_objective
 from jaxego.registration._problem import make_problem
 from jaxego.registration._register import finalize
 
@@ -146,6 +146,27 @@ def test_moments_gradients_match_finite_differences_and_are_nan_free():
         assert sol.result._value[0] != RESULTS.successful._value
         g = grad(dst_.ravel(), src_, m_)  # through the fallback: finite (zero), never NaN
         assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("objective", ["ml", "mahalanobis"])
+def test_componentwise_whitening_equals_the_blockwise_one(objective):
+    """The joint solve's per-component innovation covariances and Cholesky factors (the fast
+    path) equal the objective's `(n, 3, 3)` blocks whitened by `whiten3`."""
+    from jaxego._numerics import whiten3
+    from jaxego.registration._joint import whitened_innovations
+
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=(2, 7, 3, 3))
+    src_cov = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    dst_cov = b @ b.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    obj = get_objective(objective)
+    aux = obj.precompute(jnp.asarray(src_cov), jnp.asarray(dst_cov))
+    rotation = jnp.asarray(random_rotation(rng))
+    v = jnp.asarray(rng.normal(size=(7, 3)))
+    s = jax.vmap(obj.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+    np.testing.assert_allclose(
+        whitened_innovations(obj, rotation, v, aux), whiten3(s, v[..., None])[..., 0], atol=1e-12
+    )
 
 
 def test_moments_float32_cost_is_exact_pass():

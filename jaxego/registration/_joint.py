@@ -15,11 +15,13 @@ optimistix's implicit differentiation.
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jaxtyping import Array, Float
 
 from .._numerics import small_matmul, whiten3
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
+from ._objectives import Mahalanobis, MaximumLikelihood
 from ._problem import RegistrationProblem
 
 
@@ -44,9 +46,7 @@ def solve_joint(
         src, dst, aux, mask = args
         rotation = small_matmul(so3_exp(y[:3]), r0)
         v = dst - small_matmul(src, rotation.T) - (t0 + scale * y[3:])
-        s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-        r = whiten3(s, v[..., None])[..., 0]
-        return jnp.where(mask[:, None], r, 0.0)
+        return jnp.where(mask[:, None], whitened_innovations(objective, rotation, v, aux), 0.0)
 
     if least_squares_solver is None:
         least_squares_solver = optx.GaussNewton(rtol=rtol, atol=atol)
@@ -61,6 +61,54 @@ def solve_joint(
     y = sol.value
     rotation = small_matmul(so3_exp(y[:3]), r0)
     return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
+
+
+def whitened_innovations(
+    objective, rotation: Float[Array, "3 3"], v: Float[Array, "n 3"], aux
+) -> Float[Array, "n 3"]:
+    r"""$L_i^{-1} v_i$ with $S_i(R) = L_i L_i^T$ the objective's innovation covariance.
+
+    For the ML and Mahalanobis objectives $S_i$ and its Cholesky factor are written per
+    component, over `(n,)` arrays of covariance entries: XLA's CPU backend vectorises that
+    over the points, but not the same algebra on `(n, 3, 3)` blocks — the joint ML solve ran
+    ~1.6× faster (measured, same steps and optimum to 1e-12). Other objectives take the
+    generic blockwise path.
+    """
+    if isinstance(objective, MaximumLikelihood):
+        s = _rotated_lower(rotation, aux[:, 0])
+        dst = aux[:, 1]
+        s = {(i, j): s[i, j] + 0.5 * (dst[:, i, j] + dst[:, j, i]) for (i, j) in s}
+    elif isinstance(objective, Mahalanobis):
+        # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
+        rot = _rotated_lower(rotation, aux[:, 0])
+        dst = aux[:, 1]
+        d = {(i, j): 0.5 * (dst[:, i, j] + dst[:, j, i]) - rot[max(i, j), min(i, j)]
+             for i in range(3) for j in range(3)}  # fmt: skip
+        floor = objective.floor * (jnp.sum(aux * aux, axis=(1, 2, 3)) / 6.0)
+        s = {(i, j): d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1] + d[i, 2] * d[j, 2]
+             + (floor if i == j else 0.0) for i in range(3) for j in range(i + 1)}  # fmt: skip
+    else:
+        s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
+        return whiten3(s3, v[..., None])[..., 0]
+    l00 = jnp.sqrt(s[0, 0])
+    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
+    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
+    l21 = (s[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
+    w0 = v[:, 0] / l00
+    w1 = (v[:, 1] - l10 * w0) / l11
+    w2 = (v[:, 2] - l20 * w0 - l21 * w1) / l22
+    return jnp.stack([w0, w1, w2], axis=-1)
+
+
+def _rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> dict:
+    """Lower-triangle entries `(i, j)`, i ≥ j, of $R C_i R^T$ (symmetrised $C_i$), `(n,)` each."""
+    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+    cs = [[0.5 * (c[:, i, j] + c[:, j, i]) for j in range(3)] for i in range(3)]
+    rc = [[r[i][0] * cs[0][j] + r[i][1] * cs[1][j] + r[i][2] * cs[2][j] for j in range(3)]
+          for i in range(3)]  # fmt: skip
+    return {(i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2]
+            for i in range(3) for j in range(i + 1)}  # fmt: skip
 
 
 def _point_scale(problem: RegistrationProblem):
