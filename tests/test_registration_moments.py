@@ -15,7 +15,7 @@ from jaxego.registration._problem import make_problem
 from jaxego.registration._register import finalize
 
 from ._problems import rigid_problem
-from .helpers import finite_difference_grad, random_rotation
+from .helpers import finite_difference_grad, raises_bad_input, random_rotation
 from .test_registration import kabsch_numpy
 
 N = 16
@@ -110,6 +110,20 @@ def test_moments_equal_the_general_path_including_failures():
     np.testing.assert_allclose(fast.covariance, slow.covariance, rtol=1e-9, atol=1e-12)
     for leaf in jax.tree.leaves(fast):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_moments_path_keeps_the_boundary_checks():
+    src, dst, _ = _batch()
+    s, d = jnp.asarray(src[0]), jnp.asarray(dst[0])
+    cov = jnp.broadcast_to(jnp.eye(3), s.shape + (3,))
+    with raises_bad_input("both src_cov and dst_cov"):
+        jaxego.register(s, d, dst_cov=cov)  # one covariance alone is not silently dropped
+    with raises_bad_input("share a dtype"):
+        jaxego.register(s, d.astype(jnp.float32))
+    with raises_bad_input("at least 3 points"):
+        jaxego.register(s[:2], d[:2])
+    with raises_bad_input("mask"):
+        jaxego.register(s, d, mask=jnp.ones(3, bool))
 
 
 def test_moments_gradients_match_finite_differences_and_are_nan_free():

@@ -27,7 +27,7 @@ from .._numerics import fused_sums, inv3, safe_sqrt, small_matmul, symmetrize
 from .._results import RESULTS
 from ..geometry import hat, quaternion_multiply, quaternion_to_matrix
 from ._closed_form import POLISH_STEPS, horn_quaternion, trace_newton_increment
-from ._problem import FALLBACK_VARIANCE, check_mask, check_points, scatter_is_degenerate
+from ._problem import FALLBACK_VARIANCE, check_point_pair, scatter_is_degenerate
 from ._solution import RegistrationSolution
 
 #: The points are shifted by the mean of the valid ones among the first this many.
@@ -108,19 +108,13 @@ def register_euclidean_moments(
     r"""`register(src, dst, mask=mask)` (Euclidean, closed form, no covariances) from moments.
 
     The same estimate, result codes and fallbacks as the general path (they agree to ~1e-11
-    relative in float64; tested at 1e-9); the covariance is $\hat\sigma^2 A^{-1}$, $A = \sum_i J_i^TJ_i$ with
+    relative in float64; tested at 1e-9); the covariance is $\hat\sigma^2 A^{-1}$,
+    $A = \sum_i J_i^TJ_i$ with
     $J_i = [[R s_i]_\times, -I]$, inverted blockwise through its 3×3 Schur complement
     $R(\mathrm{tr}\,C_{ss} I - C_{ss})R^T$. Gradients: implicit-function derivatives through a
     last Newton step whose matrix carries them (no eigen-solver is differentiated).
     """
-    src = check_points("src", src)
-    n = src.shape[0]
-    dst = check_points("dst", dst, n)
-    if src.dtype != dst.dtype:
-        raise ValueError(f"src and dst must share a dtype, got {src.dtype} and {dst.dtype}")
-    if n < 3:
-        raise ValueError(f"registration needs at least 3 points, got {n}")
-    mask = check_mask(mask, n)
+    src, dst, mask = check_point_pair(src, dst, mask)
     dtype = src.dtype
     eye = jnp.eye(3, dtype=dtype)
 

@@ -66,13 +66,9 @@ def check_mask(mask, n: int) -> Array:
     return mask
 
 
-def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem, RESULTS]:
-    """Validate inputs and return a sanitised problem plus the result code of the inputs.
-
-    Raises:
-        ValueError: wrong rank/shape/dtype, fewer than 3 points (static), only one of the two
-            covariances given.
-    """
+def check_point_pair(src, dst, mask) -> tuple[Array, Array, Array]:
+    """Trace-time checks of corresponding `(n, 3)` point sets (same n ≥ 3, same floating
+    dtype) and their `(n,)` bool mask; returns them as arrays (mask `None` → all valid)."""
     src = check_points("src", src)
     n = src.shape[0]
     dst = check_points("dst", dst, n)
@@ -80,7 +76,18 @@ def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem,
         raise ValueError(f"src and dst must share a dtype, got {src.dtype} and {dst.dtype}")
     if n < 3:
         raise ValueError(f"registration needs at least 3 points, got {n}")
-    mask = check_mask(mask, n)
+    return src, dst, check_mask(mask, n)
+
+
+def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem, RESULTS]:
+    """Validate inputs and return a sanitised problem plus the result code of the inputs.
+
+    Raises:
+        ValueError: wrong rank/shape/dtype, fewer than 3 points (static), only one of the two
+            covariances given.
+    """
+    src, dst, mask = check_point_pair(src, dst, mask)
+    n = src.shape[0]
     if (src_cov is None) != (dst_cov is None):
         raise ValueError("give both src_cov and dst_cov, or neither")
     has_cov = src_cov is not None
@@ -161,7 +168,8 @@ def scatter_is_degenerate(c: Float[Array, "3 3"]) -> Bool[Array, ""]:
     Uses the invariants of the PSD scatter (no `eigvalsh`): with eigenvalues
     $\lambda_1 \ge \lambda_2 \ge \lambda_3 \ge 0$, the sum of principal 2×2 minors
     $m_2 = \lambda_1\lambda_2 + \lambda_1\lambda_3 + \lambda_2\lambda_3$ lies in
-    $[\lambda_1\lambda_2, 3\lambda_1\lambda_2]$, so $m_2/\mathrm{tr}(C)^2$ measures $\lambda_2/\lambda_1$.
+    $[\lambda_1\lambda_2, 3\lambda_1\lambda_2]$, so $m_2/\mathrm{tr}(C)^2$ measures
+    $\lambda_2/\lambda_1$.
     """
     c = jax.lax.stop_gradient(c)
     tr = jnp.trace(c)

@@ -111,6 +111,8 @@ def register(
             f"solver='closed_form' solves only the euclidean objective, got {obj.name!r}; "
             "use solver='paper' or 'joint'"
         )
+    if (src_cov is None) != (dst_cov is None):
+        raise ValueError("give both src_cov and dst_cov, or neither")
     if solver == "closed_form" and src_cov is None:  # all it needs are the points' moments
         return register_euclidean_moments(src, dst, mask, throw=throw)
     problem, result = make_problem(src, dst, src_cov, dst_cov, mask)
