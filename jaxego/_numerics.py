@@ -319,6 +319,36 @@ def _fused_sums_jvp(primals, tangents):
     return fused_sums(terms), [jnp.sum(t) for t in dterms]
 
 
+def rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> dict:
+    r"""Entries `(i, j)`, $i \ge j$, of $R C_k R^T$ (with $C_k$ symmetrised), each an `(n,)` array.
+
+    Per component over the points, not on `(n, 3, 3)` blocks: XLA's CPU backend vectorises
+    this form over `n` but not the blockwise one (RANSAC's MSAC scoring and the joint
+    registration's whitening were 1.15–1.6× faster, measured).
+    """
+    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+    cs = [[0.5 * (c[:, i, j] + c[:, j, i]) for j in range(3)] for i in range(3)]
+    rc = [[r[i][0] * cs[0][j] + r[i][1] * cs[1][j] + r[i][2] * cs[2][j] for j in range(3)]
+          for i in range(3)]  # fmt: skip
+    return {(i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2]
+            for i in range(3) for j in range(i + 1)}  # fmt: skip
+
+
+def whiten_lower(s: dict, v: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    r"""$L_k^{-1} v_k$ with $S_k = L_k L_k^T$, $S_k$ given by its lower entries `s[i, j]` as
+    `(n,)` arrays (`rotated_lower`); the closed-form Cholesky factor, per component. A
+    non-SPD $S_k$ gives NaN (like `cholesky3`)."""
+    l00 = jnp.sqrt(s[0, 0])
+    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
+    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
+    l21 = (s[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
+    w0 = v[:, 0] / l00
+    w1 = (v[:, 1] - l10 * w0) / l11
+    w2 = (v[:, 2] - l20 * w0 - l21 * w1) / l22
+    return jnp.stack([w0, w1, w2], axis=-1)
+
+
 def sum_outer(x: Float[Array, "n a"], y: Float[Array, "n b"]) -> Float[Array, "a b"]:
     r"""$\sum_i x_i y_i^T$ as a broadcast product and sum (a batched tiny `dot` is slow on CPU)."""
     return jnp.sum(x[:, :, None] * y[:, None, :], axis=0)

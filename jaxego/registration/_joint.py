@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from .._numerics import small_matmul, whiten3
+from .._numerics import rotated_lower, small_matmul, whiten3, whiten_lower
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
@@ -75,12 +75,12 @@ def whitened_innovations(
     generic blockwise path.
     """
     if isinstance(objective, MaximumLikelihood):
-        s = _rotated_lower(rotation, aux[:, 0])
+        s = rotated_lower(rotation, aux[:, 0])
         dst = aux[:, 1]
         s = {(i, j): s[i, j] + 0.5 * (dst[:, i, j] + dst[:, j, i]) for (i, j) in s}
     elif isinstance(objective, Mahalanobis):
         # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
-        rot = _rotated_lower(rotation, aux[:, 0])
+        rot = rotated_lower(rotation, aux[:, 0])
         dst = aux[:, 1]
         d = {(i, j): 0.5 * (dst[:, i, j] + dst[:, j, i]) - rot[max(i, j), min(i, j)]
              for i in range(3) for j in range(3)}  # fmt: skip
@@ -90,25 +90,7 @@ def whitened_innovations(
     else:
         s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
         return whiten3(s3, v[..., None])[..., 0]
-    l00 = jnp.sqrt(s[0, 0])
-    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
-    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
-    l21 = (s[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
-    w0 = v[:, 0] / l00
-    w1 = (v[:, 1] - l10 * w0) / l11
-    w2 = (v[:, 2] - l20 * w0 - l21 * w1) / l22
-    return jnp.stack([w0, w1, w2], axis=-1)
-
-
-def _rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> dict:
-    """Lower-triangle entries `(i, j)`, i ≥ j, of $R C_i R^T$ (symmetrised $C_i$), `(n,)` each."""
-    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
-    cs = [[0.5 * (c[:, i, j] + c[:, j, i]) for j in range(3)] for i in range(3)]
-    rc = [[r[i][0] * cs[0][j] + r[i][1] * cs[1][j] + r[i][2] * cs[2][j] for j in range(3)]
-          for i in range(3)]  # fmt: skip
-    return {(i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2]
-            for i in range(3) for j in range(i + 1)}  # fmt: skip
+    return whiten_lower(s, v)
 
 
 def _point_scale(problem: RegistrationProblem):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from .._numerics import masked_mean
+from .._numerics import masked_mean, rotated_lower, small_matmul, whiten_lower
 from .._results import RESULTS
 from ..registration import register
 from ..registration._closed_form import horn_rotation
@@ -72,29 +72,11 @@ def mahalanobis_distances(
     backend vectorises that over the points (and over hypotheses under `vmap`), but not the
     same algebra on `(n, 3, 3)` blocks (MSAC scoring of 256 hypotheses: see bench_stereo).
     """
-    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
-    p = [src[:, k] for k in range(3)]
-    c = [[0.5 * (src_cov[:, i, j] + src_cov[:, j, i]) for j in range(3)] for i in range(3)]
-    v = [dst[:, i] - (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]) - translation[i]
-         for i in range(3)]  # fmt: skip
-    rc = [[r[i][0] * c[0][j] + r[i][1] * c[1][j] + r[i][2] * c[2][j] for j in range(3)]
-          for i in range(3)]  # fmt: skip
-    d = [[0.5 * (dst_cov[:, i, j] + dst_cov[:, j, i]) for j in range(3)] for i in range(3)]
-    s = {
-        (i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2] + d[i][j]
-        for i in range(3)
-        for j in range(i + 1)
-    }
-    # S = L Lᵀ, w = L⁻¹ v
-    l00 = jnp.sqrt(s[0, 0])
-    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
-    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
-    l21 = (s[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
-    w0 = v[0] / l00
-    w1 = (v[1] - l10 * w0) / l11
-    w2 = (v[2] - l20 * w0 - l21 * w1) / l22
-    return w0 * w0 + w1 * w1 + w2 * w2
+    v = dst - small_matmul(src, rotation.T) - translation
+    s = rotated_lower(rotation, src_cov)
+    s = {(i, j): s[i, j] + 0.5 * (dst_cov[:, i, j] + dst_cov[:, j, i]) for (i, j) in s}
+    w = whiten_lower(s, v)
+    return jnp.sum(w * w, axis=-1)
 
 
 def sample_without_replacement(
