@@ -399,8 +399,8 @@ def run_egomotion(
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
                            keyframes=keyframes)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
-    if chunk_size is None:
-        _, ys = egomotion_steps(carry0, xs, **config)
+    if chunk_size is None:  # compiled once (an eager scan would re-trace on every call)
+        _, ys = _steps_jit(carry0, xs, config)
     else:
         ys = _run_chunked(carry0, xs, config, chunk_size, progress)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._compiled import compiled
 from .._custom_types import ScalarLike
 from .._numerics import is_psd3, psd_solve, symmetrize, wrap_angle
 from ..geometry import se2_between, se2_compose
@@ -326,6 +327,7 @@ def check_match_correlation(rho):
     return rho
 
 
+@compiled
 def window_filter(
     match_means: Float[Array, "T k1 3"],
     match_covariances: Float[Array, "T k1 3 3"],

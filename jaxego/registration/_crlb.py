@@ -3,11 +3,13 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from .._compiled import compiled
 from .._numerics import psd_inv, spd_solve3
 from ..geometry import hat
 from ._problem import check_mask, check_points
 
 
+@compiled
 def registration_crlb(
     src_points: Float[Array, "n 3"],
     src_cov: Float[Array, "n 3 3"],

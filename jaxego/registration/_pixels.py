@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from .._compiled import compiled
 from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
 from .._results import RESULTS
 from ..geometry import quaternion_to_matrix, so3_exp
@@ -119,6 +120,7 @@ def _check_initial(initial, dtype):
     return jax.lax.stop_gradient((rotation.astype(dtype), translation.astype(dtype)))
 
 
+@compiled
 def register_pixels(
     camera: StereoCamera,
     src_pixels: Float[Array, "n 3"],

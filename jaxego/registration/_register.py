@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
+from .._compiled import compiled
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion
 from ._closed_form import solve_closed_form
@@ -36,6 +37,7 @@ def default_tolerances(dtype) -> tuple[float, float]:
     return (1e-10, 1e-10) if jnp.dtype(dtype) == jnp.float64 else (1e-4, 1e-4)
 
 
+@compiled
 def register(
     src: Float[Array, "n 3"],
     dst: Float[Array, "n 3"],

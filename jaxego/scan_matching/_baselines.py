@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from .._compiled import compiled
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import LatticeShape, lattice_phase_offsets, lattice_positions
 from ._match import MatchResult, diff_sums, finish_match, prepare
@@ -143,6 +144,7 @@ def _baseline(
     )  # fmt: skip
 
 
+@compiled
 def match_without_uncertainty(
     current: RangeProfile,
     previous: RangeProfile,
@@ -182,6 +184,7 @@ def match_without_uncertainty(
     )  # fmt: skip
 
 
+@compiled
 def match_without_kalman_filter(
     current: RangeProfile,
     previous: RangeProfile,

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._compiled import compiled
 from .._numerics import is_psd3
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
@@ -360,6 +361,7 @@ def prepare(
     return current, previous, mean, cov, params, chunk, code
 
 
+@compiled
 def scan_match(
     current: RangeProfile,
     previous: RangeProfile,

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from .._compiled import compiled
 from ..geometry import se2_between
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._robot import DifferentialDrive, drive, simulate_odometry
@@ -30,6 +31,7 @@ class RobotRun(eqx.Module):
     true_relative: Float[Array, "T 3"]
 
 
+@compiled
 def simulate_run(
     key: PRNGKeyArray,
     world: World2D,

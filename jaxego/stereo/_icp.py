@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._compiled import compiled
 from .._numerics import psd_inv, safe_sqrt
 from ..geometry import hat, so3_exp
 from ._ransac import weighted_horn
@@ -90,6 +91,7 @@ def point_normals(
     return vecs[..., 0]
 
 
+@compiled
 def icp(
     src: Float[Array, "n 3"],
     dst: Float[Array, "m 3"],

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from .._compiled import compiled
 from .._numerics import masked_mean, rotated_lower, small_matmul, whiten_lower
 from .._results import RESULTS
 from ..registration import register
@@ -109,6 +110,7 @@ def _sorted_ranks(ranks: list) -> list:
     return list(jnp.sort(jnp.stack(ranks)))
 
 
+@compiled
 def ransac_rigid(
     src: Float[Array, "n 3"],
     dst: Float[Array, "n 3"],
