@@ -1,13 +1,17 @@
 """The study kernel's aggregates and the CLI end to end (tiny sizes)."""
 
+import functools
 import json
 
+import jax
+import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
 
 from jaxego.cli import main
 from jaxego.experiments import check_paper_claims, registration_study
+from jaxego.experiments._registration_study import map_trials
 
 
 def test_registration_study_aggregates_and_claims():
@@ -37,24 +41,27 @@ def test_registration_study_aggregates_and_claims():
     assert any("beats Euclidean in translation in 100 %" in c for c in claims)
 
 
-def test_registration_study_chunks_equal_one_vmap():
-    """Trials run as `lax.map` over vmapped chunks (with a remainder chunk) give the same
-    numbers as one vmap over the whole cell (to rounding: the batch shape changes XLA's
-    vectorised evaluation order)."""
-    kwargs = dict(
-        num_trials=5,
-        point_counts=(8, 12),
-        pixel_variances=(0.5,),
-        methods=(("euclidean", "euclidean", "closed_form"),),
-        progress=False,
-    )
-    chunked = registration_study(jr.PRNGKey(2), batch_size=2, **kwargs)
-    whole = registration_study(jr.PRNGKey(2), batch_size=5, **kwargs)
-    for name in ("mean_translation_error", "mean_rotation_error", "mean_nees", "crlb_translation"):
-        np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-9)
-    assert np.all(chunked.mean_translation_error > 0)
+def test_trials_in_chunks_equal_one_vmap():
+    """The study's trials run as `lax.map` over vmapped chunks (with a padded remainder
+    chunk): the same numbers as one vmap over the whole cell, also for trials whose loops run
+    a key-dependent number of steps (a vmapped loop runs until its slowest lane is done)."""
+
+    def trial(key, scale):
+        x = jr.normal(key, (3,), jnp.float64) * scale
+        steps = jr.randint(key, (), 1, 7, dtype=jnp.int32)
+        return {"x": jax.lax.fori_loop(0, steps, lambda i, v: 0.5 * v + jnp.sin(v), x),
+                "steps": steps}  # fmt: skip
+
+    keys = jr.split(jr.PRNGKey(2), 5)
+    scale = jnp.asarray(2.0)
+    whole = jax.vmap(trial, in_axes=(0, None))(keys, scale)
+    for batch_size in (1, 2, 5):
+        chunked = jax.jit(functools.partial(map_trials, trial, batch_size=batch_size))(keys, scale)
+        np.testing.assert_allclose(chunked["x"], whole["x"], rtol=1e-12)
+        np.testing.assert_array_equal(chunked["steps"], whole["steps"])
+    assert len(set(np.asarray(whole["steps"]).tolist())) > 1  # the lanes do differ
     with pytest.raises(ValueError, match="batch_size"):
-        registration_study(jr.PRNGKey(2), batch_size=0, **kwargs)
+        registration_study(jr.PRNGKey(2), num_trials=5, batch_size=0, progress=False)
 
 
 def test_cli_registration_study_writes_figures_and_tables(tmp_path):

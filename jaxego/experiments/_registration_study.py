@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray, Shaped
 
 from .._numerics import psd_solve
 from .._results import RESULTS
@@ -158,6 +158,12 @@ class RegistrationStudy(eqx.Module):
     run_seconds: float = eqx.field(static=True)
 
 
+def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int):
+    """`trial(key, *args)` for every key: `lax.map` over chunks of `batch_size` vmapped trials
+    (the last chunk padded by `lax.map`); outputs stacked along a leading trial axis."""
+    return jax.lax.map(lambda key: trial(key, *args), keys, batch_size=batch_size)
+
+
 def registration_study(
     key: PRNGKeyArray,
     *,
@@ -193,11 +199,7 @@ def registration_study(
     )
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    batched = jax.jit(
-        lambda keys, n, var: jax.lax.map(
-            lambda key: trial(key, n, var), keys, batch_size=min(batch_size, num_trials)
-        )
-    )
+    batched = jax.jit(functools.partial(map_trials, trial, batch_size=min(batch_size, num_trials)))
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
     t0 = time.perf_counter()
     compiled = batched.lower(
