@@ -1,9 +1,15 @@
 import os
 from pathlib import Path
 
-import jax
-import jax.random as jr
-import pytest
+# Runtime checks (`eqx.error_if`, `throw=True`) return NaN instead of raising in the suite: JAX
+# never writes a program that carries the raising host callback to its persistent cache, so
+# with "raise" each worker and each notebook kernel compiled every such kernel for itself.
+# The tests that check a runtime error message take the `raising_errors` fixture below.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+import jax  # noqa: E402
+import jax.random as jr  # noqa: E402
+import pytest  # noqa: E402
 
 # A persistent compilation cache shared by the xdist workers and the notebook kernels the suite
 # starts (they inherit the environment): a program compiled once — the same kernel used by tests
@@ -35,3 +41,16 @@ def getkey():
         return sub
 
     return _getkey
+
+
+@pytest.fixture
+def raising_errors(monkeypatch):
+    """`eqx.error_if` raises in this test (as it does for users). JAX's in-memory caches are
+    cleared before and after, so that no kernel compiled in the suite's NaN mode is reused
+    here, and none compiled here leaks into the other tests."""
+    import equinox._errors
+
+    jax.clear_caches()
+    monkeypatch.setattr(equinox._errors, "EQX_ON_ERROR", "raise")
+    yield
+    jax.clear_caches()

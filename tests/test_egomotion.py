@@ -125,6 +125,7 @@ def test_gradient_of_trajectory_loss_through_matcher_and_filter():
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
 
 
+@pytest.mark.usefixtures("raising_errors")
 def test_bad_input():
     run = _run()
     sensor = jaxego.sensors.paper_a_omnistereo()
@@ -169,6 +170,7 @@ def test_keyframes_with_zero_thresholds_equal_the_every_scan_run():
                                    rtol=1e-12, atol=1e-9, err_msg=name)  # fmt: skip
 
 
+@pytest.mark.usefixtures("raising_errors")
 def test_keyframes_hold_the_window_while_the_robot_stands_still():
     # 3 steps of 150 mm, 4 scans standing still, 2 more steps: the standing scans are matched
     # against the keyframe but never enter the window

@@ -93,6 +93,7 @@ def test_result_codes_are_finite_and_one_bad_trial_never_breaks_a_batch(solver):
     np.testing.assert_allclose(sols.rotation[1], np.eye(3))
 
 
+@pytest.mark.usefixtures("raising_errors")
 def test_throw_true_raises_with_the_message():
     src, dst, cov, _, mask = _case("too_few_points")
     with pytest.raises(Exception, match="Fewer than three valid"):

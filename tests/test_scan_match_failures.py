@@ -84,6 +84,7 @@ def test_one_bad_trial_does_not_break_a_batch():
     np.testing.assert_allclose(np.asarray(res.mean[0]), np.asarray(single.mean), rtol=1e-12)
 
 
+@pytest.mark.usefixtures("raising_errors")
 def test_throw_raises_on_flagged_result():
     cur, prev, mean, cov, _ = _cases()["empty current"]
     with pytest.raises(Exception, match="fewer valid bearings"):

@@ -136,6 +136,7 @@ def test_linear_gaussian_window_equals_batch_least_squares():
     assert not np.allclose(np.asarray(sol.poses)[1:, :2], x, rtol=1e-6)
 
 
+@pytest.mark.usefixtures("raising_errors")
 def test_invalid_match_covariance_is_refused_at_the_boundary():
     poses, mm, mc, mv, odo, oc = _synthetic(T=6, k=2)
     bad = mc.copy()
@@ -186,6 +187,7 @@ def test_match_correlation_equals_reference_with_inflated_match_covariances():
 
 
 @pytest.mark.parametrize("rho", [-0.1, 1.0, float("nan")])
+@pytest.mark.usefixtures("raising_errors")
 def test_match_correlation_outside_its_range_is_refused(rho):
     poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
     with pytest.raises(ValueError, match=r"match_correlation must lie in \[0, 1\)"):

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._compiled import compiled
 from .._numerics import fast_arctan2, materialize
 from ..sensors import AbstractSensorModel, RangeProfile
 
@@ -154,6 +155,7 @@ def _winner_keys(
     return (bits >> payload_bits << payload_bits) | payload.astype(jnp.int32)
 
 
+@compiled
 def predicted_view(
     previous: RangeProfile,
     position: Float[Array, "2"],
