@@ -97,3 +97,18 @@ def test_cli_registration_study_writes_figures_and_tables(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["compile_seconds"] > 0
     assert "Paper B's findings, checked" in (out / "registration_study.md").read_text()
+
+
+def test_cli_compile_cache_location():
+    """The CLI's persistent compilation cache: a directory already configured for JAX wins,
+    then JAXEGO_CACHE_DIR ("off" disables it), then ~/.cache/jaxego/jax."""
+    from pathlib import Path
+
+    from jaxego.cli import compile_cache_dir
+
+    assert compile_cache_dir({}, configured="/x/jax") == "/x/jax"
+    assert compile_cache_dir({"JAXEGO_CACHE_DIR": "/y"}, configured="/x/jax") == "/x/jax"
+    assert compile_cache_dir({"JAXEGO_CACHE_DIR": "/y"}) == "/y"
+    assert compile_cache_dir({"JAXEGO_CACHE_DIR": "off"}) is None
+    assert compile_cache_dir({"JAXEGO_CACHE_DIR": " OFF "}) is None
+    assert compile_cache_dir({}) == str(Path.home() / ".cache" / "jaxego" / "jax")

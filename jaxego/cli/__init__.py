@@ -6,6 +6,7 @@ reproduction run. New sub-commands register themselves in `COMMANDS`.
 """
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -38,6 +39,35 @@ REPRODUCTIONS = {
 }
 
 
+def compile_cache_dir(environ=os.environ, configured: str | None = None) -> str | None:
+    """Where the CLI keeps JAX's persistent compilation cache, or `None` for no cache.
+
+    A run compiles its kernels once: a second run of the same command (the same shapes and
+    settings) reads them back instead of compiling them again (the registration study's kernel
+    alone takes ~30 s). `configured`, a cache directory already set for JAX (e.g. through
+    `JAX_COMPILATION_CACHE_DIR`, or by a test suite), wins; else `JAXEGO_CACHE_DIR`; else
+    `~/.cache/jaxego/jax`. `JAXEGO_CACHE_DIR=off` turns it off. Only programs without host
+    callbacks can be cached: JAX skips those that raise through `eqx.error_if`, which is why
+    the CLI's batch kernels run with `throw=False`. The cache has no size limit (JAX's limit
+    needs the `filelock` package); delete the directory to clear it.
+    """
+    if configured:
+        return configured
+    path = environ.get("JAXEGO_CACHE_DIR", "")
+    if path.strip().lower() in ("off", "none", "0", "false"):
+        return None
+    return path or str(Path.home() / ".cache" / "jaxego" / "jax")
+
+
+def _enable_compile_cache() -> None:
+    import jax
+
+    configured = jax.config.jax_compilation_cache_dir
+    path = compile_cache_dir(configured=configured)
+    if path is not None and path != configured:
+        jax.config.update("jax_compilation_cache_dir", path)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `jaxego` console script."""
     parser = argparse.ArgumentParser(prog="jaxego", description=__doc__.splitlines()[0])
@@ -49,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--quick", action="store_true", help="small sizes (smoke run, ~1 min)")
     rep.add_argument("--only", type=str, default=None, help="comma-separated subset")
     args = parser.parse_args(argv)
+    _enable_compile_cache()
     if args.command == "reproduce":
         chosen = args.only.split(",") if args.only else list(REPRODUCTIONS)
         for name in chosen:
