@@ -42,8 +42,8 @@ def test_registration_study_aggregates_and_claims():
 
 
 def test_trials_in_chunks_equal_one_vmap():
-    """The study's trials run as `lax.map` over vmapped chunks (with a padded remainder
-    chunk): the same numbers as one vmap over the whole cell, also for trials whose loops run
+    """The study's trials run as `lax.map` over vmapped chunks (and a vmapped remainder):
+    the same numbers as one vmap over the whole cell, also for trials whose loops run
     a key-dependent number of steps (a vmapped loop runs until its slowest lane is done)."""
 
     def trial(key, scale):

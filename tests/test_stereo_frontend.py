@@ -186,8 +186,9 @@ def test_point_normals_and_their_neighbour_search():
 
     rng = np.random.default_rng(8)
     d2 = rng.random((40, 40))
-    got = np.asarray(jax.jit(lambda x: _k_smallest(x, 8))(jnp.asarray(d2)))
-    np.testing.assert_array_equal(got, np.argsort(d2, axis=1)[:, :8])
+    got, dist = jax.jit(lambda x: _k_smallest(x, 8))(jnp.asarray(d2))
+    np.testing.assert_array_equal(np.asarray(got), np.argsort(d2, axis=1)[:, :8])
+    np.testing.assert_array_equal(np.asarray(dist), np.sort(d2, axis=1)[:, :8])
     # points on the plane n·x = 500 (plus a masked outlier): every normal is ±n
     n = np.array([1.0, 2.0, 2.0]) / 3.0
     u, v = np.linalg.svd(n[None])[2][1:]
@@ -197,6 +198,16 @@ def test_point_normals_and_their_neighbour_search():
     mask[7] = False
     normals = np.asarray(jax.jit(point_normals)(jnp.asarray(pts), jnp.asarray(mask)))
     np.testing.assert_allclose(np.abs(normals[mask] @ n), 1.0, atol=1e-9)
+    # fewer valid points than neighbours: each normal is that of the valid points alone
+    # (a NumPy reference over those five), none of them counted twice
+    few = np.zeros(60, bool)
+    few[[0, 3, 11, 20, 42]] = True
+    off = pts.copy()
+    off[[3, 11]] += rng.normal(0, 40, (2, 3))  # off the plane, so repeats would tilt it
+    got = np.asarray(jax.jit(point_normals)(jnp.asarray(off), jnp.asarray(few)))
+    c = off[few] - off[few].mean(0)
+    ref = np.linalg.eigh(c.T @ c)[1][:, 0]
+    np.testing.assert_allclose(np.abs(got[few] @ ref), 1.0, atol=1e-9)
 
 
 def test_icp_recovers_a_small_motion_without_correspondences():

@@ -160,7 +160,7 @@ class RegistrationStudy(eqx.Module):
 
 def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int):
     """`trial(key, *args)` for every key: `lax.map` over chunks of `batch_size` vmapped trials
-    (the last chunk padded by `lax.map`); outputs stacked along a leading trial axis."""
+    (a remainder runs as one more vmap); outputs stacked along a leading trial axis."""
     return jax.lax.map(lambda key: trial(key, *args), keys, batch_size=batch_size)
 
 

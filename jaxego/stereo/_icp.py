@@ -59,19 +59,21 @@ def _nearest(rotation, translation, src, dst, dst_mask):
     return moved, j, jnp.take_along_axis(d2, j[:, None], axis=1)[:, 0]
 
 
-def _k_smallest(d2: Float[Array, "m m"], k: int) -> Int[Array, "m k"]:
-    """Column indices of each row's `k` smallest entries (ascending), by `k` argmin passes.
+def _k_smallest(d2: Float[Array, "m m"], k: int) -> tuple[Int[Array, "m k"], Float[Array, "m k"]]:
+    """Column indices of each row's `k` smallest entries (ascending) and those entries, by `k`
+    argmin passes (an entry is `inf` once a row has fewer than `k` finite ones left).
 
     `jax.lax.top_k` lowers to a full sort of every row on CPU: 89 ms of a 140 ms ICP on 810
     points (measured); `k` = 8 passes are ~6× cheaper.
     """
     cols = jnp.arange(d2.shape[1])
-    idx = []
+    idx, val = [], []
     for _ in range(k):
         j = jnp.argmin(d2, axis=1)
         idx.append(j)
+        val.append(jnp.take_along_axis(d2, j[:, None], axis=1)[:, 0])
         d2 = jnp.where(cols[None, :] == j[:, None], jnp.inf, d2)
-    return jnp.stack(idx, axis=1)
+    return jnp.stack(idx, axis=1), jnp.stack(val, axis=1)
 
 
 def point_normals(
@@ -80,9 +82,11 @@ def point_normals(
     """Unit normals: the smallest principal axis of each point's nearest valid neighbours."""
     d2 = jnp.sum((points[:, None, :] - points[None, :, :]) ** 2, axis=-1)
     d2 = jnp.where(mask[None, :], d2, jnp.inf)
-    idx = _k_smallest(d2, num_neighbours)
+    idx, dist2 = _k_smallest(d2, num_neighbours)
     nb = points[idx]  # (m, k, 3)
-    ok = jnp.take_along_axis(jnp.broadcast_to(mask, d2.shape), idx, axis=1)[..., None]
+    # a neighbour counts if its distance was finite when picked: with fewer valid points than
+    # neighbours, the last picks of a row are repeats (every entry left is inf)
+    ok = jnp.isfinite(dist2)[..., None]
     count = jnp.maximum(jnp.sum(ok, axis=1), 1).astype(points.dtype)
     mean = jnp.sum(jnp.where(ok, nb, 0.0), axis=1) / count
     c = jnp.where(ok, nb - mean[:, None, :], 0.0)
