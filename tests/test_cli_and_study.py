@@ -11,6 +11,7 @@ import pytest
 
 from jaxego.cli import main
 from jaxego.experiments import check_paper_claims, registration_study
+from jaxego.experiments._concurrency import run_concurrently
 from jaxego.experiments._registration_study import map_trials
 
 
@@ -62,6 +63,35 @@ def test_trials_in_chunks_equal_one_vmap():
     assert len(set(np.asarray(whole["steps"]).tolist())) > 1  # the lanes do differ
     with pytest.raises(ValueError, match="batch_size"):
         registration_study(jr.PRNGKey(2), num_trials=5, batch_size=0, progress=False)
+
+
+def test_cells_on_threads_equal_serial_cells():
+    """`run_concurrently` (the studies' cells on host threads): results in the order of the
+    cells, bit-identical to a serial run of the same compiled call; a failing cell raises."""
+
+    @jax.jit
+    def cell(key):
+        x = jr.normal(key, (200, 3), jnp.float64)
+        return jax.lax.fori_loop(0, 50, lambda i, v: v - 0.1 * jnp.tanh(v @ v.T) @ v, x)
+
+    keys = list(jr.split(jr.PRNGKey(3), 6))
+    serial = run_concurrently(cell, keys, workers=1)
+    threaded = run_concurrently(cell, keys, workers=3)
+    assert len(threaded) == 6
+    for a, b in zip(serial, threaded):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(serial[0], serial[1])  # the cells do differ
+
+    def fails_on_two(i):
+        if i == 2:
+            raise RuntimeError("cell 2 failed")
+        return i
+
+    assert run_concurrently(fails_on_two, [0, 1, 3], workers=2) == [0, 1, 3]
+    with pytest.raises(RuntimeError, match="cell 2 failed"):
+        run_concurrently(fails_on_two, [0, 1, 2, 3], workers=2)
+    with pytest.raises(ValueError, match="workers"):
+        run_concurrently(fails_on_two, [0], workers=0)
 
 
 def test_cli_registration_study_writes_figures_and_tables(tmp_path):

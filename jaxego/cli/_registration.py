@@ -16,6 +16,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variances", type=str, default="0.1,0.5", help="pixel noise variances (px²)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/registration_study"))
+    p.add_argument("--workers", type=int, default=None,
+                   help="cells run at once on host threads (default: CPU cores, at most 4)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -34,6 +36,7 @@ def run(args: argparse.Namespace) -> dict:
         num_trials=args.trials,
         point_counts=tuple(int(x) for x in args.points.split(",")),
         pixel_variances=tuple(float(x) for x in args.variances.split(",")),
+        workers=args.workers,
         progress=not args.no_progress,
     )
     files = write_registration_tables(study, args.out) + plot_registration_study(study, args.out)

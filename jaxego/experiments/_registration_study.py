@@ -18,6 +18,7 @@ from ..geometry import from_euler, so3_log
 from ..registration import register, register_pixels, registration_crlb
 from ..sensors import StereoCamera, bumblebee
 from ..sim import simulate_stereo_pair
+from ._concurrency import run_concurrently
 
 #: (label, objective, solver) of every method in the study; "pixels" is the image-space ML.
 REGISTRATION_METHODS: tuple[tuple[str, str, str], ...] = (
@@ -159,8 +160,10 @@ class RegistrationStudy(eqx.Module):
 
 
 def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int):
-    """`trial(key, *args)` for every key: `lax.map` over chunks of `batch_size` vmapped trials
-    (a remainder runs as one more vmap); outputs stacked along a leading trial axis."""
+    """`trial(key, *args)` for every key, stacked along a leading trial axis.
+
+    `lax.map` over chunks of `batch_size` vmapped trials (a remainder runs as one more vmap).
+    """
     return jax.lax.map(lambda key: trial(key, *args), keys, batch_size=batch_size)
 
 
@@ -174,6 +177,7 @@ def registration_study(
     depth_range: tuple[float, float] = (600.0, 6000.0),
     methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
     batch_size: int = 10,
+    workers: int | None = None,
     progress: bool = True,
 ) -> RegistrationStudy:
     """Run paper B's Monte Carlo study: `num_trials` vmapped trials per (σ², n) cell.
@@ -183,7 +187,11 @@ def registration_study(
     `batch_size` trials, each chunk vmapped. The chunks matter for speed: a vmapped
     iterative solve runs every lane until the slowest converges, so one slow trial costs its
     chunk, not the whole cell (500 trials in chunks of 10 ran ~2× faster than one vmap of
-    500). All trials use `throw=False`; failures are counted in `failure_rate`.
+    500). The cells run on `workers` host threads at once (default: one per CPU core, at
+    most 4): XLA's CPU runtime keeps a single call's small kernels on about one core, and the
+    cells are independent, so two threads ran the study's cells ~1.5× faster on a 2-core CPU
+    (results identical: each cell is the same compiled call). All trials use `throw=False`;
+    failures are counted in `failure_rate`.
     """
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()
@@ -207,18 +215,19 @@ def registration_study(
     ).compile()
     compile_seconds = time.perf_counter() - t0
     cells = [(i, j) for i in range(len(pixel_variances)) for j in range(len(point_counts))]
-    iterator = cells
-    if progress:
-        from tqdm.auto import tqdm
 
-        iterator = tqdm(cells, desc="registration study", unit="cell")
-    out: dict[tuple[int, int], TrialMetrics] = {}
-    t0 = time.perf_counter()
-    for i, j in iterator:
+    def run_cell(cell: tuple[int, int]) -> TrialMetrics:
+        i, j = cell
         res = compiled(
             keys[i, j], jnp.asarray(point_counts[j]), jnp.asarray(pixel_variances[i], float)
         )
-        out[i, j] = jax.tree.map(np.asarray, res)
+        return jax.tree.map(np.asarray, res)
+
+    t0 = time.perf_counter()
+    out = dict(
+        zip(cells, run_concurrently(run_cell, cells, workers=workers, progress=progress,
+                                    desc="registration study", unit="cell"))
+    )  # fmt: skip
     run_seconds = time.perf_counter() - t0
     return _aggregate(
         out, methods, point_counts, pixel_variances, num_trials, compile_seconds, run_seconds
