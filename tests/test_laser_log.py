@@ -5,6 +5,7 @@ import bz2
 import gzip
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -149,6 +150,20 @@ def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
     m = (float(fine.mean[2]) - float(mu[2])) / prev.bearing_step
     assert abs(m - round(m)) > 1e-3
 
+    # passes after the first are one traced loop: the refined θ is differentiable in κ
+    # through it (against central differences)
+    def refined_theta(kappa):
+        params = MatchParameters(**{**base, "kappa": kappa}, refinement_passes=3,
+                                 refinement_shape=LatticeShape(3, 3, 1, 3))  # fmt: skip
+        return scan_match(cur, prev, mu, cov, params=params, **kw).mean[2]
+
+    k0, h = 1.0, 1e-5
+    grad = float(jax.grad(refined_theta)(jnp.asarray(k0)))
+    shifted = [float(refined_theta(jnp.asarray(k0 + dk))) for dk in (h, -h)]
+    fd = (shifted[0] - shifted[1]) / (2 * h)
+    assert np.isfinite(grad) and abs(fd) > 1e-9
+    np.testing.assert_allclose(grad, fd, rtol=1e-4)
+
 
 def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
     log = io.read_carmen(_write(tmp_path / "x.clf", intel_lines[:300]))
@@ -170,8 +185,9 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     """The CLI end to end on the first ~6 minutes of the Intel log (TUM out, one line per
     scan); the ~200 relations inside the excerpt: the estimate's rotational error is a fraction
     of odometry's, and on the relations longer than 5 s — where odometry drift shows — so is
-    its translational error. Over all of them it stays within 10 % of odometry (measured 16.1
-    vs 15.3 mm): on the short relations it is worse (15.6 vs 12.8 mm; see the README)."""
+    its translational error. Over all of them it stays within 10 % of odometry (measured 14.8
+    vs 15.3 mm; 16.1 with session 11's single refinement pass): on the short relations it is
+    worse (14.4 vs 12.8 mm; see the README)."""
     lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
     src = _write(tmp_path / "intel_head.clf", lines)
     out = tmp_path / "out"
@@ -194,12 +210,12 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     e_odo = trajectory.relation_errors(trajectory.Trajectory.from_se2(log.laser_poses, ts), rel)
     assert float(e_est.rotation.mean) < 0.5 * float(e_odo.rotation.mean)
     # over all ~200 (mostly short) relations: not a win, a bound on a known deficit — on the
-    # relations of ≤ 5 s the estimate is worse than odometry (measured 15.6 vs 12.8 mm)
+    # relations of ≤ 5 s the estimate is worse than odometry (measured 14.4 vs 12.8 mm)
     assert float(e_est.translation.mean) < 1.1 * float(e_odo.translation.mean)
     longer = np.asarray(e_est.matched & ~e_est.local)
     assert longer.sum() >= 5
     t_est, t_odo = np.asarray(e_est.translation_errors), np.asarray(e_odo.translation_errors)
-    assert t_est[longer].mean() < 0.5 * t_odo[longer].mean()  # measured 33 vs 96 mm
+    assert t_est[longer].mean() < 0.5 * t_odo[longer].mean()  # measured 26 vs 96 mm
 
 
 def _lines_until(path, num_scans):

@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
                         "keyframe (e.g. 0.2,10); default every scan")  # fmt: skip
+    p.add_argument("--refinement", type=str, default=None, metavar="PASSES,PHASES",
+                   help="refinement passes of a 3 x 3 x PHASES lattice per match (default 4,5, "
+                        "chosen by numerical convergence; 1,2 is ~3x faster, coarser)")  # fmt: skip
     p.add_argument("--scans", type=int, default=None, help="only the first N scans")
     p.add_argument("--chunk", type=int, default=1024, help="scans per compiled chunk")
     p.add_argument("--x64", action="store_true", help="float64 (default: JAX's, float32)")
@@ -37,7 +40,7 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from .. import data, io, trajectory
-    from ..pipelines import laser_odometry, write_trajectory_png
+    from ..pipelines import laser_match_parameters, laser_odometry, write_trajectory_png
 
     log_path, rel_path = args.log, args.relations
     if log_path is None:
@@ -54,7 +57,11 @@ def run(args: argparse.Namespace) -> dict:
     if args.keyframes:
         dist, deg = (float(v) for v in args.keyframes.split(","))
         keyframes = (dist, np.radians(deg))
-    res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk,
+    params = None
+    if args.refinement:
+        passes, phases = (int(v) for v in args.refinement.split(","))
+        params = laser_match_parameters(passes, phases)
+    res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
                          keyframes=keyframes, progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "

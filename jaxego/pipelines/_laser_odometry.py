@@ -15,9 +15,13 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
 - *κ, χ² level, lattice* — jaxego's calibrated matcher rule (`kappa_rule="likelihood"`,
   κ = 1, cell variance, χ²(0.99) clip, `n_sigma` = 3, from the simulation study), two sub-bin
   θ phases (the laser's 1° bins are coarser than its orientation accuracy), and the window
-  k = 1 for throughput (k + 1 = 2 matches per scan); one refinement pass of 3 × 3 × 2 cells
+  k = 1 for throughput (k + 1 = 2 matches per scan); four refinement passes of 3 × 3 × 5 cells
   (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
-  lattice cells.
+  lattice cells. Their number and θ resolution are set by numerical convergence
+  (`benchmarks/study_laser_refinement.py`, on the log's own scan pairs): the cheapest setting
+  whose estimates agree with a much finer refinement to within the matcher's own standard
+  deviation. (Until session 11, one pass of 3 × 3 × 2: its θ quantisation, ~7.6 σ_θ RMS,
+  accumulated along the log as a heading random walk.)
 """
 
 import dataclasses
@@ -40,7 +44,10 @@ from ..sensors._models import _as_float
 #: metres → the matcher's millimetres
 MM = 1000.0
 LASER_SIGMA_MM = 10.0
-REFINEMENT_PASSES = 1
+#: refinement of each match: passes of a 3 × 3 × P lattice, chosen by numerical convergence
+#: on the log's own scan pairs (`benchmarks/study_laser_refinement.py`)
+REFINEMENT_PASSES = 4
+REFINEMENT_THETA_PHASES = 5
 
 
 class OdometryNoise(eqx.Module):
@@ -66,11 +73,20 @@ class OdometryNoise(eqx.Module):
         return jax.vmap(jnp.diag)(jnp.stack([v_xy, v_xy, v_t], axis=-1)).astype(inc.dtype)
 
 
-def laser_match_parameters() -> MatchParameters:
-    """The matcher parameters of the laser pipeline (see the module docstring)."""
+def laser_match_parameters(
+    refinement_passes: int = REFINEMENT_PASSES,
+    refinement_theta_phases: int = REFINEMENT_THETA_PHASES,
+) -> MatchParameters:
+    """The matcher parameters of the laser pipeline (see the module docstring).
+
+    `refinement_passes` passes of a 3 × 3 × `refinement_theta_phases` lattice (0: none); fewer
+    passes are faster (1 pass of 3 × 3 × 2, the setting until session 11, runs the Intel log
+    ~3× faster) but quantise each match's estimate.
+    """
+    refine = LatticeShape(3, 3, 1, refinement_theta_phases) if refinement_passes else None
     return MatchParameters(kappa=1.0, kappa_rule="likelihood", cell_variance=True,
-                           n_sigma=3.0, spacing=20.0, refinement_passes=REFINEMENT_PASSES,
-                           refinement_shape=LatticeShape(3, 3, 1, 2))  # fmt: skip
+                           n_sigma=3.0, spacing=20.0, refinement_passes=refinement_passes,
+                           refinement_shape=refine)  # fmt: skip
 
 
 def _features(inc):

@@ -414,19 +414,26 @@ def scan_match(
         first_code = sol.result
         refine = params.refinement_shape
         check_lattice(refine, current.num_bearings, params, jnp.dtype(mean.dtype).itemsize, 1)
-        for _ in range(params.refinement_passes):
+
+        def refine_pass(sol):
             ok = sol.result == RESULTS.successful
             nxt = _one_pass(current, previous, sol.mean, sol.covariance, sol.result, refine,
                             theta_scaled=True, **one)  # fmt: skip
             good = ok & (nxt.result == RESULTS.successful)
             pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
-            sol = eqx.tree_at(
+            return eqx.tree_at(
                 lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings),
                 nxt,
                 (pick(nxt.mean, sol.mean), pick(nxt.covariance, sol.covariance),
                  pick(nxt.best_pose, sol.best_pose),
                  pick(nxt.num_valid_bearings, sol.num_valid_bearings)),
             )  # fmt: skip
+
+        # the first pass changes the lattice shape; the others are one traced loop body, so
+        # more passes cost run time but no compile time
+        sol = refine_pass(sol)
+        if params.refinement_passes > 1:
+            sol = jax.lax.fori_loop(1, params.refinement_passes, lambda _, r: refine_pass(r), sol)
         # a failed refinement keeps the previous pass's estimate; the code is the paper pass's
         sol = eqx.tree_at(lambda r: r.result, sol, first_code)
     if throw:

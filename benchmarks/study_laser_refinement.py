@@ -1,0 +1,158 @@
+r"""Choosing the laser pipeline's refinement lattice by numerical convergence (no relations).
+
+Usage: python benchmarks/study_laser_refinement.py [--pairs 512] [--log PATH]
+
+The matcher's estimate is a response-weighted mean over a lattice: a quadrature of the
+continuous response. A refinement pass (`MatchParameters.refinement_passes`) re-centres a
+3 × 3 × P lattice on the previous pass's mean, with its P orientations spread over ±n_σ σ_θ
+of the previous pass's covariance, so the θ step is h = 2 n_σ σ_θ / P. When h is wider than
+the response, the weighted mean snaps to the nearest candidate: a quantisation error that is
+not in the data but in the arithmetic, and that a chain of 13,631 matches accumulates as a
+heading random walk.
+
+The rule: on scan pairs of the log itself (consecutive moving scans, the pipeline's prior:
+odometry with its calibrated noise, the pipeline's lattice), compare each candidate setting
+(passes, P) with a converged reference (8 passes, P = 7) and take the cheapest candidate whose
+RMS deviation from it is at most `--tolerance` (1.0) of the reference's own median standard
+deviation, in θ and in x-y: the discretisation error is then no larger than the precision the
+matcher itself states. (A tighter tolerance cannot be met: the reference and a finer one,
+10 passes with P = 9, differ by ~0.6 σ_θ — below about one σ the response is not smooth
+enough for the lattice quadrature to converge further.) Only the log's scans and odometry are
+used — never the evaluation relations.
+
+Measured (session 12, Intel log, 512 pairs, float32; reference median σ_θ 0.0181°, σ_xy
+1.41 mm; finer vs reference 0.641 σ_θ, 0.349 σ_xy; ms/pair of a vmapped batch of 64):
+
+| passes | θ phases | RMS Δθ / σ_θ | RMS Δxy / σ_xy | ms/pair |
+|---|---|---|---|---|
+| 0 | – | 8.839 | 3.825 | 8.46 |
+| 1 | 2 (session 5–11 default) | 7.589 | 2.955 | 9.68 |
+| 1 | 3 | 5.827 | 2.698 | 10.36 |
+| 1 | 5 | 4.119 | 2.538 | 11.94 |
+| 2 | 3 | 3.525 | 1.867 | 12.84 |
+| 3 | 3 | 2.318 | 1.378 | 14.70 |
+| 2 | 5 | 2.079 | 1.639 | 15.15 |
+| 3 | 5 | 1.251 | 1.003 | 19.66 |
+| **4** | **5** | **0.852** | **0.567** | **22.56** |
+| 5 | 5 | 0.734 | 0.428 | 26.50 |
+| 4 | 7 | 1.108 | 0.509 | 26.95 |
+
+The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
+"""
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxego import data, io
+from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, plan_laser_lattice
+from jaxego.pipelines._laser_odometry import LASER_SIGMA_MM, MM
+from jaxego.scan_matching import LatticeShape, scan_match
+from jaxego.sensors import LaserSensor, RangeProfile
+
+#: (refinement passes, θ phases of the refinement lattice), cheapest first (cost ∝ passes · P)
+CANDIDATES = ((0, 0), (1, 2), (1, 3), (1, 5), (2, 3), (3, 3), (2, 5), (3, 5), (4, 5), (5, 5),
+              (4, 7))
+REFERENCE = (8, 7)
+FINER = (10, 9)
+
+
+def match_pairs(log, idx, cov, shape, passes, phases):
+    """Means `(N, 3)`, covariances `(N, 3, 3)` and codes of scans `idx` against `idx - 1`."""
+    sensor = LaserSensor(LASER_SIGMA_MM)
+    params = laser_match_parameters()
+    refine = LatticeShape(3, 3, 1, phases) if passes else None
+    params = dataclasses.replace(params, refinement_passes=passes, refinement_shape=refine)
+    prof = log.profiles(scale=MM)
+    inc = jnp.asarray(log.odometry(scale=MM), prof.values.dtype)
+    grid = (log.bearing_min, log.bearing_step)
+
+    @jax.jit
+    @jax.vmap
+    def one(j, c):
+        res = scan_match(RangeProfile(prof.values[j], prof.valid[j], *grid),
+                         RangeProfile(prof.values[j - 1], prof.valid[j - 1], *grid),
+                         inc[j], c, sensor=sensor, lattice_shape=shape, params=params,
+                         throw=False)  # fmt: skip
+        return res.mean, res.covariance, res.result._value
+
+    jax.block_until_ready(one(idx[:2], cov[:2]))  # compile on a small batch first
+    t0 = time.perf_counter()
+    out = [one(idx[lo : lo + 64], cov[lo : lo + 64]) for lo in range(0, len(idx), 64)]
+    out = [np.concatenate([np.asarray(o[i]) for o in out]) for i in range(3)]
+    return (*out, (time.perf_counter() - t0) / len(idx))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pairs", type=int, default=512)
+    ap.add_argument("--tolerance", type=float, default=1.0)
+    ap.add_argument("--candidates", default=None, metavar="P,K;P,K",
+                    help="settings to compare, e.g. '2,7;2,9' (default: CANDIDATES)")
+    ap.add_argument("--main-phases", type=int, default=2,
+                    help="sub-bin θ phases of the first (paper) lattice pass (pipeline: 2)")
+    ap.add_argument("--no-finer", action="store_true", help="skip the finer-vs-reference check")
+    ap.add_argument("--log", default=None, help="a CARMEN log (default: the vendored Intel log)")
+    args = ap.parse_args()
+    log = io.read_carmen(args.log or data.intel_log())
+    noise = calibrate_odometry_noise(log)
+    inc = log.odometry(scale=MM)
+    cov_all = np.asarray(noise.covariance(jnp.asarray(inc)))
+    shape = plan_laser_lattice(cov_all, bearing_step=log.bearing_step,
+                               params=laser_match_parameters(),
+                               theta_phases=args.main_phases)  # fmt: skip
+    d = np.hypot(inc[:, 0], inc[:, 1])
+    moving = np.nonzero((np.arange(len(d)) > 0) & ((d > 1.0) | (np.abs(inc[:, 2]) > 1e-3)))[0]
+    rng = np.random.default_rng(1)  # not the noise calibration's pairs (seed 0)
+    idx = np.sort(rng.choice(moving, size=min(args.pairs, len(moving)), replace=False))
+    pad = -len(idx) % 64
+    idx = np.r_[idx, np.full(pad, idx[-1])]
+    cov = jnp.asarray(2.0 * cov_all[idx], log.profiles().values.dtype)  # the window's prior
+    n = len(idx) - pad
+    print(f"{n} pairs, lattice {shape}, tolerance {args.tolerance} σ")
+
+    def run(setting):
+        mean, c, code, sec = match_pairs(log, jnp.asarray(idx), cov, shape, *setting)
+        return mean[:n], c[:n], code[:n], sec
+
+    ref_mean, ref_cov, ref_code, ref_sec = run(REFERENCE)
+    sig_t = np.median(np.sqrt(ref_cov[:, 2, 2]))
+    sig_xy = np.median(np.sqrt(0.5 * (ref_cov[:, 0, 0] + ref_cov[:, 1, 1])))
+    print(f"reference {REFERENCE}: median σ_θ {np.degrees(sig_t):.4f}°, σ_xy {sig_xy:.2f} mm, "
+          f"{1e3 * ref_sec:.2f} ms/pair")  # fmt: skip
+
+    def deviation(mean, code):
+        ok = (code == 0) & (ref_code == 0)
+        dt = np.angle(np.exp(1j * (mean[ok, 2] - ref_mean[ok, 2])))
+        dxy = mean[ok, :2] - ref_mean[ok, :2]
+        rms_t = np.sqrt(np.mean(dt**2)) / sig_t
+        rms_xy = np.sqrt(np.mean(np.sum(dxy**2, -1) / 2)) / sig_xy
+        return rms_t, rms_xy
+
+    if not args.no_finer:
+        f_mean, _, f_code, _ = run(FINER)
+        rt, rxy = deviation(f_mean, f_code)
+        print(f"finer {FINER} vs reference: RMS Δθ {rt:.3f} σ_θ, Δxy {rxy:.3f} σ_xy")
+    candidates = CANDIDATES
+    if args.candidates:
+        candidates = [tuple(int(v) for v in c.split(",")) for c in args.candidates.split(";")]
+    print("| passes | θ phases | RMS Δθ / σ_θ | RMS Δxy / σ_xy | ms/pair | within tolerance |")
+    print("|---|---|---|---|---|---|")
+    chosen = None
+    for setting in candidates:
+        mean, _, code, sec = run(setting)
+        rt, rxy = deviation(mean, code)
+        ok = rt <= args.tolerance and rxy <= args.tolerance
+        if ok and chosen is None:
+            chosen = setting
+        print(f"| {setting[0]} | {setting[1] or '–'} | {rt:.3f} | {rxy:.3f} | {1e3 * sec:.2f} | "
+              f"{'yes' if ok else 'no'} |")  # fmt: skip
+    print(f"rule's choice (cheapest within tolerance, in the order above): {chosen}")
+
+
+if __name__ == "__main__":
+    main()
