@@ -37,7 +37,15 @@ Measured (session 12, Intel log, 512 pairs, float32; reference median σ_θ 0.01
 | 5 | 5 | 0.734 | 0.428 | 26.50 |
 | 4 | 7 | 1.108 | 0.509 | 26.95 |
 
-The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
+The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12. Also
+compared (`--no-finer --candidates …`, same reference): 2 × 3 × 3 × 7 2.016 / 1.553, 2 × 9 phases
+2.014 / 1.640, 3 × 7 phases 1.402 / 0.901, 4 × 3 phases 1.618 / 0.861, 5 × 3 phases 1.106 /
+0.658, 6 × 3 phases 0.865 / 0.572 (within tolerance, more views than 4 × 5 and slower in a
+single-call timing: 3.6 vs 3.2 ms a match), 4 × 4 phases 1.261 / 0.639; a narrower refinement
+extent (n_σ 1.5 or 2 instead of 3, tried in a scratch build) converged *worse* (1.7–3.0 σ_θ
+with 2–3 passes): it cuts the response off. The main pass with one θ phase instead of two
+and 4 × 5 refinement: 0.840 / 0.566, no faster in single-call timing. Re-running the 4 × 5 row
+gave 0.884 / 0.572 (float32 batch results vary in the last bits between compilations).
 """
 
 import argparse
@@ -91,8 +99,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=512)
     ap.add_argument("--tolerance", type=float, default=1.0)
-    ap.add_argument("--candidates", default=None, metavar="P,K;P,K",
-                    help="settings to compare, e.g. '2,7;2,9' (default: CANDIDATES)")
+    ap.add_argument("--candidates", default=None, metavar="N,P;N,P",
+                    help="settings (passes, θ phases) to compare, e.g. '2,7;6,3' "
+                         "(default: CANDIDATES)")  # fmt: skip
     ap.add_argument("--main-phases", type=int, default=2,
                     help="sub-bin θ phases of the first (paper) lattice pass (pipeline: 2)")
     ap.add_argument("--no-finer", action="store_true", help="skip the finer-vs-reference check")
