@@ -4,6 +4,7 @@ sub-bin θ / refinement in the matcher, chunked runs, and the laser-odometry CLI
 import bz2
 import gzip
 import itertools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -178,6 +179,24 @@ def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
     chunks = run_egomotion(prof, inc, cov, chunk_size=16, **kw)  # 39 steps: 16 + 16 + 7 (padded)
     np.testing.assert_allclose(chunks.poses, whole.poses, atol=1e-9)
     np.testing.assert_array_equal(chunks.match_results, whole.match_results)
+
+
+def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
+    """`--refinement PASSES,PHASES` sets the matcher's refinement (the summary records it; the
+    default is the pipeline's 4 × 5) and a malformed value is an argparse error. A log too
+    short or too still to calibrate the odometry noise runs with the default noise model."""
+    src = _write(tmp_path / "x.clf", intel_lines[:400])
+    out = tmp_path / "out"
+    args = ["laser-odometry", str(src), "--scans", "30", "--out", str(out), "--no-progress"]
+    # the excerpt's first 30 scans stand still: no noise calibration, a warning, defaults
+    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+        assert main(args + ["--refinement", "1,2"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["refinement"] == [1, 2] and summary["scans"] == 30
+    assert np.loadtxt(out / "trajectory.txt").shape == (30, 8)
+    for bad in ("4", "4,x", "-1,5"):
+        with pytest.raises(SystemExit):
+            main(args + ["--refinement", bad])
 
 
 @pytest.mark.slow

@@ -12,6 +12,19 @@ from pathlib import Path
 METHODS = ("proposed", "without_kalman", "without_uncertainty")
 
 
+def refinement_setting(text: str) -> tuple[int, int]:
+    """`"PASSES,PHASES"` → `(passes, phases)` for `laser_match_parameters` (argparse type)."""
+    try:
+        passes, phases = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected PASSES,PHASES (two integers, e.g. 4,5), got {text!r}"
+        ) from None
+    if passes < 0 or phases < 1:
+        raise argparse.ArgumentTypeError(f"need PASSES >= 0 and PHASES >= 1, got {text!r}")
+    return passes, phases
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", type=Path, default=None,
                    help="CARMEN log (.clf/.log, .gz/.bz2); default: the Intel log")  # fmt: skip
@@ -22,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
                         "keyframe (e.g. 0.2,10); default every scan")  # fmt: skip
-    p.add_argument("--refinement", type=str, default=None, metavar="PASSES,PHASES",
+    p.add_argument("--refinement", type=refinement_setting, default=None, metavar="PASSES,PHASES",
                    help="refinement passes of a 3 x 3 x PHASES lattice per match (default 4,5, "
                         "chosen by numerical convergence; 1,2 is ~3x faster, coarser)")  # fmt: skip
     p.add_argument("--scans", type=int, default=None, help="only the first N scans")
@@ -57,10 +70,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.keyframes:
         dist, deg = (float(v) for v in args.keyframes.split(","))
         keyframes = (dist, np.radians(deg))
-    params = None
-    if args.refinement:
-        passes, phases = (int(v) for v in args.refinement.split(","))
-        params = laser_match_parameters(passes, phases)
+    params = laser_match_parameters(*(args.refinement or ()))
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
                          keyframes=keyframes, progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
@@ -74,8 +84,10 @@ def run(args: argparse.Namespace) -> dict:
     png = out / "trajectory.png"
     write_trajectory_png(png, res, title=f"{Path(log_path).name}: {args.method}")
     print(f"wrote {output} and {out / 'trajectory.png'}")
+    refine = params.refinement_shape
     summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
                "seconds": res.seconds,
+               "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip
     if rel_path is not None:
         rel = io.read_relations(rel_path)

@@ -26,6 +26,7 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 
 import equinox as eqx
@@ -115,6 +116,12 @@ def _irls(features, r2, minimum, iters=30):
     return coef, keep
 
 
+def _default_noise(reason: str) -> OdometryNoise:
+    warnings.warn(f"odometry noise not calibrated ({reason}); using OdometryNoise() defaults",
+                  stacklevel=3)  # fmt: skip
+    return OdometryNoise()
+
+
 def calibrate_odometry_noise(
     log: CarmenLog,
     *,
@@ -122,12 +129,16 @@ def calibrate_odometry_noise(
     params: MatchParameters | None = None,
     num_pairs: int = 300,
     seed: int = 0,
+    min_pairs: int = 30,
 ) -> OdometryNoise:
     """Fit `OdometryNoise` to matches of consecutive scan pairs of the log itself.
 
     A random subset of `num_pairs` consecutive pairs (that moved or turned) is matched with a
     broad prior ($\\sigma_{xy} = 0.2 d + 30$ mm, $\\sigma_\\theta = 0.2|\\Delta\\theta| +
-    2°$); the fit is by `_irls` on the squared residuals of odometry against the matches.
+    2°$); the fit is by `_irls` on the squared residuals of odometry against the matches. A log
+    with fewer than `min_pairs` moving pairs (or successful matches) — a short excerpt, a
+    robot standing still — cannot be fitted: it gets the default `OdometryNoise()`, with a
+    warning.
     """
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
@@ -137,6 +148,8 @@ def calibrate_odometry_noise(
     inc = log.odometry(scale=MM)
     d = np.hypot(inc[:, 0], inc[:, 1])
     moving = np.nonzero((np.arange(len(d)) > 0) & ((d > 1.0) | (np.abs(inc[:, 2]) > 1e-3)))[0]
+    if len(moving) < min_pairs:
+        return _default_noise(f"only {len(moving)} of {log.num_scans} scans moved")
     rng = np.random.default_rng(seed)
     idx = np.sort(rng.choice(moving, size=min(num_pairs, len(moving)), replace=False))
     broad = OdometryNoise(0.2, 30.0, 0.2, 0.0, np.radians(2.0))
@@ -170,6 +183,8 @@ def calibrate_odometry_noise(
     means = np.concatenate(means)[: len(idx)]
     codes = np.concatenate(codes)[: len(idx)]
     ok = codes == 0
+    if ok.sum() < min_pairs:
+        return _default_noise(f"only {int(ok.sum())} of {len(idx)} calibration matches succeeded")
     res = np.array(se2_between(jnp.asarray(means[ok]), jnp.asarray(inc[idx][ok])))
     res[:, 2] = np.mod(res[:, 2] + np.pi, 2 * np.pi) - np.pi
     f_xy, f_th = _features(inc[idx][ok])
