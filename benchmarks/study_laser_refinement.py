@@ -69,30 +69,31 @@ REFERENCE = (8, 7)
 FINER = (10, 9)
 
 
-def match_pairs(log, idx, cov, shape, passes, phases):
-    """Means `(N, 3)`, covariances `(N, 3, 3)` and codes of scans `idx` against `idx - 1`."""
+def match_pairs(pairs, grid, shape, passes, phases):
+    """Means `(N, 3)`, covariances `(N, 3, 3)`, codes and seconds per pair of the stacked
+    `pairs = (current values, valid, previous values, valid, prior means, prior covariances)`."""
     sensor = LaserSensor(LASER_SIGMA_MM)
     params = laser_match_parameters()
     refine = LatticeShape(3, 3, 1, phases) if passes else None
     params = dataclasses.replace(params, refinement_passes=passes, refinement_shape=refine)
-    prof = log.profiles(scale=MM)
-    inc = jnp.asarray(log.odometry(scale=MM), prof.values.dtype)
-    grid = (log.bearing_min, log.bearing_step)
 
     @jax.jit
     @jax.vmap
-    def one(j, c):
-        res = scan_match(RangeProfile(prof.values[j], prof.valid[j], *grid),
-                         RangeProfile(prof.values[j - 1], prof.valid[j - 1], *grid),
-                         inc[j], c, sensor=sensor, lattice_shape=shape, params=params,
+    def one(cur_v, cur_ok, prev_v, prev_ok, mu, c):
+        res = scan_match(RangeProfile(cur_v, cur_ok, *grid), RangeProfile(prev_v, prev_ok, *grid),
+                         mu, c, sensor=sensor, lattice_shape=shape, params=params,
                          throw=False)  # fmt: skip
         return res.mean, res.covariance, res.result._value
 
-    jax.block_until_ready(one(idx[:2], cov[:2]))  # compile on a small batch first
+    def batch(lo, hi):
+        return one(*(a[lo:hi] for a in pairs))
+
+    jax.block_until_ready(batch(0, 2))  # compile on a small batch first
     t0 = time.perf_counter()
-    out = [one(idx[lo : lo + 64], cov[lo : lo + 64]) for lo in range(0, len(idx), 64)]
+    num = len(pairs[0])
+    out = [batch(lo, lo + 64) for lo in range(0, num, 64)]
     out = [np.concatenate([np.asarray(o[i]) for o in out]) for i in range(3)]
-    return (*out, (time.perf_counter() - t0) / len(idx))
+    return (*out, (time.perf_counter() - t0) / num)
 
 
 def main():
@@ -120,12 +121,17 @@ def main():
     idx = np.sort(rng.choice(moving, size=min(args.pairs, len(moving)), replace=False))
     pad = -len(idx) % 64
     idx = np.r_[idx, np.full(pad, idx[-1])]
-    cov = jnp.asarray(2.0 * cov_all[idx], log.profiles().values.dtype)  # the window's prior
+    prof = log.profiles(scale=MM)
+    dtype = prof.values.dtype
+    pairs = (prof.values[idx], prof.valid[idx], prof.values[idx - 1], prof.valid[idx - 1],
+             jnp.asarray(inc[idx], dtype),
+             jnp.asarray(2.0 * cov_all[idx], dtype))  # the window's prior  # fmt: skip
+    grid = (log.bearing_min, log.bearing_step)
     n = len(idx) - pad
     print(f"{n} pairs, lattice {shape}, tolerance {args.tolerance} σ")
 
     def run(setting):
-        mean, c, code, sec = match_pairs(log, jnp.asarray(idx), cov, shape, *setting)
+        mean, c, code, sec = match_pairs(pairs, grid, shape, *setting)
         return mean[:n], c[:n], code[:n], sec
 
     ref_mean, ref_cov, ref_code, ref_sec = run(REFERENCE)

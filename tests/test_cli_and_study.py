@@ -63,6 +63,8 @@ def test_trials_in_chunks_equal_one_vmap():
     assert len(set(np.asarray(whole["steps"]).tolist())) > 1  # the lanes do differ
     with pytest.raises(ValueError, match="batch_size"):
         registration_study(jr.PRNGKey(2), num_trials=5, batch_size=0, progress=False)
+    with pytest.raises(ValueError, match="workers"):
+        registration_study(jr.PRNGKey(2), num_trials=5, workers=0, progress=False)
 
 
 def test_cells_on_threads_equal_serial_cells():

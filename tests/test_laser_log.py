@@ -182,9 +182,9 @@ def test_chunked_run_equals_one_scan(intel_lines, tmp_path):
 
 
 def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
-    """`--refinement PASSES,PHASES` sets the matcher's refinement (the summary records it; the
-    default is the pipeline's 4 × 5) and a malformed value is an argparse error. A log too
-    short or too still to calibrate the odometry noise runs with the default noise model."""
+    """`--refinement PASSES,PHASES` sets the matcher's refinement (the summary records it) and
+    a malformed value is an argparse error. A log too short or too still to calibrate the
+    odometry noise runs with the default noise model."""
     src = _write(tmp_path / "x.clf", intel_lines[:400])
     out = tmp_path / "out"
     args = ["laser-odometry", str(src), "--scans", "30", "--out", str(out), "--no-progress"]

@@ -207,6 +207,8 @@ def registration_study(
     )
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if workers is not None and workers < 1:  # checked here, not after the ~30 s compile
+        raise ValueError(f"workers must be >= 1, got {workers}")
     batched = jax.jit(functools.partial(map_trials, trial, batch_size=min(batch_size, num_trials)))
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
     t0 = time.perf_counter()
