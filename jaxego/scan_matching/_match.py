@@ -230,11 +230,10 @@ def diff_sums(
         )
 
     def one_position(pos):
-        outs = [one_view(pos, theta_centre + phase_offsets[p])
-                for p in range(phase_offsets.shape[0])]  # fmt: skip
-        sums = jnp.stack([o[0] for o in outs], axis=-1).reshape(-1)
-        counts = jnp.stack([o[1] for o in outs], axis=-1).reshape(-1)
-        return sums, counts
+        # the phases' views as one batch (vmap), not one set of kernels each: a refinement
+        # pass (1 shift, 5 phases) ran ~1.4× slower per match as a Python loop
+        sums, counts = jax.vmap(lambda ph: one_view(pos, theta_centre + ph))(phase_offsets)
+        return sums.T.reshape(-1), counts.T.reshape(-1)
 
     return jax.lax.map(one_position, positions, batch_size=chunk_size)
 

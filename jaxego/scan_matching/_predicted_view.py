@@ -18,9 +18,10 @@ bin $b = \mathrm{round}((\alpha_j - \phi_{min})/\Delta\phi)$ of the same bearing
    Everything is a scatter, a gather or a static shift: O(M) per candidate.
 3. **Variance.** The predicted measurement $\hat D_b = D(\hat\rho_b)$ is a function of (at
    most) the two previous measurements it was built from; its variance is
-   $\sum_k (\partial\hat D_b/\partial D_k)^2 \sigma^2_{D_k}$, the derivatives taken with
-   `jax.linearize` (first-order error propagation, paper A eq. 6 and below). Optionally
-   the spread of the prediction over the candidate's lattice cell is added the same way.
+   $\sum_k (\partial\hat D_b/\partial D_k)^2 \sigma^2_{D_k}$, the derivatives in closed
+   form (first-order error propagation, paper A eq. 6 and below; tested against central
+   differences). Optionally the spread of the prediction over the candidate's lattice cell
+   is added the same way.
 
 The view depends on $(x, y)$ only; the scan matcher realises each θ candidate
 $\theta_c + m\Delta\phi$ as a shift of the bin index by $m$.
@@ -29,6 +30,7 @@ $\theta_c + m\Delta\phi$ as a shift of the bin index by $m$.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
@@ -50,29 +52,6 @@ class PredictedView(eqx.Module):
     variance: Float[Array, "num_bearings"]
     valid: Bool[Array, "num_bearings"]
     interpolated: Bool[Array, "num_bearings"]
-
-
-def _cross(a: Float[Array, "... 2"], b: Float[Array, "... 2"]) -> Float[Array, "..."]:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _ray_segment_range(ux, uy, px, py, qx, qy):
-    r"""Range $\rho$ where the unit ray $\rho u$ meets segment $p + s(q - p)$, $s \in [0, 1]$.
-
-    $\rho = (p \times e)/(u \times e)$, $s = (p \times u)/(u \times e)$ with $e = q - p$.
-    Coordinates are separate arrays (structure of arrays vectorises far better on CPU than
-    trailing axes of size 2). Returns the range (1 where there is no hit) and the hit mask.
-    """
-    ex, ey = qx - px, qy - py
-    den = ux * ey - uy * ex
-    scale = jnp.abs(ex) + jnp.abs(ey) + jnp.abs(px) + jnp.abs(py)
-    ok = jnp.abs(den) > 1e-9 * scale
-    den_safe = jnp.where(ok, den, 1.0)
-    rho = (px * ey - py * ex) / den_safe
-    s = (px * uy - py * ux) / den_safe
-    tol = 1e-9
-    hit = ok & (s >= -tol) & (s <= 1 + tol) & (rho > 0)
-    return jnp.where(hit, rho, 1.0), hit
 
 
 _NONE_BELOW, _NONE_ABOVE = -(2**30), 2**30  # sentinels of `_nearest_filled`
@@ -199,8 +178,10 @@ def predicted_view(
     valid = previous.valid
     d_prev = jnp.where(valid, previous.values, 1.0)
     r = previous.ranges(sensor)
-    phi = previous.bearings
-    cos, sin = jnp.cos(phi), jnp.sin(phi)
+    # the grid's directions are host constants: computed in the kernel, XLA fuses the
+    # cosine of an iota into every consumer and re-evaluates it there per element
+    phi = phi_min + np.arange(m) * step
+    cos, sin = jnp.asarray(np.cos(phi), dtype), jnp.asarray(np.sin(phi), dtype)
     # which consecutive previous points are one surface (independent of the candidate)
     r_ng = jax.lax.stop_gradient(r)
     px_ng, py_ng = r_ng * cos, r_ng * sin
@@ -228,7 +209,6 @@ def predicted_view(
     in_grid = seen & (bins < m)
     bins = jnp.where(in_grid, bins, m)  # bin m is a dump slot
     index = jnp.arange(m, dtype=jnp.int32)
-    b_f = jnp.arange(m).astype(dtype)
 
     def offset(d):  # signed offset in bins, wrapped to [-m/2, m/2) on a circle
         if circular:
@@ -275,45 +255,64 @@ def predicted_view(
     at_p, at_q = source_table[p_idx], source_table[q_idx]
     cp, sp, d_p, r_p_ng = at_p[:, 0], at_p[:, 1], at_p[:, 2], at_p[:, 3]
     cq, sq, d_q, r_q_ng = at_q[:, 0], at_q[:, 1], at_q[:, 2], at_q[:, 3]
-    gap = jax.lax.stop_gradient(jnp.hypot(r_q_ng * cq - r_p_ng * cp, r_q_ng * sq - r_p_ng * sp))
+    # a plain root, not `hypot` (whose overflow-safe scaling costs ~4 % of a view): the
+    # squared distance of two readings is far inside the float range
+    gap_x, gap_y = r_q_ng * cq - r_p_ng * cp, r_q_ng * sq - r_p_ng * sp
+    gap = jax.lax.stop_gradient(jnp.sqrt(gap_x * gap_x + gap_y * gap_y))
     hole_threshold = max_gap + gap_ratio * jnp.maximum(r_p_ng, r_q_ng)
     hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
     pair_ok = jnp.where(filled, w_straddles, hole_ok)
 
-    def predict(d_p, d_q, pos, th):
-        # measurement predicted in each bin, as a function of the two source measurements
-        # and of the candidate pose (the bin assignment above is held fixed)
-        ray_dir = phi_min + b_f * step + th
-        ux, uy = jnp.cos(ray_dir), jnp.sin(ray_dir)
-        r_p, r_q = sensor.measurement_to_range(d_p), sensor.measurement_to_range(d_q)
-        px, py = r_p * cp - pos[0], r_p * sp - pos[1]
-        qx, qy = r_q * cq - pos[0], r_q * sq - pos[1]
-        rho_seg, hit = _ray_segment_range(ux, uy, px, py, qx, qy)
-        use_seg = pair_ok & hit
-        pt_sq = px**2 + py**2
-        pt_ok = filled & (pt_sq > 0)
-        rho_pt = jnp.sqrt(jnp.where(pt_ok, pt_sq, 1.0))
-        rho_hat = jnp.where(use_seg, rho_seg, jnp.where(pt_ok, rho_pt, 1.0))
-        rho_hat = jnp.where(rho_hat > 0, rho_hat, 1.0)
-        return sensor.range_to_measurement(rho_hat), use_seg
+    # bin-centre ray directions of the unrotated grid, host constants (the bins are the
+    # readings' grid); each candidate rotates them by its θ — XLA's CPU cos and sin cost
+    # ~3.5 ns an element, evaluated per bin and candidate ~15 % of a view
+    grid_cos, grid_sin = cos, sin
 
-    ones, zeros = jnp.ones_like(d_p), jnp.zeros_like(d_p)
-    no_pos, no_th = jnp.zeros_like(position), jnp.zeros_like(theta_centre)
-    # one linearisation, several tangents: the bins are independent, so a tangent of ones on
-    # one source gives every bin's partial derivative with respect to that source
-    (values, use_seg), tangent = jax.linearize(predict, d_p, d_q, position, theta_centre)
-    dv_dp, _ = tangent(ones, zeros, no_pos, no_th)
-    dv_dq, _ = tangent(zeros, ones, no_pos, no_th)
+    # the prediction and its partial derivatives in closed form (one fused pass; the same
+    # numbers as `jax.linearize` with five tangents, which XLA evaluated as ~400 operations
+    # a bin). A bin meets the segment p–q (paired sources) or is its point p:
+    #   segment  ρ = (p × e)/(u × e), e = q − p:  ∂ρ/∂r_p = (c_p × q + ρ u × c_p)/(u × e),
+    #            ∂ρ/∂r_q = (p × c_q − ρ u × c_q)/(u × e), ∂ρ/∂(x, y) = (−e_y, e_x)/(u × e),
+    #            ∂ρ/∂θ = ρ (u · e)/(u × e);
+    #   point    ρ = |p|:  ∂ρ/∂r_p = (p · c_p)/ρ, ∂ρ/∂(x, y) = −p/ρ, no θ slope.
+    ones = jnp.ones_like(d_p)
+    cos_th, sin_th = jnp.cos(theta_centre), jnp.sin(theta_centre)
+    ux = grid_cos * cos_th - grid_sin * sin_th
+    uy = grid_sin * cos_th + grid_cos * sin_th
+    r_p, dr_p = jax.jvp(sensor.measurement_to_range, (d_p,), (ones,))
+    r_q, dr_q = jax.jvp(sensor.measurement_to_range, (d_q,), (ones,))
+    px, py = r_p * cp - position[0], r_p * sp - position[1]
+    qx, qy = r_q * cq - position[0], r_q * sq - position[1]
+    ex, ey = qx - px, qy - py
+    den = ux * ey - uy * ex
+    den_ok = jnp.abs(den) > 1e-9 * (jnp.abs(ex) + jnp.abs(ey) + jnp.abs(px) + jnp.abs(py))
+    inv_den = 1.0 / jnp.where(den_ok, den, 1.0)
+    rho_seg = (px * ey - py * ex) * inv_den  # p × e = p × q, without its cancellation
+    s_seg = (px * uy - py * ux) * inv_den
+    tol = 1e-9
+    use_seg = pair_ok & den_ok & (s_seg >= -tol) & (s_seg <= 1 + tol) & (rho_seg > 0)
+    pt_sq = px**2 + py**2
+    pt_ok = filled & (pt_sq > 0)
+    rho_pt = jnp.sqrt(jnp.where(pt_ok, pt_sq, 1.0))
+    use_pt = ~use_seg & pt_ok
+    rho_hat = jnp.where(use_seg, rho_seg, jnp.where(use_pt, rho_pt, 1.0))
+    values, d_meas = jax.jvp(sensor.range_to_measurement, (rho_hat,), (ones,))
+    inv_pt = 1.0 / rho_pt
+    seg_rp = ((cp * qy - sp * qx) + rho_seg * (ux * sp - uy * cp)) * inv_den
+    seg_rq = ((px * sq - py * cq) - rho_seg * (ux * sq - uy * cq)) * inv_den
+    drho_rp = jnp.where(use_seg, seg_rp, jnp.where(use_pt, (px * cp + py * sp) * inv_pt, 0.0))
+    drho_rq = jnp.where(use_seg, seg_rq, 0.0)
+    dv_dp = d_meas * drho_rp * dr_p
+    dv_dq = d_meas * drho_rq * dr_q
     var_p = sensor.measurement_variance(d_p)
     var_q = sensor.measurement_variance(d_q)
     variance = dv_dp**2 * var_p + jnp.where(use_seg, dv_dq**2 * var_q, 0.0)
     if cell_covariance is not None:
         # spread of the prediction over the candidate's lattice cell: g^T C g with
         # g = dD/d(x, y, θ) (the raw-point bins have no θ slope)
-        eye = jnp.eye(2, dtype=dtype)
-        gx, _ = tangent(zeros, zeros, eye[0], no_th)
-        gy, _ = tangent(zeros, zeros, eye[1], no_th)
-        gt, _ = tangent(zeros, zeros, no_pos, jnp.ones_like(theta_centre))
+        gx = d_meas * jnp.where(use_seg, -ey * inv_den, jnp.where(use_pt, -px * inv_pt, 0.0))
+        gy = d_meas * jnp.where(use_seg, ex * inv_den, jnp.where(use_pt, -py * inv_pt, 0.0))
+        gt = d_meas * jnp.where(use_seg, rho_seg * (ux * ex + uy * ey) * inv_den, 0.0)
         c = cell_covariance
         variance = variance + (gx * gx * c[0, 0] + gy * gy * c[1, 1] + gt * gt * c[2, 2]
                                + 2 * (gx * gy * c[0, 1] + gx * gt * c[0, 2] + gy * gt * c[1, 2]))
