@@ -428,11 +428,18 @@ def scan_match(
                  pick(nxt.num_valid_bearings, sol.num_valid_bearings)),
             )  # fmt: skip
 
-        # the first pass changes the lattice shape; the others are one traced loop body, so
-        # more passes cost run time but no compile time
-        sol = refine_pass(sol)
-        if params.refinement_passes > 1:
-            sol = jax.lax.fori_loop(1, params.refinement_passes, lambda _, r: refine_pass(r), sol)
+        # all passes are one traced loop body, so more passes cost run time but no compile
+        # time; the carry has the refinement lattice's shape from the start (its per-cell
+        # arrays are placeholders until the first pass). One pass less to compile than a
+        # separate first pass, and 1.02–1.04× faster a laser step (paired runs)
+        shapes = jax.eval_shape(refine_pass, sol)
+        carry = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        carry = eqx.tree_at(
+            lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings, r.result),
+            carry,
+            (sol.mean, sol.covariance, sol.best_pose, sol.num_valid_bearings, sol.result),
+        )
+        sol = jax.lax.fori_loop(0, params.refinement_passes, lambda _, r: refine_pass(r), carry)
         # a failed refinement keeps the previous pass's estimate; the code is the paper pass's
         sol = eqx.tree_at(lambda r: r.result, sol, first_code)
     if throw:
