@@ -120,6 +120,22 @@ def materialize(tree, *, constant: bool = False):
     return jax.lax.fori_loop(0, trips, body, tree)
 
 
+@jax.custom_jvp
+def materialize_differentiable(tree):
+    """`materialize` for float arrays that keep their gradient.
+
+    The values pass through the one-trip loop; the tangents pass by it unchanged (the loop
+    is an identity), so forward and reverse mode see the identity. Used where one producer
+    feeds several consumers that would each recompute it (a view padded three times).
+    """
+    return materialize(tree, constant=True)
+
+
+@materialize_differentiable.defjvp
+def _materialize_differentiable_jvp(primals, tangents):
+    return materialize_differentiable(primals[0]), tangents[0]
+
+
 def psd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
     """Solve $A x = b$ for symmetric positive-definite $A$ through a Cholesky factor.
 

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from jaxego._numerics import fast_arctan2, materialize, small_matmul, sum_outer
+from jaxego._numerics import (
+    fast_arctan2,
+    materialize,
+    materialize_differentiable,
+    small_matmul,
+    sum_outer,
+)
 from jaxego.registration._closed_form import horn_rotation
 from jaxego.scan_matching._predicted_view import _nearest_filled
 
@@ -64,6 +70,30 @@ def test_materialize_is_the_identity_under_jit_vmap_and_grad():
     assert " while(" in hlo
     empty = jnp.zeros((0,), jnp.int32)  # nothing to probe: still the identity
     assert jax.jit(materialize)(empty).shape == (0,)
+
+
+def test_materialize_differentiable_keeps_values_and_gradients():
+    x = jnp.asarray([0.5, -1.5, 2.0])
+    y = jnp.asarray([[1.0, 2.0], [3.0, -4.0]])
+
+    def f(x, y):
+        a, b = materialize_differentiable((jnp.sin(x), y**2))
+        return jnp.sum(a * x) + jnp.sum(b * y)
+
+    def plain(x, y):
+        return jnp.sum(jnp.sin(x) * x) + jnp.sum(y**3)
+
+    np.testing.assert_array_equal(np.asarray(jax.jit(f)(x, y)), np.asarray(plain(x, y)))
+    for got, want in zip(jax.jit(jax.grad(f, (0, 1)))(x, y), jax.grad(plain, (0, 1))(x, y)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-14)
+    # batched, and forward mode
+    vm = jax.jit(jax.vmap(lambda v: materialize_differentiable(v * 2.0)))(y)
+    np.testing.assert_array_equal(np.asarray(vm), 2.0 * np.asarray(y))
+    _, t = jax.jvp(lambda v: materialize_differentiable(v**2), (x,), (jnp.ones(3),))
+    np.testing.assert_allclose(np.asarray(t), 2.0 * np.asarray(x))
+    # the fusion boundary is there
+    hlo = jax.jit(lambda v: materialize_differentiable(jnp.exp(v))).lower(x).compile().as_text()
+    assert " while(" in hlo
 
 
 def _nearest_filled_reference(filled, circular, h):

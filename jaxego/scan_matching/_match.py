@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
-from .._numerics import is_psd3
+from .._numerics import is_psd3, materialize, materialize_differentiable
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
@@ -216,13 +216,17 @@ def diff_sums(
             cell_covariance=cell_covariance,
             max_hole_bins=params.max_hole_bins,
         )
+        values, variance, valid = view.values, view.variance, view.valid
+        if n_theta > 1:
+            values, variance = materialize_differentiable((values, variance))
+            valid = materialize(valid)
         return shifted_differences(
             current.values,
             cur_var,
             current.valid,
-            view.values,
-            view.variance,
-            view.valid,
+            values,
+            variance,
+            valid,
             n_theta=n_theta,
             circular=current.is_full_circle,
             tau=tau,
