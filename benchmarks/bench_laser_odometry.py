@@ -32,12 +32,14 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--beam-spacing", default="pi/n", choices=["pi/n", "pi/(n-1)"],
                     help="the FLASER beam step: π/n (1° for 180 beams) or π/(n-1) (both ±90°)")
+    ap.add_argument("--refinement", default=None, metavar="PASSES,PHASES",
+                    help="the proposed method's refinement (default: the pipeline's)")
     ap.add_argument("--keyframes", default=None, metavar="M,DEG",
                     help="also run the proposed method with these keyframe thresholds")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
-    from jaxego.pipelines import calibrate_odometry_noise, laser_odometry
+    from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, laser_odometry
 
     log = io.read_carmen(data.intel_log())
     if args.beam_spacing == "pi/(n-1)":
@@ -64,8 +66,12 @@ def main():
     for method, k in runs:
         name = method if k == 1 else f"{method} (k = {k})"
         kw = {}
+        if args.refinement and method.startswith("proposed"):
+            passes, phases = (int(v) for v in args.refinement.split(","))
+            kw["params"] = laser_match_parameters(passes, phases)
+            name = f"{name} (refinement {args.refinement})"
         if method == "proposed+keyframes":
-            method, kw = "proposed", {"keyframes": keyframes}
+            method, kw = "proposed", {**kw, "keyframes": keyframes}
             name = f"proposed (k = {k}, keyframes {args.keyframes})"
         first = laser_odometry(log, noise=noise, method=method, k=k, **kw)
         second = laser_odometry(log, noise=noise, method=method, k=k,

@@ -37,7 +37,10 @@ Measured (session 12, Intel log, 512 pairs, float32; reference median σ_θ 0.01
 | 5 | 5 | 0.734 | 0.428 | 26.50 |
 | 4 | 7 | 1.108 | 0.509 | 26.95 |
 
-The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12. Also
+The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
+Re-run in session 13 on the faster kernel (float32 rounding differs; reference median σ_θ
+0.0179°, finer vs reference 0.686 / 0.348): 4 × 5 0.881 / 0.621 at 9.28 ms/pair (session 12:
+22.56), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice. Also
 compared (`--no-finer --candidates …`, same reference): 2 × 3 × 3 × 7 2.016 / 1.553, 2 × 9 phases
 2.014 / 1.640, 3 × 7 phases 1.402 / 0.901, 4 × 3 phases 1.618 / 0.861, 5 × 3 phases 1.106 /
 0.658, 6 × 3 phases 0.865 / 0.572 (within tolerance, more views than 4 × 5 and slower in a
