@@ -6,6 +6,7 @@ import gzip
 import itertools
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +23,7 @@ from jaxego import (
     trajectory,
 )
 from jaxego.cli import main
-from jaxego.pipelines import OdometryNoise
+from jaxego.pipelines import OdometryNoise, calibrate_odometry_noise
 from jaxego.pipelines._laser_odometry import _features, _irls
 
 
@@ -197,6 +198,23 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     for bad in ("4", "4,x", "-1,5"):
         with pytest.raises(SystemExit):
             main(args + ["--refinement", bad])
+
+
+def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):
+    """A log that moves but whose scans have no returns: every calibration match fails
+    (too few bearings), so the fit has nothing to fit — the default noise and a warning that
+    says why, not a crash."""
+    log = io.read_carmen(_write(tmp_path / "x.clf", intel_lines))
+    inc = log.odometry(scale=1000.0)
+    moving = int(np.sum(np.hypot(inc[1:, 0], inc[1:, 1]) > 1.0))
+    assert moving >= 30  # the excerpt drives: the first fallback (too still) does not apply
+    blind = eqx.tree_at(lambda g: (g.ranges, g.valid), log,
+                        (np.full_like(log.ranges, np.nan), np.zeros_like(log.valid)))  # fmt: skip
+    with pytest.warns(UserWarning, match=r"only 0 of 40 calibration matches succeeded"):
+        noise = calibrate_odometry_noise(blind, num_pairs=40)
+    want = OdometryNoise()
+    for name in ("translation_ratio", "translation_floor", "rotation_ratio", "rotation_floor"):
+        assert float(getattr(noise, name)) == float(getattr(want, name))
 
 
 @pytest.mark.slow
