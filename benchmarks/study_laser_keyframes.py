@@ -15,8 +15,9 @@ relations are not consulted.
 Measured (session 6, float32, 16 runs of 329 scans, k = 5): every scan as keyframe is best
 (9.8 mm; 0.1 m/5°: 10.5, 0.2 m/10°: 11.1, 0.3 m/15°: 18.4, 0.5 m/20°: 27.5 mm), so the rule
 keeps the paper's every-scan window — the simulated matches are unbiased, and fewer window
-steps only lengthen the baselines. (On the Intel log, 0.2 m/10° is far better: see the
-README, where this is reported as a finding, not as a parameter choice.)
+steps only lengthen the baselines. (On the Intel log with session 6's single refinement pass,
+0.2 m/10° was far better, 0.163 vs 0.838 m; with session 13's converged refinement it is
+worse, 0.357 vs 0.232 m, as this study predicts: see the README.)
 """
 
 import argparse
