@@ -40,7 +40,11 @@ Measured (session 12, Intel log, 512 pairs, float32; reference median σ_θ 0.01
 The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
 Re-run in session 13 on the faster kernel (float32 rounding differs; reference median σ_θ
 0.0179°, finer vs reference 0.686 / 0.348): 4 × 5 0.881 / 0.621 at 9.28 ms/pair (session 12:
-22.56), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice. Also
+22.56), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice.
+One θ phase in the first pass instead of two (8–13 % cheaper a laser step), against the usual
+two-phase-seeded reference (`--main-phases 1 --reference-main-phases 2`): 3 × 5 1.328 / 0.788,
+4 × 5 1.104 / 0.571, 5 × 5 0.906 / 0.458 — it needs a fifth pass, which costs more than the
+phase saves, so the first pass keeps two phases. Also
 compared (`--no-finer --candidates …`, same reference): 2 × 3 × 3 × 7 2.016 / 1.553, 2 × 9 phases
 2.014 / 1.640, 3 × 7 phases 1.402 / 0.901, 4 × 3 phases 1.618 / 0.861, 5 × 3 phases 1.106 /
 0.658, 6 × 3 phases 0.865 / 0.572 (within tolerance, more views than 4 × 5 and slower in a
@@ -108,6 +112,9 @@ def main():
                          "(default: CANDIDATES)")  # fmt: skip
     ap.add_argument("--main-phases", type=int, default=2,
                     help="sub-bin θ phases of the first (paper) lattice pass (pipeline: 2)")
+    ap.add_argument("--reference-main-phases", type=int, default=None,
+                    help="θ phases of the reference's first pass (default: --main-phases), to "
+                         "compare candidates seeded differently with one reference")  # fmt: skip
     ap.add_argument("--no-finer", action="store_true", help="skip the finer-vs-reference check")
     ap.add_argument("--log", default=None, help="a CARMEN log (default: the vendored Intel log)")
     args = ap.parse_args()
@@ -133,11 +140,14 @@ def main():
     n = len(idx) - pad
     print(f"{n} pairs, lattice {shape}, tolerance {args.tolerance} σ")
 
-    def run(setting):
-        mean, c, code, sec = match_pairs(pairs, grid, shape, *setting)
+    ref_shape = dataclasses.replace(shape, theta_phases=args.reference_main_phases
+                                    or args.main_phases)  # fmt: skip
+
+    def run(setting, lattice=shape):
+        mean, c, code, sec = match_pairs(pairs, grid, lattice, *setting)
         return mean[:n], c[:n], code[:n], sec
 
-    ref_mean, ref_cov, ref_code, ref_sec = run(REFERENCE)
+    ref_mean, ref_cov, ref_code, ref_sec = run(REFERENCE, ref_shape)
     sig_t = np.median(np.sqrt(ref_cov[:, 2, 2]))
     sig_xy = np.median(np.sqrt(0.5 * (ref_cov[:, 0, 0] + ref_cov[:, 1, 1])))
     print(f"reference {REFERENCE}: median σ_θ {np.degrees(sig_t):.4f}°, σ_xy {sig_xy:.2f} mm, "
@@ -152,7 +162,7 @@ def main():
         return rms_t, rms_xy
 
     if not args.no_finer:
-        f_mean, _, f_code, _ = run(FINER)
+        f_mean, _, f_code, _ = run(FINER, ref_shape)
         rt, rxy = deviation(f_mean, f_code)
         print(f"finer {FINER} vs reference: RMS Δθ {rt:.3f} σ_θ, Δxy {rxy:.3f} σ_xy")
     candidates = CANDIDATES
