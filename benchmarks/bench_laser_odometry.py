@@ -39,7 +39,10 @@ def main():
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
+    from jaxego.cli._laser_odometry import refinement_setting
     from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, laser_odometry
+
+    refinement = None if args.refinement is None else refinement_setting(args.refinement)
 
     log = io.read_carmen(data.intel_log())
     if args.beam_spacing == "pi/(n-1)":
@@ -66,9 +69,8 @@ def main():
     for method, k in runs:
         name = method if k == 1 else f"{method} (k = {k})"
         kw = {}
-        if args.refinement and method.startswith("proposed"):
-            passes, phases = (int(v) for v in args.refinement.split(","))
-            kw["params"] = laser_match_parameters(passes, phases)
+        if refinement and method.startswith("proposed"):
+            kw["params"] = laser_match_parameters(*refinement)
             name = f"{name} (refinement {args.refinement})"
         if method == "proposed+keyframes":
             method, kw = "proposed", {**kw, "keyframes": keyframes}

@@ -215,6 +215,9 @@ def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_line
     want = OdometryNoise()
     for name in ("translation_ratio", "translation_floor", "rotation_ratio", "rotation_floor"):
         assert float(getattr(noise, name)) == float(getattr(want, name))
+    for bad in (dict(min_pairs=0), dict(num_pairs=10, min_pairs=30)):
+        with pytest.raises(ValueError, match="pairs"):
+            calibrate_odometry_noise(blind, **bad)
 
 
 @pytest.mark.slow
@@ -222,9 +225,9 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     """The CLI end to end on the first ~6 minutes of the Intel log (TUM out, one line per
     scan); the ~200 relations inside the excerpt: the estimate's rotational error is a fraction
     of odometry's, and on the relations longer than 5 s — where odometry drift shows — so is
-    its translational error. Over all of them it stays within 10 % of odometry (measured 14.8
-    vs 15.3 mm; 16.1 with session 11's single refinement pass): on the short relations it is
-    worse (14.4 vs 12.8 mm; see the README)."""
+    its translational error. Over all of them it stays within 10 % of odometry (measured in
+    session 12: 14.8 vs 15.3 mm; 16.1 with session 11's single refinement pass): on the short
+    relations it is worse (14.4 vs 12.8 mm; see the README)."""
     lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
     src = _write(tmp_path / "intel_head.clf", lines)
     out = tmp_path / "out"
@@ -247,12 +250,12 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     e_odo = trajectory.relation_errors(trajectory.Trajectory.from_se2(log.laser_poses, ts), rel)
     assert float(e_est.rotation.mean) < 0.5 * float(e_odo.rotation.mean)
     # over all ~200 (mostly short) relations: not a win, a bound on a known deficit — on the
-    # relations of ≤ 5 s the estimate is worse than odometry (measured 14.4 vs 12.8 mm)
+    # relations of ≤ 5 s the estimate is worse than odometry (session 12: 14.4 vs 12.8 mm)
     assert float(e_est.translation.mean) < 1.1 * float(e_odo.translation.mean)
     longer = np.asarray(e_est.matched & ~e_est.local)
     assert longer.sum() >= 5
     t_est, t_odo = np.asarray(e_est.translation_errors), np.asarray(e_odo.translation_errors)
-    assert t_est[longer].mean() < 0.5 * t_odo[longer].mean()  # measured 26 vs 96 mm
+    assert t_est[longer].mean() < 0.5 * t_odo[longer].mean()  # session 12: 26 vs 96 mm
 
 
 def _lines_until(path, num_scans):

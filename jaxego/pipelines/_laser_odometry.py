@@ -140,6 +140,10 @@ def calibrate_odometry_noise(
     robot standing still — cannot be fitted: it gets the default `OdometryNoise()`, with a
     warning.
     """
+    if not (isinstance(min_pairs, int) and min_pairs >= 1):
+        raise ValueError(f"min_pairs must be a positive int, got {min_pairs!r}")
+    if not (isinstance(num_pairs, int) and num_pairs >= min_pairs):
+        raise ValueError(f"num_pairs must be an int >= min_pairs={min_pairs}, got {num_pairs!r}")
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
     # the broad calibration lattice needs more refinement to resolve millimetres

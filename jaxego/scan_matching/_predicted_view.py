@@ -179,8 +179,10 @@ def predicted_view(
     d_prev = jnp.where(valid, previous.values, 1.0)
     r = previous.ranges(sensor)
     # the grid's directions are host constants: computed in the kernel, XLA fuses the
-    # cosine of an iota into every consumer and re-evaluates it there per element
-    phi = phi_min + np.arange(m) * step
+    # cosine of an iota into every consumer and re-evaluates it there per element (XLA's
+    # CPU cos and sin cost ~3.5 ns an element). They are also the bins' centre rays, which
+    # each candidate rotates by its θ below.
+    phi = previous.host_bearings
     cos, sin = jnp.asarray(np.cos(phi), dtype), jnp.asarray(np.sin(phi), dtype)
     # which consecutive previous points are one surface (independent of the candidate)
     r_ng = jax.lax.stop_gradient(r)
@@ -263,11 +265,6 @@ def predicted_view(
     hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
     pair_ok = jnp.where(filled, w_straddles, hole_ok)
 
-    # bin-centre ray directions of the unrotated grid, host constants (the bins are the
-    # readings' grid); each candidate rotates them by its θ — XLA's CPU cos and sin cost
-    # ~3.5 ns an element, evaluated per bin and candidate ~15 % of a view
-    grid_cos, grid_sin = cos, sin
-
     # the prediction and its partial derivatives in closed form (one fused pass; the same
     # numbers as `jax.linearize` with five tangents, which XLA evaluated as ~400 operations
     # a bin). A bin meets the segment p–q (paired sources) or is its point p:
@@ -277,8 +274,8 @@ def predicted_view(
     #   point    ρ = |p|:  ∂ρ/∂r_p = (p · c_p)/ρ, ∂ρ/∂(x, y) = −p/ρ, no θ slope.
     ones = jnp.ones_like(d_p)
     cos_th, sin_th = jnp.cos(theta_centre), jnp.sin(theta_centre)
-    ux = grid_cos * cos_th - grid_sin * sin_th
-    uy = grid_sin * cos_th + grid_cos * sin_th
+    ux = cos * cos_th - sin * sin_th  # bin-centre rays: the grid's, rotated by θ
+    uy = sin * cos_th + cos * sin_th
     r_p, dr_p = jax.jvp(sensor.measurement_to_range, (d_p,), (ones,))
     r_q, dr_q = jax.jvp(sensor.measurement_to_range, (d_q,), (ones,))
     px, py = r_p * cp - position[0], r_p * sp - position[1]

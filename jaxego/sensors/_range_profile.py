@@ -91,10 +91,17 @@ class RangeProfile(eqx.Module):
         return abs(span - 2 * math.pi) <= 2 * math.pi * _GRID_RTOL
 
     @property
+    def host_bearings(self) -> np.ndarray:
+        r"""$\phi_j = \phi_{min} + j\Delta\phi$ (rad) as a NumPy float64 array.
+
+        A host constant, e.g. for directions computed once at trace time.
+        """
+        return self.bearing_min + np.arange(self.num_bearings) * self.bearing_step
+
+    @property
     def bearings(self) -> Float[Array, "num_bearings"]:
         r"""$\phi_j = \phi_{min} + j\Delta\phi$ (rad)."""
-        j = np.arange(self.num_bearings)
-        return jnp.asarray(self.bearing_min + j * self.bearing_step, dtype=self.values.dtype)
+        return jnp.asarray(self.host_bearings, dtype=self.values.dtype)
 
     def same_grid(self, other: "RangeProfile") -> bool:
         """Whether `other` has the same bearing grid (static comparison)."""
