@@ -184,6 +184,18 @@ def test_metrics_refuse_bad_input():
                                                       np.zeros((1, 3))))  # fmt: skip
 
 
+def test_error_statistics_of_no_errors_are_zero():
+    """An empty error set (a log excerpt with no relation inside) gives zeros and count 0,
+    as documented — it used to raise an IndexError from the median."""
+    for e, mask in ((jnp.zeros((0,)), None), (jnp.asarray([1.0, 2.0]), jnp.zeros(2, bool))):
+        s = tr.error_statistics(e, mask)
+        assert int(s.count) == 0
+        for name in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+            assert float(getattr(s, name)) == 0.0, name
+    s = tr.error_statistics(jnp.asarray([3.0, 1.0, 2.0, 10.0]), jnp.asarray([1, 1, 1, 0], bool))
+    assert int(s.count) == 3 and float(s.median) == 2.0 and float(s.max) == 3.0
+
+
 def test_error_statistics_gradient_is_finite_at_zero_error():
     g = jax.grad(lambda e: tr.error_statistics(e).rmse + tr.error_statistics(e).std)(jnp.zeros(5))
     assert np.all(np.isfinite(g))

@@ -60,6 +60,10 @@ def error_statistics(
     sse = jnp.sum(ez**2)
     mean = jnp.sum(ez) / nf
     var = jnp.sum(jnp.where(m, (e - mean) ** 2, 0.0)) / nf
+    if e.shape[0] == 0:  # no errors at all (e.g. no relation inside a log excerpt)
+        zero = jnp.zeros((), e.dtype)
+        return ErrorStatistics(rmse=zero, mean=zero, median=zero, std=zero, min=zero, max=zero,
+                               sse=zero, count=n)  # fmt: skip
     srt = jnp.sort(jnp.where(m, e, jnp.inf))
     lo = jnp.clip((n - 1) // 2, 0, e.shape[0] - 1)
     hi = jnp.clip(n // 2, 0, e.shape[0] - 1)
