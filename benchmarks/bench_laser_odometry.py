@@ -6,7 +6,7 @@ rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 âˆ
 next to the published figures, with the wall time of a second (compiled) run.
 
     python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
-        [--x64]
+        [--lags ends|all|1,2,6] [--x64]
 """
 
 import argparse
@@ -27,7 +27,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scans", type=int, default=None)
     ap.add_argument("--methods", default="proposed,without_kalman,without_uncertainty")
-    ap.add_argument("--k", default="1", help="window sizes for the proposed method, e.g. 1,3,5")
+    ap.add_argument("--k", default="5", help="window sizes for the proposed method, e.g. 1,3,5")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--beam-spacing", default="pi/n", choices=["pi/n", "pi/(n-1)"],
@@ -36,10 +36,13 @@ def main():
                     help="the proposed method's refinement (default: the pipeline's)")
     ap.add_argument("--keyframes", default=None, metavar="M,DEG",
                     help="also run the proposed method with these keyframe thresholds")
+    ap.add_argument("--lags", default="ends", metavar="ends|all|L1,L2,...",
+                    help="the proposed method's match_lags: 'ends' = (1, k + 1) for each k (the "
+                         "pipeline's default), 'all' (the paper's k + 1 matches) or lags")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
-    from jaxego.cli._laser_odometry import refinement_setting
+    from jaxego.cli._laser_odometry import lags_setting, refinement_setting
     from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, laser_odometry
 
     refinement = None if args.refinement is None else refinement_setting(args.refinement)
@@ -72,6 +75,10 @@ def main():
         if refinement and method.startswith("proposed"):
             kw["params"] = laser_match_parameters(*refinement)
             name = f"{name} (refinement {args.refinement})"
+        if method.startswith("proposed"):
+            kw["match_lags"] = lags_setting(args.lags, k)
+            if kw["match_lags"] is not None:
+                name = f"{name} (lags {kw['match_lags']})"
         if method == "proposed+keyframes":
             method, kw = "proposed", {**kw, "keyframes": keyframes}
             name = f"proposed (k = {k}, keyframes {args.keyframes})"

@@ -33,3 +33,6 @@ class RESULTS(optx.RESULTS):
     )
     invalid_prior = "The prior pose or covariance is not finite, not symmetric or not PSD."
     invalid_measurement = "A valid range-profile reading is not finite or not positive."
+    not_matched = (
+        "The match was not computed: the run's `match_lags` leave this scan of the window out."
+    )

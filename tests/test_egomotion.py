@@ -35,14 +35,14 @@ SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 
 @functools.cache
-def _jitted(method, k=3):
+def _jitted(method, k=3, match_lags=None):
     params = recommended_parameters(0.4) if method != "without_uncertainty" else (
         jaxego.MatchParameters(n_sigma=3.0)
     )
     return jax.jit(
         lambda profiles, odo, cov: jaxego.run_egomotion(
             profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
-            params=params, method=method, lattice_shape=SHAPE,
+            params=params, method=method, lattice_shape=SHAPE, match_lags=match_lags,
         )
     )  # fmt: skip
 
@@ -70,6 +70,36 @@ def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method)
         # estimates made at their own time
         revised = np.asarray(sol.window_ego_motions[-1, 1])
         assert not np.allclose(revised, np.asarray(sol.ego_motions[-2]))
+
+
+def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
+    run = _run()
+    args = (run.profiles, run.odometry, run.odometry_cov)
+    base = _jitted("proposed")(*args)
+    every = _jitted("proposed", match_lags=(1, 2, 3, 4))(*args)
+    for name in ("poses", "covariances", "ego_motions", "window_ego_motions", "match_used"):
+        np.testing.assert_allclose(np.asarray(getattr(every, name)),
+                                   np.asarray(getattr(base, name)), rtol=0, atol=1e-12,
+                                   err_msg=name)  # fmt: skip
+    # the codes agree once the window is full; before, the lags beyond it are the basis match
+    # (the paper's path matches the empty history slots there: too_few_bearings)
+    np.testing.assert_array_equal(np.asarray(every.match_results[4:]),
+                                  np.asarray(base.match_results[4:]))  # fmt: skip
+    # k = 3 with the newest and the oldest match only: while the window fills the oldest
+    # lag is the basis (the same match as lag 1 at t = 1), then positions 0 and 3
+    ends = _jitted("proposed", match_lags=(1, 4))(*args)
+    used = np.asarray(ends.match_used).astype(int)
+    np.testing.assert_array_equal(used, [[0, 0, 0, 0], [1, 0, 0, 0], [1, 1, 0, 0], [1, 0, 1, 0]]
+                                  + [[1, 0, 0, 1]] * 5)  # fmt: skip
+    codes = np.asarray(ends.match_results)
+    np.testing.assert_array_equal(codes[4:, 1:3], jaxego.RESULTS.not_matched._value)
+    np.testing.assert_array_equal(codes[4:, [0, 3]], jaxego.RESULTS.successful._value)
+    # it still removes the injected odometry error, and the final pose is inside its covariance
+    err = np.array(ends.poses[-1] - run.true_relative[-1])
+    dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
+    assert np.linalg.norm(err[:2]) < 0.6 * np.linalg.norm(dead[-1, :2]), err  # measured 52.9 mm
+    nees = err @ np.linalg.solve(np.asarray(ends.covariances[-1]), err)
+    assert nees < 11.34, nees
 
 
 def test_missing_scan_is_skipped_and_reported():
@@ -137,6 +167,13 @@ def test_bad_input():
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, method="icp", **kw)
     with raises_bad_input("window size k"):
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=0, **kw)
+    for lags in ((1, 3), (0, 4), (4, 4), (1.0, 4), (1, 5)):
+        with raises_bad_input("match_lags must be"):
+            jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=3,
+                                 match_lags=lags, **kw)  # fmt: skip
+    with raises_bad_input("match_lags are only supported"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=3, match_lags=(1, 4),
+                             method="without_kalman", **kw)  # fmt: skip
     with raises_bad_input("odometry must be"):
         jaxego.run_egomotion(run.profiles, run.odometry[:-1], run.odometry_cov, **kw)
     with pytest.raises(Exception, match="not symmetric PSD"):

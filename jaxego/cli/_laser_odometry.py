@@ -25,12 +25,31 @@ def refinement_setting(text: str) -> tuple[int, int]:
     return passes, phases
 
 
+def lags_setting(text: str, k: int) -> tuple[int, ...] | None:
+    """`match_lags` of a run with window `k`: `"ends"` → `(1, k + 1)`, `"all"` → `None` (all
+    k + 1 matches, the paper), `"1,6"` → `(1, 6)`."""
+    if text == "ends":
+        return (1, k + 1) if k > 1 else None
+    if text == "all":
+        return None
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'ends' or comma-separated lags (e.g. 1,6), got {text!r}"
+        ) from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", type=Path, default=None,
                    help="CARMEN log (.clf/.log, .gz/.bz2); default: the Intel log")  # fmt: skip
     p.add_argument("--output", type=Path, default=None, help="TUM trajectory (default OUT/…)")
     p.add_argument("--relations", type=Path, default=None, help="Kümmerle relations file")
-    p.add_argument("--k", type=int, default=1, help="window size (k + 1 matches per scan)")
+    p.add_argument("--k", type=int, default=5, help="window size (default 5, the paper's)")
+    p.add_argument("--lags", type=str, default="ends", metavar="ends|all|L1,L2,...",
+                   help="which of the window's k + 1 matches to compute: 'ends' (default: the "
+                        "newest and the oldest scan, 2 matches a scan), 'all' (the paper's "
+                        "k + 1), or lags such as 1,2,6")  # fmt: skip
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
@@ -71,8 +90,13 @@ def run(args: argparse.Namespace) -> dict:
         dist, deg = (float(v) for v in args.keyframes.split(","))
         keyframes = (dist, np.radians(deg))
     params = laser_match_parameters(*(args.refinement or ()))
+    try:
+        lags = lags_setting(args.lags, args.k) if args.method == "proposed" else None
+    except argparse.ArgumentTypeError as e:
+        raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
-                         keyframes=keyframes, progress=not args.no_progress)  # fmt: skip
+                         keyframes=keyframes, match_lags=lags,
+                         progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip
@@ -86,7 +110,8 @@ def run(args: argparse.Namespace) -> dict:
     print(f"wrote {output} and {out / 'trajectory.png'}")
     refine = params.refinement_shape
     summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
-               "seconds": res.seconds,
+               "seconds": res.seconds, "k": args.k,
+               "match_lags": list(lags) if lags else None,
                "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip
     if rel_path is not None:

@@ -17,6 +17,11 @@ Beyond the paper, the proposed method can keep *keyframes* (`keyframes=(distance
 scan enters the window and the history only once its estimated motion from the last keyframe
 reaches either threshold; the others are matched against the keyframes and get a pose.
 
+The proposed method can also compute only some of the window's matches (`match_lags`, beyond
+the paper): e.g. `k = 5` with lags `(1, 6)` keeps the paper's window, and with it the baseline
+of six scans that the match against the scan leaving the window bridges, at the cost of two
+matches a scan instead of six; the left-out positions are masked observations.
+
 Conventions: `odometry[t]` is the motion from scan t-1 to scan t in frame t-1 (row 0 unused);
 poses are relative to the first scan's frame (pose 0 is the identity, with zero covariance).
 """
@@ -81,6 +86,24 @@ class EgoMotionSolution(eqx.Module):
     keyframes: Bool[Array, " T"]
 
 
+def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
+    """`match_lags` validated and sorted (see `run_egomotion`); `None` stays `None`."""
+    if match_lags is None:
+        return None
+    if method != "proposed":
+        raise ValueError("match_lags are only supported for method='proposed'")
+    lags = tuple(match_lags)
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in lags):
+        raise ValueError(f"match_lags must be ints, got {match_lags!r}")
+    lags = tuple(sorted(int(v) for v in lags))
+    if len(set(lags)) != len(lags) or lags[0] < 1 or lags[-1] != k + 1:
+        raise ValueError(
+            f"match_lags must be distinct lags in 1..k+1 = 1..{k + 1} including {k + 1} (the "
+            f"match that initialises the new slot), got {match_lags!r}"
+        )
+    return lags
+
+
 def _compose_cov(a, ca, b, cb):
     j1 = jax.jacfwd(se2_compose, argnums=0)(a, b)
     j2 = jax.jacfwd(se2_compose, argnums=1)(a, b)
@@ -110,7 +133,7 @@ def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=N
 
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
                     observation_model="se2", fuse_odometry=False,
-                    match_correlation=0.0, keyframes=None):  # fmt: skip
+                    match_correlation=0.0, keyframes=None, match_lags=None):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
@@ -148,24 +171,50 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             )
             return mean, 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
 
+        def sparse_matches(state, hist, mean, cov, cur):
+            """Only the matches of `match_lags`, scattered into the k + 1 window positions.
+
+            Lag ℓ is the match against scan t − ℓ at position ℓ − 1; while the window fills,
+            a lag beyond it goes to the basis (position n, the match that initialises the new
+            slot), so the longest lag always initialises it. Two lags on one position there
+            are the same match; positions left out are `not_matched` and unused.
+            """
+            hv, hok, hex_ = hist
+            pos = jnp.minimum(jnp.asarray(match_lags) - 1, jnp.sum(state.active))
+            prev = RangeProfile(hv[pos], hok[pos], *grid)
+            res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
+                prev, mean[pos], cov[pos]
+            )
+            ok = hex_[pos] & (res.result._value == RESULTS.successful._value)
+            eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (k + 1, 3, 3))
+            return (jnp.zeros((k + 1, 3), dtype).at[pos].set(res.mean),
+                    eye.at[pos].set(res.covariance),
+                    jnp.zeros((k + 1,), bool).at[pos].set(ok),
+                    jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
+                    .at[pos].set(res.result._value))  # fmt: skip
+
         def body(carry, x):
             state, hist = carry
             cur_v, cur_ok, u, uc = x
             cur = RangeProfile(cur_v, cur_ok, *grid)
             mean, cov = priors(state, u, uc)
             hv, hok, hex_ = hist
-            prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
-            res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
-                prev, mean, cov
-            )
-            ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
+            if match_lags is None:  # the paper: all k + 1 matches
+                prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
+                res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
+                    prev, mean, cov
+                )
+                ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
+                means, covs, codes = res.mean, res.covariance, res.result._value
+            else:
+                means, covs, ok, codes = sparse_matches(state, hist, mean, cov, cur)
             new, out = window_step(
-                state, res.mean, res.covariance, ok, u, uc,
+                state, means, covs, ok, u, uc,
                 observation_model=observation_model, fuse_odometry=fuse_odometry,
                 match_correlation=match_correlation,
             )  # fmt: skip
             y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
-                 out.pose_covariance, res.result._value, out.used[: k + 1],
+                 out.pose_covariance, codes, out.used[: k + 1],
                  out.initialised_from_odometry, jnp.asarray(True))  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
@@ -289,6 +338,7 @@ def run_egomotion(
     fuse_odometry: bool = False,
     match_correlation: ScalarLike = 0.0,
     keyframes: tuple[ScalarLike, ScalarLike] | None = None,
+    match_lags: tuple[int, ...] | None = None,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -322,6 +372,12 @@ def run_egomotion(
             `ego_covariances[t]` is the covariance of scan t's motion from its keyframe, and
             `window_ego_motions` are between keyframes. Thresholds (0, 0) make every scan a
             keyframe (the same results as `None`).
+        match_lags: static; `None` (the paper): all k + 1 matches a scan. Or a tuple of
+            distinct lags ℓ ∈ 1..k + 1 that includes k + 1 (proposed method): only the
+            matches against scans t − ℓ are computed, the others are masked observations
+            (`match_results` says `not_matched`). The match against the scan leaving the
+            window (ℓ = k + 1) initialises the new slot, hence required. Cost is per match,
+            so `k=5, match_lags=(1, 6)` costs about what `k=1` does.
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -333,7 +389,9 @@ def run_egomotion(
 
     Raises:
         ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
-            timestamps, a chunk_size that is not a positive int, a match_correlation
+            timestamps, match_lags that are not distinct ints in 1..k + 1 including
+            k + 1 (or given with a baseline method), a chunk_size that is not a positive int,
+            a match_correlation
             outside [0, 1), keyframe thresholds that are not two non-negative numbers (or
             keyframes with a baseline method).
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
@@ -356,6 +414,7 @@ def run_egomotion(
         )
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
+    match_lags = check_match_lags(match_lags, k, method)
     if timestamps is not None:
         ts = np.asarray(timestamps, np.float64)
         if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
@@ -395,7 +454,8 @@ def run_egomotion(
     config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
                   lattice_shape=lattice_shape, observation_model=observation_model,
                   fuse_odometry=fuse_odometry,
-                  match_correlation=match_correlation, keyframes=keyframes)  # fmt: skip
+                  match_correlation=match_correlation, keyframes=keyframes,
+                  match_lags=match_lags)  # fmt: skip
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
                            keyframes=keyframes)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])

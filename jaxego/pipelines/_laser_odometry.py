@@ -14,14 +14,18 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   iteratively reweighted least squares; residuals beyond 5 robust σ are dropped).
 - *κ, χ² level, lattice* — jaxego's calibrated matcher rule (`kappa_rule="likelihood"`,
   κ = 1, cell variance, χ²(0.99) clip, `n_sigma` = 3, from the simulation study), two sub-bin
-  θ phases (the laser's 1° bins are coarser than its orientation accuracy), and the window
-  k = 1 for throughput (k + 1 = 2 matches per scan); four refinement passes of 3 × 3 × 5 cells
+  θ phases (the laser's 1° bins are coarser than its orientation accuracy); four refinement passes of 3 × 3 × 5 cells
   (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
   lattice cells. Their number and θ resolution are set by numerical convergence
   (`benchmarks/study_laser_refinement.py`, on the log's own scan pairs): the cheapest setting
   whose estimates agree with a much finer refinement to within the matcher's own standard
   deviation. (Until session 11, one pass of 3 × 3 × 2: its θ quantisation, ~7.6 σ_θ RMS,
   accumulated along the log as a heading random walk.)
+- *Window* — the paper's k = 5, but of its six matches a scan only two are computed, against
+  the newest scan and the scan leaving the window (`match_lags="ends"`), for throughput: the
+  cost of k = 1 with the six-scan baseline of k = 5. `benchmarks/study_laser_window.py`
+  checks the choice on simulated laser runs: at two matches a scan, k = 1 and 3 are clearly
+  worse than k = 5, and k = 5, 8 and 10 are within one standard error of each other.
 """
 
 import dataclasses
@@ -49,6 +53,9 @@ LASER_SIGMA_MM = 10.0
 #: on the log's own scan pairs (`benchmarks/study_laser_refinement.py`)
 REFINEMENT_PASSES = 4
 REFINEMENT_THETA_PHASES = 5
+#: the paper's window; with `match_lags="ends"` it costs two matches a scan, like k = 1
+#: (`benchmarks/study_laser_window.py`)
+WINDOW_K = 5
 
 
 class OdometryNoise(eqx.Module):
@@ -240,12 +247,13 @@ def laser_odometry(
     log: CarmenLog,
     *,
     method: str = "proposed",
-    k: int = 1,
+    k: int = WINDOW_K,
     sensor: LaserSensor | None = None,
     params: MatchParameters | None = None,
     noise: OdometryNoise | None = None,
     lattice_shape: LatticeShape | None = None,
     keyframes: tuple[float, float] | None = None,
+    match_lags: tuple[int, ...] | str | None = "ends",
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -254,19 +262,29 @@ def laser_odometry(
     Args:
         log: from `jaxego.io.read_carmen`.
         method: `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
-        k: window size.
+        k: window size (default 5, the paper's).
         sensor: default `LaserSensor(10 mm)`.
         params: default `laser_match_parameters()`.
         noise: default `calibrate_odometry_noise(log)`.
         lattice_shape: default `plan_laser_lattice`.
         keyframes: `(min_distance_m, min_angle_rad)`: only scans that moved this far from the
             last keyframe enter the window (see `run_egomotion`); default every scan.
+        match_lags: which of the window's k + 1 matches the proposed method computes (see
+            `run_egomotion`): `"ends"` (default) = `(1, k + 1)`, the newest scan and the scan
+            leaving the window, two matches a scan whatever k; `None` = all k + 1 (the paper;
+            k = 5 then costs ~2.5× as much); or explicit lags. Ignored by the baselines.
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
     if log.num_scans < 2:
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
     start = time.perf_counter()
+    if method != "proposed":
+        match_lags = None
+    elif isinstance(match_lags, str):
+        if match_lags != "ends":
+            raise ValueError(f"match_lags must be 'ends', None or a tuple, got {match_lags!r}")
+        match_lags = (1, k + 1) if k > 1 else None
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
     noise = calibrate_odometry_noise(log, sensor=sensor, params=params) if noise is None else noise
@@ -280,7 +298,7 @@ def laser_odometry(
                         k=k, params=params, method=method, lattice_shape=lattice_shape,
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
                         keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
-                        progress=progress)  # fmt: skip
+                        match_lags=match_lags, progress=progress)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)

@@ -1,0 +1,148 @@
+r"""Choosing the laser pipeline's window in simulation (no real-data relations).
+
+Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0]
+
+Cost is per match: the paper's window of k scans makes k + 1 matches a scan, so k = 5 costs
+~2.6× k = 1 on the Intel log. `run_egomotion(match_lags=...)` keeps a window of k scans but
+computes only some of its matches; with the lags `(1, k + 1)` — the newest scan and the scan
+leaving the window, whose match initialises the new slot — every k costs two matches a
+scan, like k = 1, while the longest match still bridges k + 1 scans.
+
+The rule: **within the throughput budget of two matches a scan (the cost of k = 1), take the
+smallest window k whose simulated relation-style error is within one standard error of the
+best** (paired over the runs; the "one-standard-error rule" of model selection).
+Candidates k ∈ {1, 3, 5, 8, 10} with lags `(1, k + 1)`; the paper's full k = 5 (six matches)
+is printed for reference only. The simulated runs are those of `study_laser_keyframes.py`
+(a 180-beam, 180° laser with σ = 10 mm at 10 Hz, 55 mm steps — the Intel log's median — in
+the cluttered room, odometry with slip), the error is the translational error of the
+estimated relative pose between scans 1, 5, 15 and 30 s apart, averaged over the runs.
+
+Measured (session 14, float32, 16 runs of 329 scans; error in mm; the difference from
+the best budget candidate paired over the runs ± its standard error):
+
+| k | lags | matches a scan | mean error | 1 / 5 / 15 / 30 s | minus the best |
+|---|---|---|---|---|---|
+| 1 | all | 2 | 26.37 | 3.55 / 9.88 / 31.27 / 60.77 | +16.33 ± 2.73 |
+| 3 | (1, 4) | 2 | 14.45 | 2.88 / 6.00 / 17.51 / 31.41 | +4.41 ± 1.61 |
+| **5** | (1, 6) | 2 | 11.30 | 2.98 / 5.09 / 13.07 / 24.06 | +1.26 ± 1.38 |
+| 8 | (1, 9) | 2 | 10.04 | 3.03 / 5.54 / 12.99 / 18.62 | best |
+| 10 | (1, 11) | 2 | 10.59 | 3.21 / 5.46 / 13.23 / 20.48 | +0.55 ± 1.57 |
+| 5, reference | all | 6 | 8.73 | 2.33 / 4.09 / 11.33 / 17.15 | −1.32 ± 1.51 |
+
+The rule chooses k = 5 with lags (1, 6) — the paper's window — which the laser pipeline uses.
+History, for honesty: k = 5 with lags (1, 6) was run on the Intel log first (0.295 m; chosen
+as the paper's window at the budget's two matches); this study was written next, first with
+"the smallest mean" as its rule, which picked k = 8; k = 8 then gave 0.339 m on Intel. The
+standard errors show that the study cannot tell k = 5, 8 and 10 apart, hence the rule above.
+"""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from study_laser_keyframes import SEPARATIONS, _laser_run, loop_controls
+
+from jaxego.experiments import study_room
+from jaxego.experiments._egomotion_study import STUDY_ROBOT
+from jaxego.filtering import run_egomotion
+from jaxego.geometry import se2_between
+from jaxego.pipelines import laser_match_parameters, plan_laser_lattice
+from jaxego.sensors import LaserSensor, RangeProfile
+from jaxego.sim import DifferentialDrive
+
+#: (k, match_lags) at two matches a scan; `None` lags: all k + 1 matches
+BUDGET_CANDIDATES = ((1, None), (3, (1, 4)), (5, (1, 6)), (8, (1, 9)), (10, (1, 11)))
+REFERENCE_CANDIDATES = ((5, None),)
+
+
+def relation_style_errors(poses, truth) -> np.ndarray:
+    """`(runs, separations)` mean translational error (mm) of each run's relative poses
+    `SEPARATIONS` scans apart."""
+    out = []
+    for sep in SEPARATIONS:
+        est = se2_between(poses[:, :-sep], poses[:, sep:])
+        ref = se2_between(truth[:, :-sep], truth[:, sep:])
+        out.append(np.asarray(jnp.mean(jnp.hypot(est[..., 0] - ref[..., 0],
+                                                 est[..., 1] - ref[..., 1]), axis=1)))  # fmt: skip
+    return np.stack(out, axis=1)
+
+
+def laser_window_study(key, *, num_runs: int = 16, candidates=None) -> list[dict]:
+    """One row per `(k, match_lags)` candidate: `mean_error` (mm, over the separations),
+    `per_separation` (mm), `per_run` (mm, `(num_runs,)`), `matches_per_scan` and
+    `reference` (not a budget candidate)."""
+    if candidates is None:
+        candidates = [(c, False) for c in BUDGET_CANDIDATES]
+        candidates += [(c, True) for c in REFERENCE_CANDIDATES]
+    world, sensor = study_room(), LaserSensor(10.0)
+    robot = DifferentialDrive(**STUDY_ROBOT)
+    runs = jax.jit(jax.vmap(lambda kk: _laser_run(kk, world, loop_controls(), sensor, robot)))(
+        jr.split(key, num_runs)
+    )
+    profiles, odometry, cov, truth = runs
+    params = laser_match_parameters()
+    shape = plan_laser_lattice(np.asarray(cov[0]), bearing_step=np.pi / 180, params=params)
+    rows = []
+    for (k, lags), reference in candidates:
+
+        @jax.jit
+        def estimate(values, valid, odo, c, k=k, lags=lags):
+            def one(values, valid, odo, c):
+                prof = RangeProfile(values, valid, -np.pi / 2, np.pi / 180)
+                return run_egomotion(prof, odo, c, sensor=sensor, k=k, params=params,
+                                     lattice_shape=shape, match_lags=lags).poses  # fmt: skip
+
+            return jax.vmap(one)(values, valid, odo, c)
+
+        poses = estimate(profiles.values, profiles.valid, odometry, cov)
+        per_run = relation_style_errors(poses, truth)
+        rows.append({"k": k, "match_lags": lags, "mean_error": float(np.mean(per_run)),
+                     "per_separation": per_run.mean(0).tolist(),
+                     "per_run": per_run.mean(1), "reference": reference,
+                     "matches_per_scan": k + 1 if lags is None else len(lags)})  # fmt: skip
+    return rows
+
+
+def choose_laser_window(rows: list[dict]) -> tuple[int, tuple[int, ...] | None]:
+    """`(k, match_lags)`: the smallest budget k whose error is within one standard error of
+    the best budget candidate's (the one-standard-error rule; the difference paired over the
+    runs), so that run-to-run noise does not pick a longer window than the data support."""
+    budget = [r for r in rows if not r["reference"]]
+    best = min(budget, key=lambda r: r["mean_error"])
+    for r in sorted(budget, key=lambda r: r["k"]):
+        d = r["per_run"] - best["per_run"]
+        se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+        if d.mean() <= se:
+            return r["k"], r["match_lags"]
+    return best["k"], best["match_lags"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rows = laser_window_study(jr.PRNGKey(args.seed), num_runs=args.runs)
+    print(f"{args.runs} simulated laser runs; relation-style translation error (mm) at "
+          f"{', '.join(str(s // 10) for s in SEPARATIONS)} s")  # fmt: skip
+    choice = choose_laser_window(rows)
+    best = min((r for r in rows if not r["reference"]), key=lambda r: r["mean_error"])
+    print("| k | match lags | matches a scan | mean | per separation | minus the best budget "
+          "candidate, paired (± standard error over runs) |")
+    print("|---|---|---|---|---|---|")
+    n = args.runs
+    for r in rows:
+        per = " / ".join(f"{v:.2f}" for v in r["per_separation"])
+        lags = "all" if r["match_lags"] is None else str(r["match_lags"])
+        ref = " (reference)" if r["reference"] else ""
+        d = r["per_run"] - best["per_run"]
+        se = float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+        print(f"| {r['k']}{ref} | {lags} | {r['matches_per_scan']} | {r['mean_error']:.2f} | "
+              f"{per} | {float(d.mean()):+.2f} ± {se:.2f} |")
+    print("choice:", choice)
+
+
+if __name__ == "__main__":
+    main()
