@@ -226,8 +226,9 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     scan); the ~200 relations inside the excerpt: the estimate's rotational error is a fraction
     of odometry's, and on the relations longer than 5 s — where odometry drift shows — so is
     its translational error. Over all of them it stays within 10 % of odometry (measured in
-    session 12: 14.8 vs 15.3 mm; 16.1 with session 11's single refinement pass): on the short
-    relations it is worse (14.4 vs 12.8 mm; see the README)."""
+    session 14 with the default k = 5, lags (1, 6): 14.5 vs 15.3 mm; session 12, k = 1: 14.8;
+    16.1 with session 11's single refinement pass): on the short relations it is worse
+    (session 14: 14.2 vs 12.8 mm; session 12: 14.4; see the README)."""
     lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
     src = _write(tmp_path / "intel_head.clf", lines)
     out = tmp_path / "out"
@@ -250,7 +251,7 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     e_odo = trajectory.relation_errors(trajectory.Trajectory.from_se2(log.laser_poses, ts), rel)
     assert float(e_est.rotation.mean) < 0.5 * float(e_odo.rotation.mean)
     # over all ~200 (mostly short) relations: not a win, a bound on a known deficit — on the
-    # relations of ≤ 5 s the estimate is worse than odometry (session 12: 14.4 vs 12.8 mm)
+    # relations of ≤ 5 s the estimate is worse than odometry (session 14: 14.2 vs 12.8 mm)
     assert float(e_est.translation.mean) < 1.1 * float(e_odo.translation.mean)
     longer = np.asarray(e_est.matched & ~e_est.local)
     assert longer.sum() >= 5
