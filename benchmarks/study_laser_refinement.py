@@ -76,10 +76,11 @@ REFERENCE = (8, 7)
 FINER = (10, 9)
 
 
-def match_pairs(pairs, grid, shape, passes, phases):
+def match_pairs(pairs, grid, shape, passes, phases, sigma=LASER_SIGMA_MM):
     """Means `(N, 3)`, covariances `(N, 3, 3)`, codes and seconds per pair of the stacked
-    `pairs = (current values, valid, previous values, valid, prior means, prior covariances)`."""
-    sensor = LaserSensor(LASER_SIGMA_MM)
+    `pairs = (current values, valid, previous values, valid, prior means, prior covariances)`,
+    matched with `LaserSensor(sigma)`."""
+    sensor = LaserSensor(sigma)
     params = laser_match_parameters()
     refine = LatticeShape(3, 3, 1, phases) if passes else None
     params = dataclasses.replace(params, refinement_passes=passes, refinement_shape=refine)
@@ -95,7 +96,7 @@ def match_pairs(pairs, grid, shape, passes, phases):
     def batch(lo, hi):
         return one(*(a[lo:hi] for a in pairs))
 
-    jax.block_until_ready(batch(0, 2))  # compile on a small batch first
+    jax.block_until_ready(batch(0, 64))  # compile the timed batch shape first
     t0 = time.perf_counter()
     num = len(pairs[0])
     out = [batch(lo, lo + 64) for lo in range(0, num, 64)]
@@ -117,6 +118,7 @@ def main():
                          "compare candidates seeded differently with one reference")  # fmt: skip
     ap.add_argument("--no-finer", action="store_true", help="skip the finer-vs-reference check")
     ap.add_argument("--log", default=None, help="a CARMEN log (default: the vendored Intel log)")
+    ap.add_argument("--sigma", type=float, default=LASER_SIGMA_MM, help="the laser's σ (mm)")
     args = ap.parse_args()
     log = io.read_carmen(args.log or data.intel_log())
     noise = calibrate_odometry_noise(log)
@@ -138,13 +140,13 @@ def main():
              jnp.asarray(2.0 * cov_all[idx], dtype))  # the window's prior  # fmt: skip
     grid = (log.bearing_min, log.bearing_step)
     n = len(idx) - pad
-    print(f"{n} pairs, lattice {shape}, tolerance {args.tolerance} σ")
+    print(f"{n} pairs, lattice {shape}, tolerance {args.tolerance} σ, laser σ {args.sigma} mm")
 
     ref_shape = dataclasses.replace(shape, theta_phases=args.reference_main_phases
                                     or args.main_phases)  # fmt: skip
 
     def run(setting, lattice=shape):
-        mean, c, code, sec = match_pairs(pairs, grid, lattice, *setting)
+        mean, c, code, sec = match_pairs(pairs, grid, lattice, *setting, sigma=args.sigma)
         return mean[:n], c[:n], code[:n], sec
 
     ref_mean, ref_cov, ref_code, ref_sec = run(REFERENCE, ref_shape)
