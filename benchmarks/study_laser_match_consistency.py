@@ -72,9 +72,9 @@ def match(fn, prof, cur, prev, mu, cov, sigma):
     outs = []
     for lo in range(0, len(cur), BATCH):
         c, p = cur[lo : lo + BATCH], prev[lo : lo + BATCH]
-        outs.append(fn(prof.values[c], prof.valid[c], prof.values[p], prof.valid[p],
-                       jnp.asarray(mu[lo : lo + BATCH], dtype),
-                       jnp.asarray(cov[lo : lo + BATCH], dtype), jnp.asarray(sigma, dtype)))  # fmt: skip
+        mu_b, cov_b = (jnp.asarray(a[lo : lo + BATCH], dtype) for a in (mu, cov))
+        outs.append(fn(prof.values[c], prof.valid[c], prof.values[p], prof.valid[p], mu_b, cov_b,
+                       jnp.asarray(sigma, dtype)))  # fmt: skip
     return [np.concatenate([np.asarray(o[i]) for o in outs])[:n] for i in range(5)]
 
 
@@ -148,8 +148,9 @@ def main():
         nees = np.einsum("ni,nij,nj->n", diff, np.linalg.inv(total), diff)
         deg = np.degrees
         base = np.linalg.norm(direct[ok, :2], axis=1).mean()
-        print(f"| {length} | {ok.sum()} | {base:.0f} | {fwd.mean():+.2f} ± {standard_error(fwd):.2f} "
-              f"| {fwd.mean() / (length - 1):+.2f} | {lat.mean():+.2f} ± {standard_error(lat):.2f} | "
+        se_f, se_l = standard_error(fwd), standard_error(lat)
+        print(f"| {length} | {ok.sum()} | {base:.0f} | {fwd.mean():+.2f} ± {se_f:.2f} "
+              f"| {fwd.mean() / (length - 1):+.2f} | {lat.mean():+.2f} ± {se_l:.2f} | "
               f"{deg(diff[:, 2].mean()):+.4f} ± {deg(standard_error(diff[:, 2])):.4f} | "
               f"{np.sqrt(np.mean(fwd**2)):.1f} / {np.sqrt(np.mean(lat**2)):.1f}, "
               f"{deg(np.sqrt(np.mean(diff[:, 2] ** 2))):.3f} | {nees.mean():.1f} |")  # fmt: skip

@@ -26,8 +26,11 @@ def refinement_setting(text: str) -> tuple[int, int]:
 
 
 def lags_setting(text: str, k: int) -> tuple[int, ...] | None:
-    """`match_lags` of a run with window `k`: `"ends"` → `(1, k + 1)`, `"all"` → `None` (all
-    k + 1 matches, the paper), `"1,6"` → `(1, 6)`."""
+    """`match_lags` of a run with window `k` (argparse helper).
+
+    `"ends"` → `(1, k + 1)`, `"all"` → `None` (all k + 1 matches, the paper), `"1,6"` →
+    `(1, 6)`.
+    """
     if text == "ends":
         return (1, k + 1) if k > 1 else None
     if text == "all":

@@ -14,8 +14,8 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   iteratively reweighted least squares; residuals beyond 5 robust σ are dropped).
 - *κ, χ² level, lattice* — jaxego's calibrated matcher rule (`kappa_rule="likelihood"`,
   κ = 1, cell variance, χ²(0.99) clip, `n_sigma` = 3, from the simulation study), two sub-bin
-  θ phases (the laser's 1° bins are coarser than its orientation accuracy); four refinement passes of 3 × 3 × 5 cells
-  (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
+  θ phases (the laser's 1° bins are coarser than its orientation accuracy); four refinement
+  passes of 3 × 3 × 5 cells (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
   lattice cells. Their number and θ resolution are set by numerical convergence
   (`benchmarks/study_laser_refinement.py`, on the log's own scan pairs): the cheapest setting
   whose estimates agree with a much finer refinement to within the matcher's own standard
