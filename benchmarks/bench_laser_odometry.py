@@ -88,8 +88,11 @@ def main():
         rows[name] = second.poses
         times[name] = (first.seconds, second.seconds)
         per_scan = 1e3 * second.seconds / log.num_scans
+        c = second.innovation_consistency()
+        nis = (f", NIS: Σ/Σ dof {c.ratio:.2f}, median χ² probability {c.median_probability:.2f}, "
+               f"{100 * c.fraction_beyond_99:.1f} % beyond 0.99") if method == "proposed" else ""
         print(f"{name}: first run {first.seconds:.1f} s, compiled run {second.seconds:.1f} s "
-              f"({per_scan:.2f} ms/scan), {first.lattice_shape}")
+              f"({per_scan:.2f} ms/scan), {first.lattice_shape}{nis}")
     ts = log.timestamps
     inside = (rel.t1 >= ts[0]) & (rel.t2 <= ts[-1]) & (rel.t2 >= ts[0]) & (rel.t1 <= ts[-1])
     rel = rel.take(np.nonzero(inside)[0])

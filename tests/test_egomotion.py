@@ -77,7 +77,8 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     args = (run.profiles, run.odometry, run.odometry_cov)
     base = _jitted("proposed")(*args)
     every = _jitted("proposed", match_lags=(1, 2, 3, 4))(*args)
-    for name in ("poses", "covariances", "ego_motions", "window_ego_motions", "match_used"):
+    for name in ("poses", "covariances", "ego_motions", "window_ego_motions", "match_used",
+                 "innovation_nis", "innovation_dof"):  # fmt: skip
         np.testing.assert_allclose(np.asarray(getattr(every, name)),
                                    np.asarray(getattr(base, name)), rtol=0, atol=1e-12,
                                    err_msg=name)  # fmt: skip
@@ -91,6 +92,10 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     used = np.asarray(ends.match_used).astype(int)
     np.testing.assert_array_equal(used, [[0, 0, 0, 0], [1, 0, 0, 0], [1, 1, 0, 0], [1, 0, 1, 0]]
                                   + [[1, 0, 0, 1]] * 5)  # fmt: skip
+    # the newest match is the only innovation once the window is full (the oldest is the
+    # prediction): 3 degrees of freedom a step
+    np.testing.assert_array_equal(np.asarray(ends.innovation_dof), [0, 0, 3, 3] + [3] * 5)
+    assert np.all(np.asarray(ends.innovation_nis)[2:] > 0)
     codes = np.asarray(ends.match_results)
     np.testing.assert_array_equal(codes[4:, 1:3], jaxego.RESULTS.not_matched._value)
     np.testing.assert_array_equal(codes[4:, [0, 3]], jaxego.RESULTS.successful._value)

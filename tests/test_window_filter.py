@@ -6,9 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from jaxego import sim
-from jaxego.filtering import window_filter
+from jaxego.filtering import innovation_consistency, window_filter
 from jaxego.geometry import se2_between
 
 from . import _window_reference as ref
@@ -53,7 +54,8 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
     drop = {(2, 0), (5, k), (6, 1), (7, 0)}
     poses, mm, mc, mv, odo, oc = _synthetic(T=10, k=k, drop=drop)
     sol = _filter(k, fuse)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
-    r_poses, r_covs, r_egos, r_slots, r_P = ref.run(mm, mc, mv, odo, oc, k, fuse)
+    r_poses, r_covs, r_egos, r_slots, r_P, r_nis = ref.run(mm, mc, mv, odo, oc, k, fuse,
+                                                           return_nis=True)  # fmt: skip
     # the reference's Jacobians are finite differences (~1e-9 relative)
     np.testing.assert_allclose(np.asarray(sol.poses), r_poses, rtol=1e-6, atol=1e-6)
     # finite-difference Jacobians in the reference: absolute agreement relative to the scale
@@ -72,6 +74,53 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
         np.flatnonzero(np.asarray(sol.initialised_from_odometry)), init_dropped
     )
     assert np.all(np.isfinite(np.asarray(sol.covariances)))
+    # the normalised innovation squared of every update, and its degrees of freedom
+    np.testing.assert_allclose(np.asarray(sol.innovation_nis), r_nis, rtol=1e-5, atol=1e-9)
+    dof = 3 * (np.asarray(sol.used).sum(1) - 1)  # all used observations but the initialising one
+    dof[np.asarray(sol.initialised_from_odometry)] += 3
+    np.testing.assert_array_equal(np.asarray(sol.innovation_dof)[1:], dof[1:])
+
+
+def test_innovations_of_consistent_matches_are_chi_square():
+    """Matches drawn from their stated covariances: over a run, the sum of the normalised
+    innovations squared is χ²(sum of their degrees of freedom); matches whose covariance
+    understates their noise by 2× in variance are detected by it."""
+    T, k = 120, 3
+    controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
+    poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
+    rng = np.random.default_rng(7)
+    sig = np.array([12.0, 9.0, 0.006])
+    mm = np.zeros((T, k + 1, 3))
+    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
+    mv = np.zeros((T, k + 1), bool)
+    for t in range(1, T):
+        for j in range(min(k + 1, t)):
+            a = rng.normal(size=(3, 3)) * 0.2
+            d = np.diag(sig * (1.0 + 0.3 * j))
+            mc[t, j] = d @ (np.eye(3) + a @ a.T) @ d
+            noise = np.linalg.cholesky(mc[t, j]) @ rng.normal(size=3)
+            mm[t, j] = ref.between(poses[t - 1 - j], poses[t]) + noise
+            mv[t, j] = True
+    odo, oc = np.zeros((T, 3)), np.tile(np.eye(3), (T, 1, 1))
+    ratios = []
+    for scale in (1.0, 0.5):  # 0.5: the filter is told half the noise variance
+        sol = _filter(k)(*map(jnp.asarray, (mm, mc * scale, mv, odo, oc)))
+        nis, dof = np.asarray(sol.innovation_nis), np.asarray(sol.innovation_dof)
+        assert dof.sum() == 3 * (k * (T - 1) - k * (k + 1) // 2)  # all but the initialising
+        ratios.append(nis.sum() / dof.sum())
+        summary = innovation_consistency(nis, dof)
+        assert summary.num_updates == T - 2 and summary.ratio == pytest.approx(ratios[-1])
+        if scale == 1.0:  # uniform χ² probabilities
+            assert 0.42 < summary.median_probability < 0.58, summary  # measured 0.556
+            assert summary.fraction_beyond_99 < 0.05, summary  # measured 0
+        else:
+            assert summary.median_probability > 0.7, summary  # measured 0.963
+    lo, hi = (chi2.ppf(q, dof.sum()) / dof.sum() for q in (0.005, 0.995))
+    assert lo < ratios[0] < hi, (ratios, lo, hi)  # measured 1.00 (band 0.89–1.12)
+    assert ratios[1] > 1.5 * hi, ratios  # measured 2.00 (without odometry: exactly 2×)
+    with pytest.raises(ValueError, match="one shape"):
+        innovation_consistency(nis, dof[:-1])
+    assert innovation_consistency(np.zeros(3), np.zeros(3, int)).num_updates == 0
 
 
 def test_linear_gaussian_window_equals_batch_least_squares():

@@ -103,6 +103,12 @@ def run(args: argparse.Namespace) -> dict:
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip
+    consistency = res.innovation_consistency()
+    if args.method == "proposed":
+        print(f"filter consistency ({consistency.num_updates} updates; consistent: 1, 0.5, 1 %): "
+              f"sum NIS / sum dof {consistency.ratio:.2f}, median chi2 probability "
+              f"{consistency.median_probability:.2f}, beyond the 99 % quantile "
+              f"{100 * consistency.fraction_beyond_99:.1f} %")  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     traj = trajectory.Trajectory.from_se2(res.poses, res.timestamps)
@@ -114,6 +120,7 @@ def run(args: argparse.Namespace) -> dict:
     refine = params.refinement_shape
     summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
                "seconds": res.seconds, "k": args.k,
+               "innovation_consistency": consistency._asdict(),
                "match_lags": list(lags) if lags else None,
                "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip

@@ -1,10 +1,12 @@
 """Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
 
 from ._window_filter import (
+    InnovationConsistency as InnovationConsistency,
     WindowFilterSolution as WindowFilterSolution,
     WindowState as WindowState,
     WindowStep as WindowStep,
     init_window as init_window,
+    innovation_consistency as innovation_consistency,
     window_filter as window_filter,
     window_step as window_step,
 )

@@ -73,6 +73,10 @@ class EgoMotionSolution(eqx.Module):
             initialising match failed) — or, for the baselines, the match failed.
         keyframes: `(T,)` the scan entered the window and the match history (always, unless
             `run_egomotion(keyframes=...)` is given; scan 0 is one).
+        innovation_nis: `(T,)` the window filter's normalised innovation squared of each
+            step (proposed method; 0 for the baselines and for scans that are not keyframes).
+        innovation_dof: `(T,)` its degrees of freedom; `sum(nis) / sum(dof)` ≈ 1 for
+            consistent match covariances (see `window_step`).
     """
 
     ego_motions: Float[Array, "T 3"]
@@ -84,6 +88,8 @@ class EgoMotionSolution(eqx.Module):
     match_used: Bool[Array, "T k1"]
     initialised_from_odometry: Bool[Array, " T"]
     keyframes: Bool[Array, " T"]
+    innovation_nis: Float[Array, " T"]
+    innovation_dof: Int[Array, " T"]
 
 
 def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
@@ -215,7 +221,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             )  # fmt: skip
             y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                  out.pose_covariance, codes, out.used[: k + 1],
-                 out.initialised_from_odometry, jnp.asarray(True))  # fmt: skip
+                 out.initialised_from_odometry, jnp.asarray(True), out.innovation_nis,
+                 out.innovation_dof)  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
         if keyframes is not None:
@@ -239,7 +246,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 ego = jnp.where(prev_was_key, from_key, se2_between(prev_pose, y[3]))
                 u_acc = jnp.where(is_key, 0.0, u_key)
                 uc_acc = jnp.where(is_key, 0.0, uc_key)
-                y = (ego, *y[1:8], is_key)
+                nis, dof = jnp.where(is_key, y[9], 0.0), jnp.where(is_key, y[10], 0)
+                y = (ego, *y[1:8], is_key, nis, dof)
                 return (state, hist, u_acc, uc_acc, y[3], is_key), y
 
     else:
@@ -265,7 +273,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 hex_[: min(num_prev, k + 1)] & ok
             )
             y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
-                 jnp.asarray(True))  # fmt: skip
+                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32))  # fmt: skip
             return (gposes, gc, push(hist, cur_v, cur_ok)), y
 
     return jax.lax.scan(body, carry, xs)
@@ -465,7 +473,7 @@ def run_egomotion(
         ys = _run_chunked(carry0, xs, config, chunk_size, progress)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
-    ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key = ys
+    ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key, nis, dof = ys
     return EgoMotionSolution(
         ego_motions=ego,
         ego_covariances=ego_cov,
@@ -476,6 +484,8 @@ def run_egomotion(
         match_used=used,
         initialised_from_odometry=from_odo,
         keyframes=is_key.at[0].set(True),
+        innovation_nis=nis,
+        innovation_dof=dof,
     )
 
 

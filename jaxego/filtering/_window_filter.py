@@ -26,6 +26,11 @@ $j$ of the observation arrays is the match against scan $t - 1 - j$):
   a common correlation ρ (whose variance is $\sigma^2 (1 + (m-1)\rho) / m$), an
   approximation here. Without odometry fusion a constant inflation leaves the mean
   unchanged; ρ is chosen by `experiments.calibrate_match_correlation`.
+- **Consistency without ground truth.** Each step reports the normalised innovation squared
+  $\nu^T S^{-1} \nu$ of its update and its degrees of freedom (3 per fused observation; the
+  match that initialises the new slot is the prediction, not an innovation). For a
+  consistent filter it is $\chi^2$ distributed, so $\sum \mathrm{NIS} / \sum \mathrm{dof}
+  \approx 1$ over a run; larger means the match covariances are too small.
 - **Failed matches** (`valid = False`) are skipped; when the match that initialises the new slot
   failed, the odometry prediction $X_{t-1} \oplus u_t$ (covariance through the Jacobians plus the
   odometry's) takes its place. Outputs say which observations were used.
@@ -40,11 +45,13 @@ References:
     Paper A, §II, eqs. 1–5, Fig. 2.
 """
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._compiled import compiled
 from .._custom_types import ScalarLike
@@ -85,6 +92,8 @@ class WindowStep(eqx.Module):
     pose_covariance: Float[Array, "3 3"]
     used: Bool[Array, " k2"]  # (k + 2,): which of the k + 1 matches, and the odometry, were used
     initialised_from_odometry: Bool[Array, ""]
+    innovation_nis: Float[Array, ""]  # ν^T S^{-1} ν of the step's update (0 without one)
+    innovation_dof: Int[Array, ""]  # its degrees of freedom: 3 × the observations fused
 
 
 def init_window(k: int, dtype=None) -> WindowState:
@@ -228,6 +237,9 @@ def window_step(
     r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
     s_cov = symmetrize(jac @ pred_cov @ jac.T + r_big)
     gain = psd_solve(s_cov, jac @ pred_cov).T  # P Hᵀ S⁻¹
+    # the normalised innovation squared: χ²(3 × observations) for a consistent filter (the
+    # masked rows have zero innovation and unit S, so they add nothing)
+    nis = innovation @ psd_solve(s_cov, innovation[:, None])[:, 0]
     mean = pred + gain @ innovation
     mean = _wrap3(_blocks(mean, k)).reshape(-1)
     ikh = jnp.eye(3 * k, dtype=dtype) - gain @ jac
@@ -272,8 +284,49 @@ def window_step(
             [used[:k] | ((jnp.arange(k) == idx_b) & ok_b), (full & ok_b)[None], used[k:]]
         ),
         initialised_from_odometry=~ok_b,
+        innovation_nis=nis,
+        innovation_dof=3 * jnp.sum(used).astype(jnp.int32),
     )
     return new_state, out
+
+
+class InnovationConsistency(NamedTuple):
+    """Summary of a run's normalised innovations (see `innovation_consistency`).
+
+    Attributes:
+        ratio: Σ NIS / Σ dof (1 for a consistent filter; sensitive to a few outliers).
+        median_probability: median over the updates of the χ² CDF of each NIS at its dof
+            (0.5 for a consistent filter; below 0.5: the typical update is better than its
+            covariance says).
+        fraction_beyond_99: fraction of the updates beyond their χ² 99 % quantile (0.01).
+        num_updates: updates with at least one fused observation.
+    """
+
+    ratio: float
+    median_probability: float
+    fraction_beyond_99: float
+    num_updates: int
+
+
+def innovation_consistency(nis: ArrayLike, dof: ArrayLike) -> InnovationConsistency:
+    """Ground-truth-free consistency of a filter run from its per-step `innovation_nis` and
+    `innovation_dof` (host-side NumPy; steps with dof 0 are left out).
+
+    With consistent match covariances every NIS is χ²(dof): the ratio is ≈ 1, the CDF values
+    are uniform (median 0.5, 1 % beyond 0.99). Heavy-tailed match errors show as a median
+    near or below 0.5 together with many updates beyond the 99 % quantile — a mixture that
+    no single covariance scale describes.
+    """
+    nis, dof = np.asarray(nis, np.float64), np.asarray(dof)
+    if nis.shape != dof.shape:
+        raise ValueError(f"nis and dof must have one shape, got {nis.shape} and {dof.shape}")
+    keep = dof > 0
+    if not np.any(keep):
+        return InnovationConsistency(float("nan"), float("nan"), float("nan"), 0)
+    nis, dof = nis[keep], dof[keep].astype(np.float64)
+    prob = np.asarray(jax.scipy.special.gammainc(dof / 2.0, np.maximum(nis, 0.0) / 2.0))
+    return InnovationConsistency(float(nis.sum() / dof.sum()), float(np.median(prob)),
+                                 float(np.mean(prob > 0.99)), int(keep.sum()))  # fmt: skip
 
 
 def _parent_active(active: Bool[Array, " k"]) -> Bool[Array, " k"]:
@@ -294,6 +347,8 @@ class WindowFilterSolution(eqx.Module):
     covariances: Float[Array, "T 3 3"]
     used: Bool[Array, "T k2"]
     initialised_from_odometry: Bool[Array, " T"]
+    innovation_nis: Float[Array, " T"]
+    innovation_dof: Int[Array, " T"]
     final_state: WindowState
 
 
@@ -412,5 +467,7 @@ def window_filter(
         covariances=outs.pose_covariance,
         used=outs.used,
         initialised_from_odometry=outs.initialised_from_odometry,
+        innovation_nis=outs.innovation_nis,
+        innovation_dof=outs.innovation_dof,
         final_state=final,
     )

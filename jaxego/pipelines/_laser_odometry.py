@@ -39,7 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..filtering import EgoMotionSolution, run_egomotion
+from ..filtering import (
+    EgoMotionSolution,
+    InnovationConsistency,
+    innovation_consistency,
+    run_egomotion,
+)
 from ..geometry import se2_between, se2_compose
 from ..io import CarmenLog
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
@@ -241,6 +246,11 @@ class LaserOdometryResult(eqx.Module):
     noise: OdometryNoise
     lattice_shape: LatticeShape = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+
+    def innovation_consistency(self) -> InnovationConsistency:
+        """The window filter's normalised innovations over the log, summarised (a
+        ground-truth-free check of the match covariances; `nan` for the baselines)."""
+        return innovation_consistency(self.solution.innovation_nis, self.solution.innovation_dof)
 
 
 def laser_odometry(
