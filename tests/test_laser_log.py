@@ -237,6 +237,14 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
                     "--no-progress"]  # fmt: skip
     assert main(summary_args) == 0
     log = io.read_carmen(src)
+    # the default window (k = 5, lags 1 and 6) and its filter's innovation summary: one
+    # update a scan from the third on (the newest match against the prediction)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["k"] == 5 and summary["match_lags"] == [1, 6]
+    nis = summary["innovation_consistency"]
+    assert nis["num_updates"] == log.num_scans - 2
+    assert 0.05 < nis["median_probability"] < 0.95 and np.isfinite(nis["ratio"])
+    assert 0.0 <= nis["fraction_beyond_99"] < 0.5
     rows = np.loadtxt(tmp_path / "traj.txt")
     assert rows.shape == (log.num_scans, 8)
     np.testing.assert_allclose(rows[:, 0], log.timestamps, atol=1e-6, rtol=0)
