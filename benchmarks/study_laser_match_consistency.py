@@ -20,6 +20,9 @@ Usage: python benchmarks/study_laser_match_consistency.py [--windows 512] [--log
    fixed point, since the matches depend on σ), the scales that the 75 % and 90 % quantiles
    imply, and the fraction beyond the χ² clip.
 
+4. With `--innovations`: the window filter's own outlying updates on the whole log (default
+   window), broken down by the step's length and turn.
+
 The pipeline's priors and lattice (odometry with its calibrated noise, twice the covariance
 for the window), σ = 10 mm unless `--sigma`.
 
@@ -35,7 +38,12 @@ from scipy.stats import norm
 
 from jaxego import data, io
 from jaxego.geometry import se2_between, se2_compose
-from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, plan_laser_lattice
+from jaxego.pipelines import (
+    calibrate_odometry_noise,
+    laser_match_parameters,
+    laser_odometry,
+    plan_laser_lattice,
+)
 from jaxego.pipelines._laser_odometry import LASER_SIGMA_MM, MM
 from jaxego.scan_matching import predicted_view, scan_match
 from jaxego.sensors import LaserSensor, RangeProfile
@@ -91,6 +99,33 @@ def compose_chain(means, covs):
     return np.asarray(mean), np.asarray(cov)
 
 
+def innovation_breakdown(log, noise):
+    """4. The window filter's outlying updates (χ² probability of the NIS > 0.99) on the whole
+    log with the pipeline's default window, by the step's odometry length and turn, and how
+    they cluster in time."""
+    res = laser_odometry(log, noise=noise)
+    sol = res.solution
+    nis = np.asarray(sol.innovation_nis, np.float64)
+    dof = np.asarray(sol.innovation_dof)
+    prob = np.asarray(jax.scipy.special.gammainc(np.maximum(dof, 1) / 2.0, nis / 2.0))
+    upd = dof > 0
+    out = upd & (prob > 0.99)
+    inc = log.odometry(scale=MM)
+    step, turn = np.hypot(inc[:, 0], inc[:, 1]), np.degrees(np.abs(inc[:, 2]))
+    print(f"\nfilter updates beyond their χ² 99 % quantile: {out.sum()} of {upd.sum()} "
+          f"({100 * out.sum() / upd.sum():.1f} %; consistent: 1 %)")  # fmt: skip
+    for name, x, edges in (("step (mm)", step, (0, 5, 30, 60, 200)),
+                           ("turn (°)", turn, (0, 0.5, 2, 5, 30))):  # fmt: skip
+        cells = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            b = upd & (x > lo) & (x <= hi) if lo else upd & (x <= hi)
+            cells.append(f"({lo}, {hi}]: {100 * out[b].mean():.1f} % of {b.sum()}")
+        print(f"  by {name}: " + "; ".join(cells))
+    gaps = np.diff(np.nonzero(out)[0])
+    print(f"  clustered in time: {100 * np.mean(gaps == 1):.0f} % follow another outlier, "
+          f"{100 * np.mean(gaps <= 5):.0f} % within 5 scans")  # fmt: skip
+
+
 def standard_error(x):
     return float(np.std(x, ddof=1) / np.sqrt(len(x)))
 
@@ -100,6 +135,9 @@ def main():
     ap.add_argument("--windows", type=int, default=512)
     ap.add_argument("--lengths", default="2,3,6", help="window lengths L (scans)")
     ap.add_argument("--sigma", type=float, default=LASER_SIGMA_MM)
+    ap.add_argument("--innovations", action="store_true",
+                    help="also run the pipeline over the whole log and break its outlying "
+                         "filter updates down by motion")  # fmt: skip
     ap.add_argument("--log", default=None, help="a CARMEN log (default: the vendored Intel log)")
     args = ap.parse_args()
     log = io.read_carmen(args.log or data.intel_log())
@@ -182,6 +220,8 @@ def main():
         if abs(history[-1] - history[-2]) < 0.01 * history[-2]:
             break
     q75, q90 = (float(np.quantile(a, q) / norm.ppf(0.5 + q / 2)) for q in (0.75, 0.9))
+    if args.innovations:
+        innovation_breakdown(log, noise)
     print(f"laser σ from {use.sum()} common bearings: robust (MAD) {sigma:.2f} mm (iterates "
           f"{', '.join(f'{h:.2f}' for h in history)}); from the 75 % / 90 % quantiles of |z| "
           f"{q75:.2f} / {q90:.2f} mm; beyond the χ² clip at σ = {args.sigma:g} mm: "
