@@ -20,27 +20,34 @@ matcher itself states. (A tighter tolerance cannot be met: the reference and a f
 enough for the lattice quadrature to converge further.) Only the log's scans and odometry are
 used — never the evaluation relations.
 
-Measured (session 12, Intel log, 512 pairs, float32; reference median σ_θ 0.0181°, σ_xy
-1.41 mm; finer vs reference 0.641 σ_θ, 0.349 σ_xy; ms/pair of a vmapped batch of 64):
+Measured (session 14, Intel log, 512 pairs, float32, the session-13 kernel; reference median
+σ_θ 0.0179°, σ_xy 1.41 mm; finer vs reference 0.686 σ_θ, 0.348 σ_xy; ms/pair of a vmapped
+batch of 64). Until session 14 the ms/pair column was wrong: the script compiled a batch of 2
+and then timed the batches of 64, so the column included their compilation (session 12:
+8.5–27 ms/pair). The rule does not use it; candidates are ordered by passes × P.
 
 | passes | θ phases | RMS Δθ / σ_θ | RMS Δxy / σ_xy | ms/pair |
 |---|---|---|---|---|
-| 0 | – | 8.839 | 3.825 | 8.46 |
-| 1 | 2 (session 5–11 default) | 7.589 | 2.955 | 9.68 |
-| 1 | 3 | 5.827 | 2.698 | 10.36 |
-| 1 | 5 | 4.119 | 2.538 | 11.94 |
-| 2 | 3 | 3.525 | 1.867 | 12.84 |
-| 3 | 3 | 2.318 | 1.378 | 14.70 |
-| 2 | 5 | 2.079 | 1.639 | 15.15 |
-| 3 | 5 | 1.251 | 1.003 | 19.66 |
-| **4** | **5** | **0.852** | **0.567** | **22.56** |
-| 5 | 5 | 0.734 | 0.428 | 26.50 |
-| 4 | 7 | 1.108 | 0.509 | 26.95 |
+| 0 | – | 8.917 | 3.824 | 0.37 |
+| 1 | 2 (session 5–11 default) | 7.679 | 2.957 | 0.41 |
+| 1 | 3 | 5.894 | 2.701 | 0.43 |
+| 1 | 5 | 4.152 | 2.548 | 0.54 |
+| 2 | 3 | 3.542 | 1.840 | 0.51 |
+| 3 | 3 | 2.351 | 1.358 | 0.57 |
+| 2 | 5 | 2.040 | 1.636 | 0.64 |
+| 3 | 5 | 1.277 | 1.028 | 0.82 |
+| **4** | **5** | **0.881** | **0.621** | **0.92** |
+| 5 | 5 | 0.795 | 0.441 | 1.00 |
+| 4 | 7 | 1.045 | 0.569 | 1.27 |
+
+With `--sigma 6.41` (the laser σ that `study_laser_match_consistency.py` estimated first, by
+MAD), 4 × 5 deviates 1.454 σ_θ / 1.173 σ_xy and 6 × 5 is the cheapest within tolerance
+(0.967 / 0.530); the finer setting then differs from the reference by 1.087 σ_θ.
 
 The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
 Re-run in session 13 on the faster kernel (float32 rounding differs; reference median σ_θ
-0.0179°, finer vs reference 0.686 / 0.348): 4 × 5 0.881 / 0.621 at 9.28 ms/pair (session 12:
-22.56), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice.
+0.0179°, finer vs reference 0.686 / 0.348): 4 × 5 0.881 / 0.621 (its ms/pair then, 9.28, and
+session 12's 22.56 included compilation, see above), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice.
 One θ phase in the first pass instead of two (8–13 % cheaper a laser step), against the usual
 two-phase-seeded reference (`--main-phases 1 --reference-main-phases 2`): 3 × 5 1.328 / 0.788,
 4 × 5 1.104 / 0.571, 5 × 5 0.906 / 0.458 — it needs a fifth pass, which costs more than the
