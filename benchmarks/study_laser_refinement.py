@@ -47,7 +47,8 @@ MAD), 4 × 5 deviates 1.454 σ_θ / 1.173 σ_xy and 6 × 5 is the cheapest withi
 The rule's choice, 4 passes of 3 × 3 × 5, is the pipeline's default since session 12.
 Re-run in session 13 on the faster kernel (float32 rounding differs; reference median σ_θ
 0.0179°, finer vs reference 0.686 / 0.348): 4 × 5 0.881 / 0.621 (its ms/pair then, 9.28, and
-session 12's 22.56 included compilation, see above), 5 × 5 0.795 / 0.441, 3 × 5 1.277 / 1.028, 4 × 7 1.045 / 0.569 — the same choice.
+session 12's 22.56 included compilation, see above), 5 × 5 0.795 / 0.441, 3 × 5 1.277 /
+1.028, 4 × 7 1.045 / 0.569 — the same choice.
 One θ phase in the first pass instead of two (8–13 % cheaper a laser step), against the usual
 two-phase-seeded reference (`--main-phases 1 --reference-main-phases 2`): 3 × 5 1.328 / 0.788,
 4 × 5 1.104 / 0.571, 5 × 5 0.906 / 0.458 — it needs a fifth pass, which costs more than the
