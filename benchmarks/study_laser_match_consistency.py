@@ -101,8 +101,9 @@ def compose_chain(means, covs):
 
 def innovation_breakdown(log, noise):
     """4. The window filter's outlying updates (χ² probability of the NIS > 0.99) on the whole
-    log with the pipeline's default window, by the step's odometry length and turn, and how
-    they cluster in time."""
+    log with the pipeline's default window, by the step's odometry length, turn, turn rate and
+    change of turn rate (the last two test motion distortion during the sweep), and how they
+    cluster in time."""
     res = laser_odometry(log, noise=noise)
     sol = res.solution
     nis = np.asarray(sol.innovation_nis, np.float64)
@@ -112,10 +113,15 @@ def innovation_breakdown(log, noise):
     out = upd & (prob > 0.99)
     inc = log.odometry(scale=MM)
     step, turn = np.hypot(inc[:, 0], inc[:, 1]), np.degrees(np.abs(inc[:, 2]))
+    rate = np.degrees(inc[:, 2]) / np.r_[np.inf, np.diff(log.timestamps)]  # °/s over the step
+    rate_change = np.abs(np.r_[0.0, np.diff(rate)])
     print(f"\nfilter updates beyond their χ² 99 % quantile: {out.sum()} of {upd.sum()} "
           f"({100 * out.sum() / upd.sum():.1f} %; consistent: 1 %)")  # fmt: skip
     for name, x, edges in (("step (mm)", step, (0, 5, 30, 60, 200)),
-                           ("turn (°)", turn, (0, 0.5, 2, 5, 30))):  # fmt: skip
+                           ("turn (°)", turn, (0, 0.5, 2, 5, 30)),
+                           ("|turn rate| (°/s)", np.abs(rate), (0, 2, 10, 30, 60, 500)),
+                           ("|change of turn rate| (°/s)", rate_change,
+                            (0, 2, 10, 30, 60, 500))):  # fmt: skip
         cells = []
         for lo, hi in zip(edges[:-1], edges[1:]):
             b = upd & (x > lo) & (x <= hi) if lo else upd & (x <= hi)
