@@ -198,6 +198,10 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     for bad in ("4", "4,x", "-1,5"):
         with pytest.raises(SystemExit):
             main(args + ["--refinement", bad])
+    # --lags: a word other than ends/all, a non-integer, or lags without k + 1 = 6
+    for bad in ("some", "1,x", "1,3"):
+        with pytest.raises(SystemExit, match="--lags"):
+            main(args + ["--lags", bad])
 
 
 def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):

@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from .. import data, io, trajectory
+    from ..filtering._egomotion import check_match_lags
     from ..pipelines import laser_match_parameters, laser_odometry, write_trajectory_png
 
     log_path, rel_path = args.log, args.relations
@@ -95,7 +96,8 @@ def run(args: argparse.Namespace) -> dict:
     params = laser_match_parameters(*(args.refinement or ()))
     try:
         lags = lags_setting(args.lags, args.k) if args.method == "proposed" else None
-    except argparse.ArgumentTypeError as e:
+        check_match_lags(lags, args.k, args.method)
+    except (argparse.ArgumentTypeError, ValueError) as e:
         raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
                          keyframes=keyframes, match_lags=lags,
