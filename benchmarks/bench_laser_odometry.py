@@ -43,7 +43,12 @@ def main():
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
     from jaxego.cli._laser_odometry import lags_setting, refinement_setting
-    from jaxego.pipelines import calibrate_odometry_noise, laser_match_parameters, laser_odometry
+    from jaxego.pipelines import (
+        calibrate_odometry_noise,
+        laser_match_lags,
+        laser_match_parameters,
+        laser_odometry,
+    )
 
     refinement = None if args.refinement is None else refinement_setting(args.refinement)
 
@@ -76,7 +81,7 @@ def main():
             kw["params"] = laser_match_parameters(*refinement)
             name = f"{name} (refinement {args.refinement})"
         if method.startswith("proposed"):
-            kw["match_lags"] = lags_setting(args.lags, k)
+            kw["match_lags"] = laser_match_lags(lags_setting(args.lags), k)
             if kw["match_lags"] is not None:
                 name = f"{name} (lags {kw['match_lags']})"
         if method == "proposed+keyframes":

@@ -172,7 +172,7 @@ def test_bad_input():
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, method="icp", **kw)
     with raises_bad_input("window size k"):
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=0, **kw)
-    for lags in ((1, 3), (0, 4), (4, 4), (1.0, 4), (1, 5)):
+    for lags in ((1, 3), (0, 4), (4, 4), (1.0, 4), (1, 5), ()):
         with raises_bad_input("match_lags must be"):
             jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=3,
                                  match_lags=lags, **kw)  # fmt: skip

@@ -23,7 +23,7 @@ from jaxego import (
     trajectory,
 )
 from jaxego.cli import main
-from jaxego.pipelines import OdometryNoise, calibrate_odometry_noise
+from jaxego.pipelines import OdometryNoise, calibrate_odometry_noise, laser_match_lags
 from jaxego.pipelines._laser_odometry import _features, _irls
 
 
@@ -198,6 +198,12 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     for bad in ("4", "4,x", "-1,5"):
         with pytest.raises(SystemExit):
             main(args + ["--refinement", bad])
+    # the pipeline's lag words: "ends" is the newest and the oldest match ("all" for k = 1)
+    assert laser_match_lags("ends", 5) == (1, 6) and laser_match_lags("ends", 1) is None
+    assert laser_match_lags("all", 5) is None and laser_match_lags((6, 1), 5) == (1, 6)
+    assert laser_match_lags("ends", 5, "without_kalman") is None
+    with pytest.raises(ValueError, match="'ends', 'all'"):
+        laser_match_lags("both", 5)
     # --lags: a word other than ends/all, a non-integer, or lags without k + 1 = 6
     for bad in ("some", "1,x", "1,3"):
         with pytest.raises(SystemExit, match="--lags"):

@@ -25,21 +25,16 @@ def refinement_setting(text: str) -> tuple[int, int]:
     return passes, phases
 
 
-def lags_setting(text: str, k: int) -> tuple[int, ...] | None:
-    """`match_lags` of a run with window `k` (argparse helper).
-
-    `"ends"` → `(1, k + 1)`, `"all"` → `None` (all k + 1 matches, the paper), `"1,6"` →
-    `(1, 6)`.
-    """
-    if text == "ends":
-        return (1, k + 1) if k > 1 else None
-    if text == "all":
-        return None
+def lags_setting(text: str) -> tuple[int, ...] | str:
+    """`--lags` text → `laser_match_lags`' spec: `"ends"` and `"all"` as they are, `"1,6"` →
+    `(1, 6)` (raises `argparse.ArgumentTypeError` for anything else)."""
+    if text in ("ends", "all"):
+        return text
     try:
         return tuple(int(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected 'ends' or comma-separated lags (e.g. 1,6), got {text!r}"
+            f"expected 'ends', 'all' or comma-separated lags (e.g. 1,6), got {text!r}"
         ) from None
 
 
@@ -75,8 +70,12 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from .. import data, io, trajectory
-    from ..filtering._egomotion import check_match_lags
-    from ..pipelines import laser_match_parameters, laser_odometry, write_trajectory_png
+    from ..pipelines import (
+        laser_match_lags,
+        laser_match_parameters,
+        laser_odometry,
+        write_trajectory_png,
+    )
 
     log_path, rel_path = args.log, args.relations
     if log_path is None:
@@ -95,8 +94,7 @@ def run(args: argparse.Namespace) -> dict:
         keyframes = (dist, np.radians(deg))
     params = laser_match_parameters(*(args.refinement or ()))
     try:
-        lags = lags_setting(args.lags, args.k) if args.method == "proposed" else None
-        check_match_lags(lags, args.k, args.method)
+        lags = laser_match_lags(lags_setting(args.lags), args.k, args.method)
     except (argparse.ArgumentTypeError, ValueError) as e:
         raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,

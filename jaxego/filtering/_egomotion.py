@@ -102,7 +102,7 @@ def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
     if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in lags):
         raise ValueError(f"match_lags must be ints, got {match_lags!r}")
     lags = tuple(sorted(int(v) for v in lags))
-    if len(set(lags)) != len(lags) or lags[0] < 1 or lags[-1] != k + 1:
+    if not lags or len(set(lags)) != len(lags) or lags[0] < 1 or lags[-1] != k + 1:
         raise ValueError(
             f"match_lags must be distinct lags in 1..k+1 = 1..{k + 1} including {k + 1} (the "
             f"match that initialises the new slot), got {match_lags!r}"

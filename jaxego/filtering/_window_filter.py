@@ -236,10 +236,12 @@ def window_step(
     r_big = jax.scipy.linalg.block_diag(*[r[i] for i in range(k + 1)])
     r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
     s_cov = symmetrize(jac @ pred_cov @ jac.T + r_big)
-    gain = psd_solve(s_cov, jac @ pred_cov).T  # P Hᵀ S⁻¹
-    # the normalised innovation squared: χ²(3 × observations) for a consistent filter (the
-    # masked rows have zero innovation and unit S, so they add nothing)
-    nis = innovation @ psd_solve(s_cov, innovation[:, None])[:, 0]
+    # one factorisation of S for the gain P Hᵀ S⁻¹ and the normalised innovation squared,
+    # χ²(3 × observations) for a consistent filter (the masked rows have zero innovation and
+    # unit S, so they add nothing)
+    solved = psd_solve(s_cov, jnp.concatenate([jac @ pred_cov, innovation[:, None]], axis=1))
+    gain = solved[:, :-1].T
+    nis = innovation @ solved[:, -1]
     mean = pred + gain @ innovation
     mean = _wrap3(_blocks(mean, k)).reshape(-1)
     ikh = jnp.eye(3 * k, dtype=dtype) - gain @ jac

@@ -5,6 +5,7 @@ from ._laser_odometry import (
     LaserOdometryResult as LaserOdometryResult,
     OdometryNoise as OdometryNoise,
     calibrate_odometry_noise as calibrate_odometry_noise,
+    laser_match_lags as laser_match_lags,
     laser_match_parameters as laser_match_parameters,
     laser_odometry as laser_odometry,
     plan_laser_lattice as plan_laser_lattice,

@@ -15,8 +15,8 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
 - *κ, χ² level, lattice* — jaxego's calibrated matcher rule (`kappa_rule="likelihood"`,
   κ = 1, cell variance, χ²(0.99) clip, `n_sigma` = 3, from the simulation study), two sub-bin
   θ phases (the laser's 1° bins are coarser than its orientation accuracy); four refinement
-  passes of 3 × 3 × 5 cells (`MatchParameters.refinement_passes`), without which the estimate is quantised to the
-  lattice cells. Their number and θ resolution are set by numerical convergence
+  passes of 3 × 3 × 5 cells (`MatchParameters.refinement_passes`), without which the estimate
+  is quantised to the lattice cells. Their number and θ resolution are set by numerical convergence
   (`benchmarks/study_laser_refinement.py`, on the log's own scan pairs): the cheapest setting
   whose estimates agree with a much finer refinement to within the matcher's own standard
   deviation. (Until session 11, one pass of 3 × 3 × 2: its θ quantisation, ~7.6 σ_θ RMS,
@@ -45,6 +45,7 @@ from ..filtering import (
     innovation_consistency,
     run_egomotion,
 )
+from ..filtering._egomotion import check_match_lags
 from ..geometry import se2_between, se2_compose
 from ..io import CarmenLog
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
@@ -253,6 +254,30 @@ class LaserOdometryResult(eqx.Module):
         return innovation_consistency(self.solution.innovation_nis, self.solution.innovation_dof)
 
 
+def laser_match_lags(
+    match_lags: tuple[int, ...] | str | None, k: int, method: str = "proposed"
+) -> tuple[int, ...] | None:
+    """`run_egomotion`'s `match_lags` for `laser_odometry`, validated.
+
+    `"ends"` → `(1, k + 1)`: the newest scan and the scan leaving the window, two matches a
+    scan whatever k (for k = 1 that is all of them: `None`). `"all"` or `None` → `None`, all
+    k + 1 matches (the paper; k = 5 then costs ~2.5× as much). A tuple of lags is checked as
+    `run_egomotion` checks it. The baselines take none: `None` for them.
+
+    Raises:
+        ValueError: an unknown word, or lags that `run_egomotion` would refuse.
+    """
+    if method != "proposed":
+        return None
+    if isinstance(match_lags, str):
+        if match_lags not in ("ends", "all"):
+            raise ValueError(f"match_lags must be 'ends', 'all', None or lags, got {match_lags!r}")
+        if match_lags == "all" or k == 1:
+            return None
+        match_lags = (1, k + 1)
+    return check_match_lags(match_lags, k, method)
+
+
 def laser_odometry(
     log: CarmenLog,
     *,
@@ -280,21 +305,14 @@ def laser_odometry(
         keyframes: `(min_distance_m, min_angle_rad)`: only scans that moved this far from the
             last keyframe enter the window (see `run_egomotion`); default every scan.
         match_lags: which of the window's k + 1 matches the proposed method computes (see
-            `run_egomotion`): `"ends"` (default) = `(1, k + 1)`, the newest scan and the scan
-            leaving the window, two matches a scan whatever k; `None` = all k + 1 (the paper;
-            k = 5 then costs ~2.5× as much); or explicit lags. Ignored by the baselines.
+            `laser_match_lags`): `"ends"` (default), `"all"`/`None`, or explicit lags.
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
     if log.num_scans < 2:
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
     start = time.perf_counter()
-    if method != "proposed":
-        match_lags = None
-    elif isinstance(match_lags, str):
-        if match_lags != "ends":
-            raise ValueError(f"match_lags must be 'ends', None or a tuple, got {match_lags!r}")
-        match_lags = (1, k + 1) if k > 1 else None
+    match_lags = laser_match_lags(match_lags, k, method)
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
     noise = calibrate_odometry_noise(log, sensor=sensor, params=params) if noise is None else noise
