@@ -6,7 +6,11 @@ rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 âˆ
 next to the published figures, with the wall time of a second (compiled) run.
 
     python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
-        [--lags ends|all|1,2,6] [--x64]
+        [--lags ends|all|1,2,6] [--robust auto|off] [--x64]
+
+The proposed method's second (timed) run reuses the first run's robust fit, so its time
+excludes the pilot run of `calibrate_robust_update`, as it excludes the odometry noise
+calibration; the first run's time includes both compile and pilot.
 """
 
 import argparse
@@ -39,6 +43,8 @@ def main():
     ap.add_argument("--lags", default="ends", metavar="ends|all|L1,L2,...",
                     help="the proposed method's match_lags: 'ends' = (1, k + 1) for each k (the "
                          "pipeline's default), 'all' (the paper's k + 1 matches) or lags")
+    ap.add_argument("--robust", default="auto", choices=["auto", "off"],
+                    help="the proposed method's Student-t update: fitted (auto) or Gaussian (off)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
@@ -84,10 +90,18 @@ def main():
             kw["match_lags"] = laser_match_lags(lags_setting(args.lags), k)
             if kw["match_lags"] is not None:
                 name = f"{name} (lags {kw['match_lags']})"
+        if method.startswith("proposed"):
+            kw["robust"] = "auto" if args.robust == "auto" else None
+            if args.robust == "off":
+                name = f"{name} (Gaussian)"
         if method == "proposed+keyframes":
             method, kw = "proposed", {**kw, "keyframes": keyframes}
             name = f"proposed (k = {k}, keyframes {args.keyframes})"
         first = laser_odometry(log, noise=noise, method=method, k=k, **kw)
+        if first.robust is not None:
+            kw["robust"] = first.robust
+            print(f"{name}: robust fit Î½ = {first.robust.dof:.3f}, c = {first.robust.scale:.3f} "
+                  f"({first.robust.num_observations} innovations)")
         second = laser_odometry(log, noise=noise, method=method, k=k,
                                 lattice_shape=first.lattice_shape, **kw)  # fmt: skip
         rows[name] = second.poses

@@ -36,13 +36,15 @@ def jac(f, x, eps=1e-6):
 
 def run(mm, mc, mv, odo, oc, k, fuse_odometry=False, return_nis=False):
     """Returns per-step global poses, their covariances, and the final (slots, P); with
-    `return_nis`, also each step's normalised innovation squared."""
+    `return_nis`, also each step's normalised innovation squared and its Gaussian
+    log-likelihood log N(ν; 0, S)."""
     T = mm.shape[0]
     slots = np.zeros((0,))
     P = np.zeros((0, 0))
     G, Gc = np.zeros(3), np.zeros((3, 3))
     poses, covs, egos = [np.zeros(3)], [np.zeros((3, 3))], [np.zeros(3)]
     nis = [0.0]  # per step: the normalised innovation squared of the update
+    loglik = [0.0]  # and log N(ν; 0, S)
     for t in range(1, T):
         n = slots.size // 3
         full = n == k
@@ -93,6 +95,7 @@ def run(mm, mc, mv, odo, oc, k, fuse_odometry=False, return_nis=False):
                 R[3 * i:3 * i + 3, 3 * i:3 * i + 3] = r
             S = H @ Pp @ H.T + R
             nis.append(float(nu @ np.linalg.solve(S, nu)))
+            loglik.append(-0.5 * (nis[-1] + np.linalg.slogdet(S)[1] + nu.size * np.log(2 * np.pi)))
             K = Pp @ H.T @ np.linalg.inv(S)
             x = pred + K @ nu
             x[2::3] = wrap(x[2::3])
@@ -101,6 +104,7 @@ def run(mm, mc, mv, odo, oc, k, fuse_odometry=False, return_nis=False):
         else:
             x, Pn = pred, Pp
             nis.append(0.0)
+            loglik.append(0.0)
         if full:
             leave = slots.reshape(n, 3)[k - 1]
             J1 = jac(lambda g: compose(g, leave), G)
@@ -115,4 +119,4 @@ def run(mm, mc, mv, odo, oc, k, fuse_odometry=False, return_nis=False):
         covs.append(J1 @ Gc @ J1.T + J2 @ P[:3, :3] @ J2.T)
         egos.append(between(slots[3:6], s0) if slots.size > 3 else s0)
     out = (np.array(poses), np.array(covs), np.array(egos), slots, P)
-    return (*out, np.array(nis)) if return_nis else out
+    return (*out, np.array(nis), np.array(loglik)) if return_nis else out

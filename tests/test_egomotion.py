@@ -107,6 +107,44 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     assert nees < 11.34, nees
 
 
+@functools.cache
+def _jitted_robust(k=3, match_lags=(1, 4)):
+    params = recommended_parameters(0.4)
+    return jax.jit(
+        lambda nu, c, profiles, odo, cov: jaxego.run_egomotion(
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
+            params=params, lattice_shape=SHAPE, match_lags=match_lags, robust_dof=nu,
+            robust_scale=c,
+        )
+    )  # fmt: skip
+
+
+def test_robust_update_in_the_whole_run():
+    """`robust_dof` reaches the window filter: ν = ∞ is the Gaussian run (one compiled
+    program for both), a finite ν reweights the newest match (weights in (0, (ν + 3)/ν])
+    and still removes the injected odometry error; the baselines refuse it."""
+    run = _run()
+    args = (run.profiles, run.odometry, run.odometry_cov)
+    gauss = _jitted("proposed", match_lags=(1, 4))(*args)
+    same = _jitted_robust()(jnp.asarray(np.inf), jnp.asarray(1.0), *args)
+    for name in ("poses", "covariances", "innovation_nis", "observation_nis"):
+        np.testing.assert_allclose(np.asarray(getattr(same, name)),
+                                   np.asarray(getattr(gauss, name)), rtol=0, atol=1e-12,
+                                   err_msg=name)  # fmt: skip
+    nu, c = 2.0, 0.5
+    t = _jitted_robust()(jnp.asarray(nu), jnp.asarray(c), *args)
+    w = np.asarray(t.observation_weights)[2:, 0]  # the newest match, fused from scan 2 on
+    assert np.all((w > 0) & (w <= (nu + 3) / nu)) and not np.allclose(w, 1.0)
+    obs = np.asarray(t.observation_nis)[2:, 0]
+    np.testing.assert_allclose(w, (nu + 3) / (nu + obs / c), rtol=1e-10)  # one pass
+    err = np.array(t.poses[-1] - run.true_relative[-1])
+    dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
+    assert np.linalg.norm(err[:2]) < 0.6 * np.linalg.norm(dead[-1, :2]), err
+    with pytest.raises(ValueError, match="robust_dof is only supported"):
+        jaxego.run_egomotion(*args, sensor=jaxego.sensors.paper_a_omnistereo(), k=3,
+                             method="without_kalman", lattice_shape=SHAPE, robust_dof=3.0)
+
+
 def test_missing_scan_is_skipped_and_reported():
     run = _run()
     valid = run.profiles.valid.at[4].set(False)  # scan 4 has no readings at all

@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import chi2
 
 from jaxego import sim
-from jaxego.filtering import innovation_consistency, window_filter
+from jaxego.filtering import fit_innovation_t, innovation_consistency, window_filter
 from jaxego.geometry import se2_between
 
 from . import _window_reference as ref
@@ -54,8 +54,8 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
     drop = {(2, 0), (5, k), (6, 1), (7, 0)}
     poses, mm, mc, mv, odo, oc = _synthetic(T=10, k=k, drop=drop)
     sol = _filter(k, fuse)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
-    r_poses, r_covs, r_egos, r_slots, r_P, r_nis = ref.run(mm, mc, mv, odo, oc, k, fuse,
-                                                           return_nis=True)  # fmt: skip
+    r_poses, r_covs, r_egos, r_slots, r_P, r_nis, r_ll = ref.run(mm, mc, mv, odo, oc, k, fuse,
+                                                                 return_nis=True)  # fmt: skip
     # the reference's Jacobians are finite differences (~1e-9 relative)
     np.testing.assert_allclose(np.asarray(sol.poses), r_poses, rtol=1e-6, atol=1e-6)
     # finite-difference Jacobians in the reference: absolute agreement relative to the scale
@@ -76,6 +76,8 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
     assert np.all(np.isfinite(np.asarray(sol.covariances)))
     # the normalised innovation squared of every update, and its degrees of freedom
     np.testing.assert_allclose(np.asarray(sol.innovation_nis), r_nis, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.innovation_log_likelihood), r_ll, rtol=1e-6,
+                               atol=1e-6)  # fmt: skip
     dof = 3 * (np.asarray(sol.used).sum(1) - 1)  # all used observations but the initialising one
     dof[np.asarray(sol.initialised_from_odometry)] += 3
     np.testing.assert_array_equal(np.asarray(sol.innovation_dof)[1:], dof[1:])
@@ -243,3 +245,164 @@ def test_match_correlation_outside_its_range_is_refused(rho):
         window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, match_correlation=rho)
     with pytest.raises(Exception, match=r"match_correlation must lie in \[0, 1\)"):
         _filter_rho(2)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
+
+
+@functools.cache
+def _filter_scales(k):
+    return jax.jit(lambda s, *a: window_filter(*a, k=k, match_covariance_scales=s))
+
+
+def test_match_covariance_scales_equal_reference_with_scaled_covariances():
+    """Per-lag factors on the match covariances: the same filter as the reference run on the
+    scaled covariances (lag by lag), and the run's innovation log-likelihood has the gradient
+    in the log-factors that central differences give."""
+    k = 3
+    drop = {(2, 0), (5, k), (6, 1)}
+    poses, mm, mc, mv, odo, oc = _synthetic(T=9, k=k, drop=drop)
+    scales = np.array([0.7, 1.9, 1.0, 3.1])
+    sol = _filter_scales(k)(jnp.asarray(scales), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    r_poses, r_covs, _, _, _, _, r_ll = ref.run(mm, mc * scales[None, :, None, None], mv, odo,
+                                                oc, k, return_nis=True)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.poses), r_poses, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sol.covariances), r_covs, rtol=1e-5,
+                               atol=1e-8 * np.abs(r_covs).max())  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sol.innovation_log_likelihood), r_ll, rtol=1e-6,
+                               atol=1e-6)  # fmt: skip
+    # the estimate moved: unequal factors re-weight the matches
+    base = _filter(k)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    assert np.abs(np.asarray(sol.poses) - np.asarray(base.poses))[-1, :2].max() > 0.1
+
+    def total(log_scales):
+        args = map(jnp.asarray, (mm, mc, mv, odo, oc))
+        return _filter_scales(k)(jnp.exp(log_scales), *args).innovation_log_likelihood.sum()
+
+    x = jnp.log(jnp.asarray(scales))
+    grad = np.asarray(jax.grad(total)(x))
+    eps = 1e-5
+    fd = [(total(x.at[i].add(eps)) - total(x.at[i].add(-eps))) / (2 * eps) for i in range(k + 1)]
+    np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-5, atol=1e-7)
+    assert np.all(np.abs(grad) > 1e-3)  # every lag is fused and moves the likelihood
+
+
+@pytest.mark.parametrize("scales", [[1.0, 1.0, 0.0], [1.0, -2.0, 1.0], [1.0, float("nan"), 1.0],
+                                    [1.0, 1.0]])  # fmt: skip
+@pytest.mark.usefixtures("raising_errors")
+def test_bad_match_covariance_scales_are_refused(scales):
+    poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
+    # the wrong shape is caught by the jaxtyping check (which names the parameter) when the
+    # suite's type checking is on, else by the shape check
+    match = "match_covariance_scales must (be positive and finite|have shape)|parameter "\
+        "'match_covariance_scales'"
+    with pytest.raises(Exception, match=match):
+        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
+                      match_covariance_scales=jnp.asarray(scales))  # fmt: skip
+
+
+def _outlier_run(T=80, k=3, fraction=0.08, seed=3):
+    """Consistent matches of a simulated drive, a `fraction` of them (never the one that
+    initialises a slot) displaced by ~25 σ; returns truth, inputs and the outlier mask."""
+    poses, mm, mc, mv, odo, oc = _synthetic(T=T, k=k, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    bad = (rng.random((T, k + 1)) < fraction) & mv
+    bad[:, k] = False  # the initialising match is the prediction, not an observation
+    for t, j in zip(*np.nonzero(bad)):
+        mm[t, j] += 25.0 * np.sqrt(np.diag(mc[t, j])) * rng.choice([-1.0, 1.0], size=3)
+    return poses, mm, mc, mv, odo, oc, bad
+
+
+@functools.cache
+def _filter_robust(k):
+    return jax.jit(lambda nu, c, *a: window_filter(*a, k=k, robust_dof=nu, robust_scale=c))
+
+
+def test_robust_update_down_weights_outlying_matches():
+    """8 % of the matches 25 σ off: the Gaussian filter follows them, the Student-t update
+    with ν and c fitted to the Gaussian run's own innovations (no ground truth) does not; ν = ∞
+    is the Gaussian filter exactly."""
+    k = 3
+    poses, mm, mc, mv, odo, oc, bad = _outlier_run(k=k)
+    args = tuple(map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    plain = _filter(k)(*args)
+    obs = np.asarray(plain.observation_nis)
+    fit = fit_innovation_t(obs)
+    assert fit.dof < 10 and fit.log_likelihood > fit.gaussian_log_likelihood + 1.0  # heavy
+    robust = _filter_robust(k)(jnp.asarray(fit.dof), jnp.asarray(fit.scale), *args)
+    err = lambda s: np.sqrt(np.mean(np.sum((np.asarray(s.poses)[:, :2] - poses[:, :2]) ** 2, 1)))
+    assert err(robust) < 0.5 * err(plain), (err(robust), err(plain))
+    w = np.asarray(robust.observation_weights)[:, :k]
+    used = np.asarray(plain.observation_nis)[:, :k] > 0
+    outlier = bad[:, :k] & used
+    assert np.median(w[outlier]) < 0.1, np.median(w[outlier])
+    assert 0.7 < np.median(w[used & ~outlier]) < 2.5, np.median(w[used & ~outlier])
+    # ν = ∞: weights of exactly one, the Gaussian filter; the per-observation NIS of the
+    # stated covariances is the same with and without reweighting
+    gauss = _filter_robust(k)(jnp.asarray(np.inf), jnp.asarray(1.0), *args)
+    np.testing.assert_array_equal(np.asarray(gauss.observation_weights)[1:], 1.0)  # row 0: scan 0
+    np.testing.assert_allclose(np.asarray(gauss.poses), np.asarray(plain.poses), rtol=0, atol=1e-9)
+
+
+def test_robust_update_gradients_match_finite_differences():
+    """The final pose is differentiable in ν and c (no NaN through the weights)."""
+    k = 3
+    poses, mm, mc, mv, odo, oc, bad = _outlier_run(T=30, k=k)
+    args = tuple(map(jnp.asarray, (mm, mc, mv, odo, oc)))
+
+    def final_x(x):
+        return _filter_robust(k)(jnp.exp(x[0]), jnp.exp(x[1]), *args).poses[-1, 0]
+
+    x = jnp.log(jnp.asarray([3.0, 0.8]))
+    grad = np.asarray(jax.grad(final_x)(x))
+    eps = 1e-5
+    fd = [(final_x(x.at[i].add(eps)) - final_x(x.at[i].add(-eps))) / (2 * eps) for i in range(2)]
+    assert np.all(np.isfinite(grad)) and np.all(np.abs(grad) > 1e-6)
+    np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-4, atol=1e-8)
+
+
+@pytest.mark.parametrize("dof,c", [(0.0, 1.0), (-1.0, 1.0), (float("nan"), 1.0), (3.0, 0.0),
+                                   (3.0, float("inf"))])  # fmt: skip
+@pytest.mark.usefixtures("raising_errors")
+def test_bad_robust_parameters_are_refused(dof, c):
+    poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
+    match = r"robust_dof must lie in \(0, inf\] and robust_scale in \(0, inf\)"
+    with pytest.raises(ValueError, match=match):
+        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, robust_dof=dof,
+                      robust_scale=c)  # fmt: skip
+    with pytest.raises(Exception, match=match):
+        _filter_robust(2)(jnp.asarray(dof), jnp.asarray(c),
+                          *map(jnp.asarray, (mm, mc, mv, odo, oc)))  # fmt: skip
+
+
+def test_observation_nis_of_one_observation_is_the_step_nis():
+    """k = 1: each update fuses one match, so its per-observation NIS is the step's NIS."""
+    poses, mm, mc, mv, odo, oc = _synthetic(T=12, k=1)
+    sol = _filter(1)(*map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    np.testing.assert_allclose(np.asarray(sol.observation_nis).sum(1),
+                               np.asarray(sol.innovation_nis), rtol=1e-10, atol=1e-12)  # fmt: skip
+    assert np.all(np.asarray(sol.observation_nis)[2:, 0] > 0)
+
+
+@pytest.mark.parametrize("dof,scale", [(4.0, 1.5), (1.5, 0.7)])
+def test_student_t_fit_recovers_its_parameters(dof, scale):
+    """d / (3c) ~ F(3, ν) samples (NumPy's generator, independent of the fit's density)."""
+    rng = np.random.default_rng(0)
+    d = 3.0 * scale * rng.f(3, dof, size=4000)
+    fit = fit_innovation_t(d)
+    assert fit.num_observations == 4000
+    np.testing.assert_allclose([fit.dof, fit.scale], [dof, scale], rtol=0.15)
+    assert fit.log_likelihood > fit.gaussian_log_likelihood
+
+
+def test_student_t_fit_of_gaussian_innovations_is_gaussian():
+    d = np.random.default_rng(1).chisquare(3, size=4000)
+    fit = fit_innovation_t(d)
+    assert fit.dof > 30 and abs(fit.scale - 1.0) < 0.05, fit
+    assert abs(fit.log_likelihood - fit.gaussian_log_likelihood) < 1e-2
+
+
+def test_student_t_fit_refuses_bad_input():
+    with pytest.raises(ValueError, match="at least 30"):
+        fit_innovation_t(np.ones(10))
+    with pytest.raises(ValueError, match="finite and non-negative"):
+        fit_innovation_t(np.r_[np.ones(40), np.inf], used=np.ones(41, bool))
+    with pytest.raises(ValueError, match="shape"):
+        fit_innovation_t(np.ones(40), used=np.ones(39, bool))

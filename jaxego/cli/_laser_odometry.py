@@ -38,6 +38,24 @@ def lags_setting(text: str) -> tuple[int, ...] | str:
         ) from None
 
 
+def robust_setting(text: str) -> str | tuple[float, float] | None:
+    """`--robust` text → `laser_odometry(robust=...)`: `"auto"`, `"off"` → `None`, or
+    `"NU,C"` → `(ν, c)` with ν > 0 and c > 0 (raises `argparse.ArgumentTypeError`)."""
+    if text == "auto":
+        return "auto"
+    if text == "off":
+        return None
+    try:
+        dof, scale = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'auto', 'off' or NU,C (e.g. 2.5,0.5), got {text!r}"
+        ) from None
+    if not (dof > 0 and 0 < scale < float("inf")):
+        raise argparse.ArgumentTypeError(f"need NU > 0 and a finite C > 0, got {text!r}")
+    return dof, scale
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", type=Path, default=None,
                    help="CARMEN log (.clf/.log, .gz/.bz2); default: the Intel log")  # fmt: skip
@@ -48,6 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="which of the window's k + 1 matches to compute: 'ends' (default: the "
                         "newest and the oldest scan, 2 matches a scan), 'all' (the paper's "
                         "k + 1), or lags such as 1,2,6")  # fmt: skip
+    p.add_argument("--robust", type=robust_setting, default="auto", metavar="auto|off|NU,C",
+                   help="the window filter's Student-t update: 'auto' (default: fitted to a "
+                        "Gaussian pilot run over the first 3000 scans), 'off' (the paper's "
+                        "Gaussian filter) or given NU,C")  # fmt: skip
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
@@ -98,12 +120,16 @@ def run(args: argparse.Namespace) -> dict:
     except (argparse.ArgumentTypeError, ValueError) as e:
         raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
-                         keyframes=keyframes, match_lags=lags,
+                         keyframes=keyframes, match_lags=lags, robust=args.robust,
                          progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip
     consistency = res.innovation_consistency()
+    if res.robust is not None:
+        print(f"robust update: Student-t nu = {res.robust.dof:.3f}, c = {res.robust.scale:.3f}"
+              + (f" (fitted to {res.robust.num_observations} innovations)"
+                 if res.robust.num_observations else ""))  # fmt: skip
     if args.method == "proposed":
         print(f"filter consistency ({consistency.num_updates} updates; consistent: 1, 0.5, 1 %): "
               f"sum NIS / sum dof {consistency.ratio:.2f}, median chi2 probability "
@@ -122,6 +148,7 @@ def run(args: argparse.Namespace) -> dict:
                "seconds": res.seconds, "k": args.k,
                "innovation_consistency": consistency._asdict(),
                "match_lags": list(lags) if lags else None,
+               "robust": None if res.robust is None else res.robust._asdict(),
                "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip
     if rel_path is not None:

@@ -1,5 +1,15 @@
 """Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
 
+from ._egomotion import (
+    METHODS as METHODS,
+    EgoMotionSolution as EgoMotionSolution,
+    plan_egomotion_lattice as plan_egomotion_lattice,
+    run_egomotion as run_egomotion,
+)
+from ._robust import (
+    StudentTFit as StudentTFit,
+    fit_innovation_t as fit_innovation_t,
+)
 from ._window_filter import (
     InnovationConsistency as InnovationConsistency,
     WindowFilterSolution as WindowFilterSolution,
@@ -9,10 +19,4 @@ from ._window_filter import (
     innovation_consistency as innovation_consistency,
     window_filter as window_filter,
     window_step as window_step,
-)
-from ._egomotion import (
-    METHODS as METHODS,
-    EgoMotionSolution as EgoMotionSolution,
-    plan_egomotion_lattice as plan_egomotion_lattice,
-    run_egomotion as run_egomotion,
 )

@@ -48,6 +48,7 @@ from ..sensors import AbstractSensorModel, RangeProfile
 from ._window_filter import (
     check_match_correlation,
     check_motion_inputs,
+    check_robust,
     init_window,
     window_step,
 )
@@ -77,6 +78,11 @@ class EgoMotionSolution(eqx.Module):
             step (proposed method; 0 for the baselines and for scans that are not keyframes).
         innovation_dof: `(T,)` its degrees of freedom; `sum(nis) / sum(dof)` ≈ 1 for
             consistent match covariances (see `window_step`).
+        observation_nis: `(T, k + 1)` per fused observation (entry j < k: the match against
+            scan t-1-j; entry k: the odometry), its normalised innovation squared under the
+            stated covariances (0 where not fused; the input of `fit_innovation_t`).
+        observation_weights: `(T, k + 1)` the robust update's weights (ones without
+            `robust_dof`).
     """
 
     ego_motions: Float[Array, "T 3"]
@@ -90,6 +96,8 @@ class EgoMotionSolution(eqx.Module):
     keyframes: Bool[Array, " T"]
     innovation_nis: Float[Array, " T"]
     innovation_dof: Int[Array, " T"]
+    observation_nis: Float[Array, "T k1"]
+    observation_weights: Float[Array, "T k1"]
 
 
 def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
@@ -139,7 +147,8 @@ def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=N
 
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
                     observation_model="se2", fuse_odometry=False,
-                    match_correlation=0.0, keyframes=None, match_lags=None):  # fmt: skip
+                    match_correlation=0.0, keyframes=None, match_lags=None,
+                    robust_dof=None, robust_scale=1.0):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
@@ -217,12 +226,13 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             new, out = window_step(
                 state, means, covs, ok, u, uc,
                 observation_model=observation_model, fuse_odometry=fuse_odometry,
-                match_correlation=match_correlation,
+                match_correlation=match_correlation, robust_dof=robust_dof,
+                robust_scale=robust_scale,
             )  # fmt: skip
             y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                  out.pose_covariance, codes, out.used[: k + 1],
                  out.initialised_from_odometry, jnp.asarray(True), out.innovation_nis,
-                 out.innovation_dof)  # fmt: skip
+                 out.innovation_dof, out.observation_nis, out.observation_weights)  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
         if keyframes is not None:
@@ -247,7 +257,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 u_acc = jnp.where(is_key, 0.0, u_key)
                 uc_acc = jnp.where(is_key, 0.0, uc_key)
                 nis, dof = jnp.where(is_key, y[9], 0.0), jnp.where(is_key, y[10], 0)
-                y = (ego, *y[1:8], is_key, nis, dof)
+                obs_nis, obs_w = jnp.where(is_key, y[11], 0.0), jnp.where(is_key, y[12], 1.0)
+                y = (ego, *y[1:8], is_key, nis, dof, obs_nis, obs_w)
                 return (state, hist, u_acc, uc_acc, y[3], is_key), y
 
     else:
@@ -273,7 +284,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 hex_[: min(num_prev, k + 1)] & ok
             )
             y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
-                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32))  # fmt: skip
+                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+                 jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
             return (gposes, gc, push(hist, cur_v, cur_ok)), y
 
     return jax.lax.scan(body, carry, xs)
@@ -347,6 +359,8 @@ def run_egomotion(
     match_correlation: ScalarLike = 0.0,
     keyframes: tuple[ScalarLike, ScalarLike] | None = None,
     match_lags: tuple[int, ...] | None = None,
+    robust_dof: ScalarLike | None = None,
+    robust_scale: ScalarLike = 1.0,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -386,6 +400,10 @@ def run_egomotion(
             (`match_results` says `not_matched`). The match against the scan leaving the
             window (ℓ = k + 1) initialises the new slot, hence required. Cost is per match,
             so `k=5, match_lags=(1, 6)` costs about what `k=1` does.
+        robust_dof: `None` (static; the paper's Gaussian filter), or the traced ν ∈ (0, ∞]
+            of the window filter's Student-t update (proposed method; see `window_step` and
+            `fit_innovation_t`; ν = ∞ runs the Gaussian update in the same compiled program).
+        robust_scale: the traced c > 0 of that update.
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -442,6 +460,12 @@ def run_egomotion(
         odometry, odometry_cov,
     )  # fmt: skip
     match_correlation = check_match_correlation(match_correlation)
+    if robust_dof is not None and method != "proposed":
+        raise ValueError("robust_dof is only supported for method='proposed'")
+    robust_dof, robust_scale = check_robust(robust_dof, robust_scale)
+    if robust_dof is not None:  # arrays: traced, one compiled chunk serves every (ν, c)
+        robust_dof = jnp.asarray(robust_dof, profiles.values.dtype)
+        robust_scale = jnp.asarray(robust_scale, profiles.values.dtype)
     if keyframes is not None:
         if method != "proposed":
             raise ValueError("keyframes are only supported for method='proposed'")
@@ -463,7 +487,8 @@ def run_egomotion(
                   lattice_shape=lattice_shape, observation_model=observation_model,
                   fuse_odometry=fuse_odometry,
                   match_correlation=match_correlation, keyframes=keyframes,
-                  match_lags=match_lags)  # fmt: skip
+                  match_lags=match_lags, robust_dof=robust_dof,
+                  robust_scale=robust_scale)  # fmt: skip
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
                            keyframes=keyframes)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
@@ -473,7 +498,8 @@ def run_egomotion(
         ys = _run_chunked(carry0, xs, config, chunk_size, progress)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
-    ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key, nis, dof = ys
+    (ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key, nis, dof, obs_nis,
+     obs_w) = ys
     return EgoMotionSolution(
         ego_motions=ego,
         ego_covariances=ego_cov,
@@ -486,6 +512,8 @@ def run_egomotion(
         keyframes=is_key.at[0].set(True),
         innovation_nis=nis,
         innovation_dof=dof,
+        observation_nis=obs_nis,
+        observation_weights=obs_w,
     )
 
 

@@ -30,7 +30,15 @@ $j$ of the observation arrays is the match against scan $t - 1 - j$):
   $\nu^T S^{-1} \nu$ of its update and its degrees of freedom (3 per fused observation; the
   match that initialises the new slot is the prediction, not an innovation). For a
   consistent filter it is $\chi^2$ distributed, so $\sum \mathrm{NIS} / \sum \mathrm{dof}
-  \approx 1$ over a run; larger means the match covariances are too small.
+  \approx 1$ over a run; larger means the match covariances are too small. With it comes the
+  Gaussian log-likelihood $\log \mathcal N(\nu; 0, S)$, whose sum over a run is the
+  marginal likelihood of the matches: a ground-truth-free loss for tuning the covariance
+  parameters (`match_covariance_scales`) by gradient descent.
+- **Heavy tails (beyond the paper).** `robust_dof` replaces the Gaussian update by an
+  iteratively reweighted one under a Student-t model of each observation, so that a match
+  far outside its covariance moves the window less (`_robust.py` fits the model to a run's
+  own innovations). The reported NIS, log-likelihood and per-observation NIS are those of
+  the stated covariances either way; `observation_weights` gives the weights.
 - **Failed matches** (`valid = False`) are skipped; when the match that initialises the new slot
   failed, the odometry prediction $X_{t-1} \oplus u_t$ (covariance through the Jacobians plus the
   odometry's) takes its place. Outputs say which observations were used.
@@ -55,8 +63,11 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._compiled import compiled
 from .._custom_types import ScalarLike
-from .._numerics import is_psd3, psd_solve, symmetrize, wrap_angle
+from .._numerics import is_psd3, symmetrize, wrap_angle
 from ..geometry import se2_between, se2_compose
+
+#: reweighting passes of the robust update (see `window_step`)
+ROBUST_ITERATIONS = 1
 
 
 class WindowState(eqx.Module):
@@ -94,6 +105,10 @@ class WindowStep(eqx.Module):
     initialised_from_odometry: Bool[Array, ""]
     innovation_nis: Float[Array, ""]  # ν^T S^{-1} ν of the step's update (0 without one)
     innovation_dof: Int[Array, ""]  # its degrees of freedom: 3 × the observations fused
+    innovation_log_likelihood: Float[Array, ""]  # log N(ν; 0, S) (0 without an update)
+    # per observation (k + 1: the matches against scans t-1 … t-k, then the odometry):
+    observation_nis: Float[Array, " k1"]  # ν_iᵀ S_ii⁻¹ ν_i with the stated covariances (0 unused)
+    observation_weights: Float[Array, " k1"]  # robust weights (ones without `robust_dof`)
 
 
 def init_window(k: int, dtype=None) -> WindowState:
@@ -135,6 +150,10 @@ def window_step(
     observation_model: str = "se2",
     fuse_odometry: bool = False,
     match_correlation: ScalarLike = 0.0,
+    match_covariance_scales: Float[ArrayLike, " k1"] | None = None,
+    robust_dof: ScalarLike | None = None,
+    robust_scale: ScalarLike = 1.0,
+    robust_iterations: int = ROBUST_ITERATIONS,
 ) -> tuple[WindowState, WindowStep]:
     """One filter step for a new scan (see the module docstring).
 
@@ -150,6 +169,19 @@ def window_step(
         match_correlation: traced ρ ∈ [0, 1): the common correlation of the step's matches;
             each of the m used match covariances is inflated by 1 + (m − 1)ρ (0: the paper's
             independent matches; see the module docstring).
+        match_covariance_scales: traced `(k + 1,)` positive factors on the match covariances,
+            entry j for the match against scan t-1-j (`None`: ones, the matcher's own
+            covariances), e.g. fitted by maximising the run's `innovation_log_likelihood`.
+        robust_dof: `None` (static): the paper's Gaussian update. Else the traced degrees of
+            freedom ν ∈ (0, ∞] of a Student-t model of the observations: each observation's
+            covariance is divided by its weight (ν + 3) / (ν + d_i / c), with d_i its
+            normalised innovation squared under the stated covariances — the statistic that
+            `filtering.fit_innovation_t` fits ν and c to; ν = ∞ is the Gaussian update.
+        robust_scale: traced c > 0 of that model (the t scale matrix is c S).
+        robust_iterations: static reweighting passes (default 1, the weights of the stated
+            innovations). More passes recompute d_i from the reweighted S (iteratively
+            reweighted least squares); on the Intel log that fixed point needs ~50 passes
+            to settle its weights to 0.02.
 
     Returns:
         `(new_state, step_outputs)`.
@@ -159,6 +191,11 @@ def window_step(
     if observation_model not in ("se2", "linear"):
         raise ValueError(f"observation_model must be 'se2' or 'linear', got {observation_model!r}")
     n = jnp.sum(state.active)  # active slots before the step
+    if match_covariance_scales is not None:
+        scales = jnp.asarray(match_covariance_scales, dtype)
+        if scales.shape != (k + 1,):
+            raise ValueError(f"match_covariance_scales must be ({k + 1},), got {scales.shape}")
+        match_covariances = match_covariances * scales[:, None, None]
     # equicorrelated matches: inflate each of the m fused covariances by 1 + (m - 1)ρ
     num_fused = jnp.sum(match_valid & (jnp.arange(k + 1) <= n))
     extra = jnp.maximum(num_fused - 1, 0).astype(dtype)
@@ -233,15 +270,40 @@ def window_step(
     mask = jnp.repeat(used, 3).astype(dtype)
     innovation = _wrap3(z - h).reshape(-1) * mask
     jac = jac * mask[:, None]
-    r_big = jax.scipy.linalg.block_diag(*[r[i] for i in range(k + 1)])
-    r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
-    s_cov = symmetrize(jac @ pred_cov @ jac.T + r_big)
-    # one factorisation of S for the gain P Hᵀ S⁻¹ and the normalised innovation squared,
-    # χ²(3 × observations) for a consistent filter (the masked rows have zero innovation and
-    # unit S, so they add nothing)
-    solved = psd_solve(s_cov, jnp.concatenate([jac @ pred_cov, innovation[:, None]], axis=1))
-    gain = solved[:, :-1].T
-    nis = innovation @ solved[:, -1]
+    hph = jac @ pred_cov @ jac.T
+    eye_blocks = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (k + 1, 3, 3))
+    r = jnp.where(used[:, None, None], r, eye_blocks)  # unused blocks never reach S
+    blocks = innovation.reshape(k + 1, 3)
+
+    def solve_update(r_blocks):
+        """S for these observation covariances, factorised once for the gain P Hᵀ S⁻¹, the
+        normalised innovation squared and log det S (masked rows: zero innovation, unit S)."""
+        r_big = jax.scipy.linalg.block_diag(*[r_blocks[i] for i in range(k + 1)])
+        r_big = r_big * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
+        s_cov = symmetrize(hph + r_big)
+        factor = jax.scipy.linalg.cho_factor(s_cov, lower=True)
+        solved = jax.scipy.linalg.cho_solve(
+            factor, jnp.concatenate([jac @ pred_cov, innovation[:, None]], axis=1)
+        )
+        s_blocks = jnp.stack([s_cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(k + 1)])
+        whitened = jnp.linalg.solve(s_blocks, blocks[..., None])[..., 0]
+        block_nis = jnp.einsum("ni,ni->n", blocks, whitened)
+        log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(factor[0])))
+        return r_big, solved[:, :-1].T, innovation @ solved[:, -1], block_nis, log_det
+
+    # the stated covariances: χ²(3 × observations) for a consistent filter
+    r_big, gain, nis, block_nis, log_det = solve_update(r)
+    dof = 3 * jnp.sum(used).astype(jnp.int32)
+    log_likelihood = -0.5 * (nis + log_det + dof.astype(dtype) * jnp.log(2.0 * jnp.pi))
+    weights = jnp.ones((k + 1,), dtype)
+    if robust_dof is not None:  # Student-t weights of the blocks' normalised innovations
+        nu_t = jnp.asarray(robust_dof, dtype)
+        c_t = jnp.asarray(robust_scale, dtype)
+        d = block_nis
+        for _ in range(robust_iterations):
+            # (ν + 3) / (ν + d / c), written so that ν = ∞ gives exactly 1 (the Gaussian)
+            weights = jnp.where(used, 1.0 / (1.0 + (d / c_t - 3.0) / (nu_t + 3.0)), 1.0)
+            r_big, gain, _, d, _ = solve_update(r / weights[:, None, None])
     mean = pred + gain @ innovation
     mean = _wrap3(_blocks(mean, k)).reshape(-1)
     ikh = jnp.eye(3 * k, dtype=dtype) - gain @ jac
@@ -287,7 +349,10 @@ def window_step(
         ),
         initialised_from_odometry=~ok_b,
         innovation_nis=nis,
-        innovation_dof=3 * jnp.sum(used).astype(jnp.int32),
+        innovation_dof=dof,
+        innovation_log_likelihood=log_likelihood,
+        observation_nis=block_nis,
+        observation_weights=weights,
     )
     return new_state, out
 
@@ -351,6 +416,9 @@ class WindowFilterSolution(eqx.Module):
     initialised_from_odometry: Bool[Array, " T"]
     innovation_nis: Float[Array, " T"]
     innovation_dof: Int[Array, " T"]
+    innovation_log_likelihood: Float[Array, " T"]
+    observation_nis: Float[Array, "T k1"]
+    observation_weights: Float[Array, "T k1"]
     final_state: WindowState
 
 
@@ -384,6 +452,39 @@ def check_match_correlation(rho):
     return rho
 
 
+def check_match_covariance_scales(scales, k: int):
+    """`(k + 1,)` positive finite factors (`None` stays `None`): a `ValueError` for the shape
+    or for concrete bad values, `eqx.error_if` when traced."""
+    if scales is None:
+        return None
+    scales = jnp.asarray(scales)
+    if scales.shape != (k + 1,):
+        raise ValueError(f"match_covariance_scales must have shape ({k + 1},), got {scales.shape}")
+    bad = ~jnp.all(jnp.isfinite(scales) & (scales > 0))
+    message = "match_covariance_scales must be positive and finite"
+    if isinstance(scales, jax.core.Tracer):
+        return eqx.error_if(scales, bad, message)
+    if bool(bad):
+        raise ValueError(f"{message}, got {np.asarray(scales)}")
+    return scales
+
+
+def check_robust(dof, scale):
+    """ν ∈ (0, ∞] and c ∈ (0, ∞) of the Student-t update (`dof=None`: Gaussian, unchecked):
+    a `ValueError` for concrete values, `eqx.error_if` when traced."""
+    if dof is None:
+        return None, scale
+    message = "robust_dof must lie in (0, inf] and robust_scale in (0, inf)"
+    if isinstance(dof, jax.core.Tracer) or isinstance(scale, jax.core.Tracer):
+        d, c = jnp.asarray(dof), jnp.asarray(scale)
+        bad = ~((d > 0) & ~jnp.isnan(d) & (c > 0) & jnp.isfinite(c))
+        return eqx.error_if(d, bad, message), c
+    d, c = float(np.asarray(dof)), float(np.asarray(scale))
+    if not (d > 0 and c > 0 and np.isfinite(c)):
+        raise ValueError(f"{message}, got {d} and {c}")
+    return dof, scale
+
+
 @compiled
 def window_filter(
     match_means: Float[Array, "T k1 3"],
@@ -396,6 +497,10 @@ def window_filter(
     observation_model: str = "se2",
     fuse_odometry: bool = False,
     match_correlation: ScalarLike = 0.0,
+    match_covariance_scales: Float[ArrayLike, " k1"] | None = None,
+    robust_dof: ScalarLike | None = None,
+    robust_scale: ScalarLike = 1.0,
+    robust_iterations: int = ROBUST_ITERATIONS,
 ) -> WindowFilterSolution:
     """Run the window filter over given matches (one `lax.scan`).
 
@@ -411,6 +516,12 @@ def window_filter(
         fuse_odometry: also fuse odometry as an observation.
         match_correlation: traced ρ of the equicorrelated-match inflation (see
             `window_step`; 0 = independent matches).
+        match_covariance_scales: traced `(k + 1,)` positive factors on the covariances of
+            the matches against scans t-1-j (`None`: ones); checked positive and finite.
+        robust_dof: the Student-t update's ν ∈ (0, ∞] (see `window_step`; `None`: the
+            Gaussian update), checked.
+        robust_scale: its c > 0, checked.
+        robust_iterations: static reweighting passes (see `window_step`).
 
     Returns:
         `WindowFilterSolution`.
@@ -435,6 +546,8 @@ def window_filter(
         match_means, match_covariances, match_valid, odometry, odometry_covariances
     )
     match_correlation = check_match_correlation(match_correlation)
+    match_covariance_scales = check_match_covariance_scales(match_covariance_scales, k)
+    robust_dof, robust_scale = check_robust(robust_dof, robust_scale)
     dtype = match_means.dtype
     state0 = init_window(k, dtype)
     # matches against scans before scan 0 do not exist
@@ -447,6 +560,8 @@ def window_filter(
         new, out = window_step(
             state, mm, mc, mv, u, uc, observation_model=observation_model,
             fuse_odometry=fuse_odometry, match_correlation=match_correlation,
+            match_covariance_scales=match_covariance_scales, robust_dof=robust_dof,
+            robust_scale=robust_scale, robust_iterations=robust_iterations,
         )  # fmt: skip
         return new, out
 
@@ -471,5 +586,8 @@ def window_filter(
         initialised_from_odometry=outs.initialised_from_odometry,
         innovation_nis=outs.innovation_nis,
         innovation_dof=outs.innovation_dof,
+        innovation_log_likelihood=outs.innovation_log_likelihood,
+        observation_nis=outs.observation_nis,
+        observation_weights=outs.observation_weights,
         final_state=final,
     )

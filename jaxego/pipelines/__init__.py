@@ -2,9 +2,11 @@
 
 from ._laser_odometry import (
     LASER_SIGMA_MM as LASER_SIGMA_MM,
+    ROBUST_PILOT_SCANS as ROBUST_PILOT_SCANS,
     LaserOdometryResult as LaserOdometryResult,
     OdometryNoise as OdometryNoise,
     calibrate_odometry_noise as calibrate_odometry_noise,
+    calibrate_robust_update as calibrate_robust_update,
     laser_match_lags as laser_match_lags,
     laser_match_parameters as laser_match_parameters,
     laser_odometry as laser_odometry,

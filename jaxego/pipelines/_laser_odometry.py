@@ -26,6 +26,11 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   cost of k = 1 with the six-scan baseline of k = 5. `benchmarks/study_laser_window.py`
   checks the choice on simulated laser runs: at two matches a scan, k = 1 and 3 are clearly
   worse than k = 5, and k = 5, 8 and 10 are within one standard error of each other.
+- *Heavy tails* (beyond the paper; session 15) — the window filter's Student-t update
+  (`robust="auto"`): a pilot run of the Gaussian filter over the log's first
+  `ROBUST_PILOT_SCANS` scans gives the normalised innovations of its matches, to which
+  `filtering.fit_innovation_t` fits ν and c by maximum likelihood
+  (`calibrate_robust_update`); the run then down-weights the matches in the tail.
 """
 
 import dataclasses
@@ -42,6 +47,8 @@ from jaxtyping import Array, Float
 from ..filtering import (
     EgoMotionSolution,
     InnovationConsistency,
+    StudentTFit,
+    fit_innovation_t,
     innovation_consistency,
     run_egomotion,
 )
@@ -62,6 +69,8 @@ REFINEMENT_THETA_PHASES = 5
 #: the paper's window; with `match_lags="ends"` it costs two matches a scan, like k = 1
 #: (`benchmarks/study_laser_window.py`)
 WINDOW_K = 5
+#: scans of the Gaussian pilot run that `calibrate_robust_update` fits the t model to
+ROBUST_PILOT_SCANS = 3000
 
 
 class OdometryNoise(eqx.Module):
@@ -235,6 +244,7 @@ class LaserOdometryResult(eqx.Module):
         odometry_poses: `(T, 3)` the log's odometry laser poses.
         solution: the `EgoMotionSolution` (millimetres, the first scan's frame).
         noise: the odometry noise model used.
+        robust: the Student-t model of the window filter's update (`None`: Gaussian).
         lattice_shape: the lattice used.
         seconds: wall time of `laser_odometry` (compilation, and the noise calibration when
             it ran, included), static.
@@ -245,6 +255,7 @@ class LaserOdometryResult(eqx.Module):
     odometry_poses: np.ndarray
     solution: EgoMotionSolution
     noise: OdometryNoise
+    robust: StudentTFit | None = eqx.field(static=True)
     lattice_shape: LatticeShape = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
 
@@ -278,6 +289,37 @@ def laser_match_lags(
     return check_match_lags(match_lags, k, method)
 
 
+def calibrate_robust_update(
+    log: CarmenLog,
+    *,
+    k: int = WINDOW_K,
+    match_lags: tuple[int, ...] | str | None = "ends",
+    sensor: LaserSensor | None = None,
+    params: MatchParameters | None = None,
+    noise: OdometryNoise | None = None,
+    lattice_shape: LatticeShape | None = None,
+    num_scans: int = ROBUST_PILOT_SCANS,
+    chunk_size: int = 1024,
+) -> StudentTFit | None:
+    """Fit the window filter's Student-t update to the log's own matches (no ground truth).
+
+    Runs the Gaussian filter (ν = ∞, the same compiled chunk as the robust run) over the
+    first `num_scans` scans with the pipeline's settings and fits ν and c to the normalised
+    innovations of its fused matches (`filtering.fit_innovation_t`). Returns `None`, with a
+    warning, when the pilot has fewer than 30 fused matches.
+    """
+    pilot = log.take(slice(0, min(num_scans, log.num_scans)))
+    run = laser_odometry(pilot, k=k, match_lags=match_lags, sensor=sensor, params=params,
+                         noise=noise, lattice_shape=lattice_shape, robust=(np.inf, 1.0),
+                         chunk_size=chunk_size)  # fmt: skip
+    try:
+        return fit_innovation_t(np.asarray(run.solution.observation_nis))
+    except ValueError as err:
+        warnings.warn(f"robust update not calibrated ({err}); running the Gaussian filter",
+                      stacklevel=2)  # fmt: skip
+        return None
+
+
 def laser_odometry(
     log: CarmenLog,
     *,
@@ -289,6 +331,7 @@ def laser_odometry(
     lattice_shape: LatticeShape | None = None,
     keyframes: tuple[float, float] | None = None,
     match_lags: tuple[int, ...] | str | None = "ends",
+    robust: str | StudentTFit | tuple[float, float] | None = "auto",
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -306,6 +349,10 @@ def laser_odometry(
             last keyframe enter the window (see `run_egomotion`); default every scan.
         match_lags: which of the window's k + 1 matches the proposed method computes (see
             `laser_match_lags`): `"ends"` (default), `"all"`/`None`, or explicit lags.
+        robust: the window filter's update (proposed method): `"auto"` (default) fits a
+            Student-t model to a Gaussian pilot run (`calibrate_robust_update`, included in
+            `seconds`); a `StudentTFit` or `(ν, c)` uses that model; `None` is the paper's
+            Gaussian filter (a separately compiled program).
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
@@ -320,17 +367,34 @@ def laser_odometry(
     cov = np.asarray(noise.covariance(jnp.asarray(inc)))
     if lattice_shape is None:
         lattice_shape = plan_laser_lattice(cov, bearing_step=log.bearing_step, params=params)
+    if method != "proposed" or robust is None:
+        fit, robust_kw = None, {}
+    else:
+        if isinstance(robust, str):
+            if robust != "auto":
+                raise ValueError(f"robust must be 'auto', a StudentTFit, (dof, scale) or None, "
+                                 f"got {robust!r}")  # fmt: skip
+            robust = calibrate_robust_update(
+                log, k=k, match_lags=match_lags, sensor=sensor, params=params, noise=noise,
+                lattice_shape=lattice_shape, chunk_size=chunk_size,
+            )  # fmt: skip
+        if robust is not None and not isinstance(robust, StudentTFit):
+            dof, scale = (float(v) for v in robust)  # given (ν, c): no fit statistics
+            robust = StudentTFit(dof, scale, 0, float("nan"), float("nan"))
+        fit = robust
+        dof, scale = (np.inf, 1.0) if robust is None else (robust.dof, robust.scale)
+        robust_kw = dict(robust_dof=float(dof), robust_scale=float(scale))
     prof = log.profiles(scale=MM)
     dtype = prof.values.dtype
     sol = run_egomotion(prof, jnp.asarray(inc, dtype), jnp.asarray(cov, dtype), sensor=sensor,
                         k=k, params=params, method=method, lattice_shape=lattice_shape,
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
                         keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
-                        match_lags=match_lags, progress=progress)  # fmt: skip
+                        match_lags=match_lags, progress=progress, **robust_kw)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)
-    return LaserOdometryResult(log.timestamps, poses, log.laser_poses, sol, noise,
+    return LaserOdometryResult(log.timestamps, poses, log.laser_poses, sol, noise, fit,
                                lattice_shape, time.perf_counter() - start)  # fmt: skip
 
 
