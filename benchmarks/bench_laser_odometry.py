@@ -6,7 +6,13 @@ rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 �
 next to the published figures, with the wall time of a second (compiled) run.
 
     python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
-        [--lags ends|all|1,2,6] [--robust auto|off] [--x64]
+        [--lags ends|all|1,2,6] [--robust auto|off] [--jitter N] [--x64]
+
+`--jitter N` also reruns each proposed setting N times on the log with its odometry poses
+moved by 1 µm (seeded Gaussian noise; the robust fit and lattice of the first run reused) and
+prints the spread of the relation errors: over 13,631 chained float32 matches, such a change
+flips single lattice decisions and moves the all-relation figure by several centimetres, so
+two settings are only told apart beyond that spread.
 
 The proposed method's second (timed) run reuses the first run's robust fit, so its time
 excludes the pilot run of `calibrate_robust_update`, as it excludes the odometry noise
@@ -17,6 +23,7 @@ import argparse
 import json
 import time
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -43,8 +50,11 @@ def main():
     ap.add_argument("--lags", default="ends", metavar="ends|all|L1,L2,...",
                     help="the proposed method's match_lags: 'ends' = (1, k + 1) for each k (the "
                          "pipeline's default), 'all' (the paper's k + 1 matches) or lags")
-    ap.add_argument("--robust", default="auto", choices=["auto", "off"],
-                    help="the proposed method's Student-t update: fitted (auto) or Gaussian (off)")
+    ap.add_argument("--robust", default="off", choices=["off", "auto"],
+                    help="the proposed method's update: Gaussian (off, the pipeline's default) or "
+                         "the Student-t update fitted to a Gaussian pilot run (auto)")
+    ap.add_argument("--jitter", type=int, default=0, metavar="N",
+                    help="N reruns of each proposed setting with 1 µm odometry jitter")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.x64)
     from jaxego import data, io, trajectory
@@ -72,6 +82,10 @@ def main():
           {k: round(float(v), 6) for k, v in vars(noise).items()})  # fmt: skip
     rows = {"odometry": log.laser_poses}
     times = {}
+    jitter_runs = {}
+    ts_all = log.timestamps
+    rel_all = rel.take(np.nonzero((rel.t1 >= ts_all[0]) & (rel.t2 <= ts_all[-1])
+                                  & (rel.t2 >= ts_all[0]) & (rel.t1 <= ts_all[-1]))[0])  # fmt: skip
     runs = [(m, 1) for m in args.methods.split(",") if m != "proposed"]
     if "proposed" in args.methods.split(","):
         runs = [("proposed", int(k)) for k in args.k.split(",")] + runs
@@ -92,8 +106,8 @@ def main():
                 name = f"{name} (lags {kw['match_lags']})"
         if method.startswith("proposed"):
             kw["robust"] = "auto" if args.robust == "auto" else None
-            if args.robust == "off":
-                name = f"{name} (Gaussian)"
+            if args.robust == "auto":
+                name = f"{name} (Student-t)"
         if method == "proposed+keyframes":
             method, kw = "proposed", {**kw, "keyframes": keyframes}
             name = f"proposed (k = {k}, keyframes {args.keyframes})"
@@ -106,6 +120,29 @@ def main():
                                 lattice_shape=first.lattice_shape, **kw)  # fmt: skip
         rows[name] = second.poses
         times[name] = (first.seconds, second.seconds)
+        if method.startswith("proposed") and args.jitter:
+            spread = []
+            for seed in range(1, args.jitter + 1):
+                rng = np.random.default_rng(seed)
+                moved = log.laser_poses + np.c_[rng.normal(0.0, 1e-6, (log.num_scans, 2)),
+                                                np.zeros(log.num_scans)]  # fmt: skip
+                jittered = eqx.tree_at(lambda g: g.laser_poses, log, moved)
+                run = laser_odometry(jittered, noise=noise, method=method, k=k,
+                                     lattice_shape=first.lattice_shape, **kw)  # fmt: skip
+                e = trajectory.relation_errors(
+                    trajectory.Trajectory.from_se2(run.poses, ts_all), rel_all
+                )  # fmt: skip
+                spread.append(float(e.translation.mean))
+                print(f"  jitter seed {seed}: all relations {spread[-1]:.3f} m, rotation "
+                      f"{np.degrees(float(e.rotation.mean)):.2f}°, local "
+                      f"{float(e.local_translation.mean):.4f} m", flush=True)
+            e0 = trajectory.relation_errors(trajectory.Trajectory.from_se2(second.poses, ts_all),
+                                            rel_all)  # fmt: skip
+            spread.append(float(e0.translation.mean))
+            print(f"{name}: all relations over {len(spread)} runs (unjittered last): mean "
+                  f"{np.mean(spread):.3f} m, std {np.std(spread, ddof=1):.3f}, range "
+                  f"{min(spread):.3f}–{max(spread):.3f}", flush=True)
+            jitter_runs[name] = spread
         per_scan = 1e3 * second.seconds / log.num_scans
         c = second.innovation_consistency()
         nis = (f", NIS: Σ/Σ dof {c.ratio:.2f}, median χ² probability {c.median_probability:.2f}, "
@@ -129,7 +166,8 @@ def main():
         out[name] = {"all": e.translation.as_dict(), "all_rotation": e.rotation.as_dict(),
                      "local": e.local_translation.as_dict(),
                      "local_rotation": e.local_rotation.as_dict(),
-                     "seconds": times.get(name)}  # fmt: skip
+                     "seconds": times.get(name),
+                     "jitter_all_translation": jitter_runs.get(name)}  # fmt: skip
     for name, (m, s) in PUBLISHED.items():
         print(f"| {name} (published) | {m:.3f} ± {s:.3f} | – | – | – |")
     if args.json:

@@ -72,9 +72,11 @@ def main():
     for dist, deg in CANDIDATES:
         t0 = time.perf_counter()
         kf = None if dist == 0 and deg == 0 else (dist, np.radians(deg))
-        f = laser_odometry(log, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape)
+        f = laser_odometry(log, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape,
+                           robust=None)  # the Gaussian filter these figures were measured with
         shape = f.lattice_shape
-        b = laser_odometry(back, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape)
+        b = laser_odometry(back, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape,
+                           robust=None)
         per = disagreement(f.poses, b.poses[::-1])
         rows.append(((dist, deg), float(np.mean(per))))
         print(f"| {dist}, {deg} | {np.mean(per):.3f} | {' / '.join(f'{v:.3f}' for v in per)} | "

@@ -67,7 +67,8 @@ def main():
     for dist, deg in CANDIDATES:
         t0 = time.perf_counter()
         kf = None if dist == 0 and deg == 0 else (dist, np.radians(deg))
-        res = laser_odometry(log, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape)
+        res = laser_odometry(log, noise=noise, k=args.k, keyframes=kf, lattice_shape=shape,
+                             robust=None)  # the Gaussian filter these figures were measured with
         shape = res.lattice_shape
         final, mean, xy, th = self_assessed_drift(res, path)
         print(f"| {dist}, {deg} | {final:.3f} | {mean:.3f} | {xy:.2e} | {th:.2e} | "

@@ -104,7 +104,7 @@ def innovation_breakdown(log, noise):
     log with the pipeline's default window, by the step's odometry length, turn, turn rate and
     change of turn rate (the last two test motion distortion during the sweep), and how they
     cluster in time."""
-    res = laser_odometry(log, noise=noise)
+    res = laser_odometry(log, noise=noise, robust=None)  # the paper's Gaussian filter
     sol = res.solution
     nis = np.asarray(sol.innovation_nis, np.float64)
     dof = np.asarray(sol.innovation_dof)

@@ -23,7 +23,13 @@ from jaxego import (
     trajectory,
 )
 from jaxego.cli import main
-from jaxego.pipelines import OdometryNoise, calibrate_odometry_noise, laser_match_lags
+from jaxego.cli._laser_odometry import robust_setting
+from jaxego.pipelines import (
+    OdometryNoise,
+    calibrate_odometry_noise,
+    laser_match_lags,
+    laser_odometry,
+)
 from jaxego.pipelines._laser_odometry import _features, _irls
 
 
@@ -190,10 +196,26 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     out = tmp_path / "out"
     args = ["laser-odometry", str(src), "--scans", "30", "--out", str(out), "--no-progress"]
     # the excerpt's first 30 scans stand still: no noise calibration, a warning, defaults
-    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
-        assert main(args + ["--refinement", "1,2"]) == 0
+    # — and, with --robust auto, too few innovations (28 < 30) to fit the Student-t update:
+    # the Gaussian filter (ν = ∞ in the robust update's compiled program)
+    with pytest.warns(UserWarning, match="odometry noise not calibrated"), \
+            pytest.warns(UserWarning, match="robust update not calibrated"):
+        assert main(args + ["--refinement", "1,2", "--robust", "auto"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["refinement"] == [1, 2] and summary["scans"] == 30
+    assert summary["robust"] is None
+    # a given Student-t model (the same compiled program: ν and c are traced)
+    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+        assert main(args + ["--refinement", "1,2", "--robust", "2.5,0.5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robust"]["dof"] == 2.5 and summary["robust"]["scale"] == 0.5
+    assert robust_setting("off") is None and robust_setting("auto") == "auto"
+    with pytest.raises(ValueError, match="robust must be 'auto'"):
+        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
+                       robust="sometimes")  # fmt: skip
+    for bad in ("2.5", "x,1", "0,1", "2,0", "2,inf"):
+        with pytest.raises(SystemExit):
+            main(args + ["--robust", bad])
     assert np.loadtxt(out / "trajectory.txt").shape == (30, 8)
     for bad in ("4", "4,x", "-1,5"):
         with pytest.raises(SystemExit):
@@ -251,6 +273,7 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     # update a scan from the third on (the newest match against the prediction)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["k"] == 5 and summary["match_lags"] == [1, 6]
+    assert summary["robust"] is None  # the paper's Gaussian filter by default
     nis = summary["innovation_consistency"]
     assert nis["num_updates"] == log.num_scans - 2
     assert 0.05 < nis["median_probability"] < 0.95 and np.isfinite(nis["ratio"])

@@ -66,10 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="which of the window's k + 1 matches to compute: 'ends' (default: the "
                         "newest and the oldest scan, 2 matches a scan), 'all' (the paper's "
                         "k + 1), or lags such as 1,2,6")  # fmt: skip
-    p.add_argument("--robust", type=robust_setting, default="auto", metavar="auto|off|NU,C",
-                   help="the window filter's Student-t update: 'auto' (default: fitted to a "
-                        "Gaussian pilot run over the first 3000 scans), 'off' (the paper's "
-                        "Gaussian filter) or given NU,C")  # fmt: skip
+    p.add_argument("--robust", type=robust_setting, default=None, metavar="off|auto|NU,C",
+                   help="the window filter's update: 'off' (default: the paper's Gaussian "
+                        "filter), 'auto' (a Student-t model fitted to a Gaussian pilot run "
+                        "over the first 3000 scans) or a given Student-t NU,C")  # fmt: skip
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "

@@ -26,11 +26,13 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   cost of k = 1 with the six-scan baseline of k = 5. `benchmarks/study_laser_window.py`
   checks the choice on simulated laser runs: at two matches a scan, k = 1 and 3 are clearly
   worse than k = 5, and k = 5, 8 and 10 are within one standard error of each other.
-- *Heavy tails* (beyond the paper; session 15) — the window filter's Student-t update
-  (`robust="auto"`): a pilot run of the Gaussian filter over the log's first
+- *Heavy tails* (beyond the paper; session 15; off by default) — the window filter's
+  Student-t update (`robust="auto"`): a pilot run of the Gaussian filter over the log's first
   `ROBUST_PILOT_SCANS` scans gives the normalised innovations of its matches, to which
   `filtering.fit_innovation_t` fits ν and c by maximum likelihood
-  (`calibrate_robust_update`); the run then down-weights the matches in the tail.
+  (`calibrate_robust_update`); the run then down-weights the matches in the tail. The t
+  model describes the innovations far better than the Gaussian, but on the Intel log the
+  reweighted estimate is no more accurate (README), so the paper's filter stays the default.
 """
 
 import dataclasses
@@ -331,7 +333,7 @@ def laser_odometry(
     lattice_shape: LatticeShape | None = None,
     keyframes: tuple[float, float] | None = None,
     match_lags: tuple[int, ...] | str | None = "ends",
-    robust: str | StudentTFit | tuple[float, float] | None = "auto",
+    robust: str | StudentTFit | tuple[float, float] | None = None,
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -349,10 +351,11 @@ def laser_odometry(
             last keyframe enter the window (see `run_egomotion`); default every scan.
         match_lags: which of the window's k + 1 matches the proposed method computes (see
             `laser_match_lags`): `"ends"` (default), `"all"`/`None`, or explicit lags.
-        robust: the window filter's update (proposed method): `"auto"` (default) fits a
-            Student-t model to a Gaussian pilot run (`calibrate_robust_update`, included in
-            `seconds`); a `StudentTFit` or `(ν, c)` uses that model; `None` is the paper's
-            Gaussian filter (a separately compiled program).
+        robust: the window filter's update (proposed method): `None` (default) is the
+            paper's Gaussian filter; `"auto"` fits a Student-t model to a Gaussian pilot run
+            (`calibrate_robust_update`, included in `seconds`); a `StudentTFit` or `(ν, c)`
+            uses that model (one compiled program for every model). Not the default: on the
+            Intel log it did not lower the relation errors (README, session 15).
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
