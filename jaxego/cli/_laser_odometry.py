@@ -12,14 +12,21 @@ from pathlib import Path
 METHODS = ("proposed", "without_kalman", "without_uncertainty")
 
 
+def _numbers(text: str, kind, expected: str, count: int | None = None) -> tuple:
+    """Comma-separated numbers of `kind` (exactly `count` of them when given), or an
+    `argparse.ArgumentTypeError` that says what was `expected`."""
+    try:
+        values = tuple(kind(v) for v in text.split(","))
+    except ValueError:
+        values = None
+    if values is None or (count is not None and len(values) != count):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return values
+
+
 def refinement_setting(text: str) -> tuple[int, int]:
     """`"PASSES,PHASES"` → `(passes, phases)` for `laser_match_parameters` (argparse type)."""
-    try:
-        passes, phases = (int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected PASSES,PHASES (two integers, e.g. 4,5), got {text!r}"
-        ) from None
+    passes, phases = _numbers(text, int, "PASSES,PHASES (two integers, e.g. 4,5)", 2)
     if passes < 0 or phases < 1:
         raise argparse.ArgumentTypeError(f"need PASSES >= 0 and PHASES >= 1, got {text!r}")
     return passes, phases
@@ -30,27 +37,15 @@ def lags_setting(text: str) -> tuple[int, ...] | str:
     `(1, 6)` (raises `argparse.ArgumentTypeError` for anything else)."""
     if text in ("ends", "all"):
         return text
-    try:
-        return tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected 'ends', 'all' or comma-separated lags (e.g. 1,6), got {text!r}"
-        ) from None
+    return _numbers(text, int, "'ends', 'all' or comma-separated lags (e.g. 1,6)")
 
 
 def robust_setting(text: str) -> str | tuple[float, float] | None:
     """`--robust` text → `laser_odometry(robust=...)`: `"auto"`, `"off"` → `None`, or
     `"NU,C"` → `(ν, c)` with ν > 0 and c > 0 (raises `argparse.ArgumentTypeError`)."""
-    if text == "auto":
-        return "auto"
-    if text == "off":
-        return None
-    try:
-        dof, scale = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected 'auto', 'off' or NU,C (e.g. 2.5,0.5), got {text!r}"
-        ) from None
+    if text in ("auto", "off"):
+        return None if text == "off" else text
+    dof, scale = _numbers(text, float, "'auto', 'off' or NU,C (e.g. 2.5,0.5)", 2)
     if not (dof > 0 and 0 < scale < float("inf")):
         raise argparse.ArgumentTypeError(f"need NU > 0 and a finite C > 0, got {text!r}")
     return dof, scale
