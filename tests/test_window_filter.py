@@ -9,7 +9,12 @@ import pytest
 from scipy.stats import chi2
 
 from jaxego import sim
-from jaxego.filtering import fit_innovation_t, innovation_consistency, window_filter
+from jaxego.filtering import (
+    fit_innovation_t,
+    fit_match_covariance_scales,
+    innovation_consistency,
+    window_filter,
+)
 from jaxego.geometry import se2_between
 
 from . import _window_reference as ref
@@ -406,3 +411,30 @@ def test_student_t_fit_refuses_bad_input():
         fit_innovation_t(np.r_[np.ones(40), np.inf], used=np.ones(41, bool))
     with pytest.raises(ValueError, match="shape"):
         fit_innovation_t(np.ones(40), used=np.ones(39, bool))
+
+
+def test_match_covariance_scales_fitted_by_likelihood_recover_the_true_noise():
+    """Matches whose true noise is 1, 2.5 and 4 times their stated covariance (by lag): the
+    maximum of the innovations' marginal likelihood, found by BFGS with gradients through
+    the filter, gives those factors back (no ground truth used by the fit)."""
+    T, k = 200, 2
+    controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
+    poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
+    rng = np.random.default_rng(5)
+    sig, true = np.array([12.0, 9.0, 0.006]), np.array([1.0, 2.5, 4.0])
+    mm = np.zeros((T, k + 1, 3))
+    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
+    mv = np.zeros((T, k + 1), bool)
+    for t in range(1, T):
+        for j in range(min(k + 1, t)):
+            a = rng.normal(size=(3, 3)) * 0.2
+            mc[t, j] = np.diag(sig) @ (np.eye(3) + a @ a.T) @ np.diag(sig)
+            noise = np.linalg.cholesky(true[j] * mc[t, j]) @ rng.normal(size=3)
+            mm[t, j] = ref.between(poses[t - 1 - j], poses[t]) + noise
+            mv[t, j] = True
+    odo, oc = np.zeros((T, 3)), np.tile(np.eye(3), (T, 1, 1))
+    fit = fit_match_covariance_scales(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=k)
+    np.testing.assert_allclose(fit.scales, true, rtol=0.2)  # measured 0.92, 2.38, 4.34
+    assert fit.log_likelihood > fit.initial_log_likelihood + 100.0  # measured −2492 vs −2891
+    with pytest.raises(ValueError, match="no lag has a valid match"):
+        fit_match_covariance_scales(*map(jnp.asarray, (mm, mc, mv & False, odo, oc)), k=k)

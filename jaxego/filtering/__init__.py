@@ -6,6 +6,10 @@ from ._egomotion import (
     plan_egomotion_lattice as plan_egomotion_lattice,
     run_egomotion as run_egomotion,
 )
+from ._likelihood import (
+    MatchScaleFit as MatchScaleFit,
+    fit_match_covariance_scales as fit_match_covariance_scales,
+)
 from ._robust import (
     StudentTFit as StudentTFit,
     fit_innovation_t as fit_innovation_t,
