@@ -13,10 +13,12 @@ filter's innovations on the data, e.g. a pilot run over part of a log.
 
 The window filter uses the fit with `robust_dof=ν, robust_scale=c` (`window_step`): each
 observation's covariance is divided by its t weight $w_i = (\nu + 3) / (\nu + d_i / c)$,
-recomputed from the reweighted update a fixed number of times (iteratively reweighted
-least squares, the M-step of the t-model's EM). An innovation far in the tail is
+the model's expected precision factor given $d_i$ (the E-step of the t model's EM), from the
+same statistic the fit used; `robust_iterations > 1` recomputes $d_i$ from the reweighted
+update (iteratively reweighted least squares). An innovation far in the tail is
 down-weighted, so one bad match moves the window less; $\nu \to \infty$ gives $w_i = 1$,
-the paper's Gaussian filter.
+the paper's Gaussian filter. Which of two disagreeing matches is wrong is not decided: the
+weight falls on the observation, never on the match that made the prediction.
 """
 
 from typing import NamedTuple
