@@ -289,18 +289,19 @@ def test_match_covariance_scales_equal_reference_with_scaled_covariances():
     assert np.all(np.abs(grad) > 1e-3)  # every lag is fused and moves the likelihood
 
 
-@pytest.mark.parametrize("scales", [[1.0, 1.0, 0.0], [1.0, -2.0, 1.0], [1.0, float("nan"), 1.0],
-                                    [1.0, 1.0]])  # fmt: skip
 @pytest.mark.usefixtures("raising_errors")
-def test_bad_match_covariance_scales_are_refused(scales):
+def test_bad_match_covariance_scales_are_refused():
+    """Zero, negative, NaN factors and the wrong length (one test: the fixture clears the
+    compile caches, so one compiled filter serves all cases)."""
     poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
     # the wrong shape is caught by the jaxtyping check (which names the parameter) when the
     # suite's type checking is on, else by the shape check
     match = "match_covariance_scales must (be positive and finite|have shape)|parameter "\
         "'match_covariance_scales'"
-    with pytest.raises(Exception, match=match):
-        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
-                      match_covariance_scales=jnp.asarray(scales))  # fmt: skip
+    for scales in ([1.0, 1.0, 0.0], [1.0, -2.0, 1.0], [1.0, float("nan"), 1.0], [1.0, 1.0]):
+        with pytest.raises(Exception, match=match):
+            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
+                          match_covariance_scales=jnp.asarray(scales))  # fmt: skip
 
 
 def _outlier_run(T=80, k=3, fraction=0.08, seed=3):
@@ -363,18 +364,19 @@ def test_robust_update_gradients_match_finite_differences():
     np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-4, atol=1e-8)
 
 
-@pytest.mark.parametrize("dof,c", [(0.0, 1.0), (-1.0, 1.0), (float("nan"), 1.0), (3.0, 0.0),
-                                   (3.0, float("inf"))])  # fmt: skip
 @pytest.mark.usefixtures("raising_errors")
-def test_bad_robust_parameters_are_refused(dof, c):
+def test_bad_robust_parameters_are_refused():
+    """ν ≤ 0 or NaN, c ≤ 0 or infinite: a `ValueError` for numbers, the runtime error when
+    traced (one test: one compiled filter serves all cases)."""
     poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
     match = r"robust_dof must lie in \(0, inf\] and robust_scale in \(0, inf\)"
-    with pytest.raises(ValueError, match=match):
-        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, robust_dof=dof,
-                      robust_scale=c)  # fmt: skip
-    with pytest.raises(Exception, match=match):
-        _filter_robust(2)(jnp.asarray(dof), jnp.asarray(c),
-                          *map(jnp.asarray, (mm, mc, mv, odo, oc)))  # fmt: skip
+    for dof, c in [(0.0, 1.0), (-1.0, 1.0), (float("nan"), 1.0), (3.0, 0.0), (3.0, np.inf)]:
+        with pytest.raises(ValueError, match=match):
+            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, robust_dof=dof,
+                          robust_scale=c)  # fmt: skip
+        with pytest.raises(Exception, match=match):
+            _filter_robust(2)(jnp.asarray(dof), jnp.asarray(c),
+                              *map(jnp.asarray, (mm, mc, mv, odo, oc)))  # fmt: skip
 
 
 def test_observation_nis_of_one_observation_is_the_step_nis():
