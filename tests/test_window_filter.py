@@ -88,14 +88,13 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
     np.testing.assert_array_equal(np.asarray(sol.innovation_dof)[1:], dof[1:])
 
 
-def test_innovations_of_consistent_matches_are_chi_square():
-    """Matches drawn from their stated covariances: over a run, the sum of the normalised
-    innovations squared is χ²(sum of their degrees of freedom); matches whose covariance
-    understates their noise by 2× in variance are detected by it."""
-    T, k = 120, 3
+def _drawn_matches(T, k, *, seed, growth, true_scales=None):
+    """Every match of a simulated drive drawn from its covariance (stated: SPD, correlated,
+    its σ growing by `growth` per lag) times `true_scales[j]` (default ones); no odometry."""
     controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
     poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
-    rng = np.random.default_rng(7)
+    true_scales = np.ones(k + 1) if true_scales is None else np.asarray(true_scales)
+    rng = np.random.default_rng(seed)
     sig = np.array([12.0, 9.0, 0.006])
     mm = np.zeros((T, k + 1, 3))
     mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
@@ -103,12 +102,20 @@ def test_innovations_of_consistent_matches_are_chi_square():
     for t in range(1, T):
         for j in range(min(k + 1, t)):
             a = rng.normal(size=(3, 3)) * 0.2
-            d = np.diag(sig * (1.0 + 0.3 * j))
+            d = np.diag(sig * (1.0 + growth * j))
             mc[t, j] = d @ (np.eye(3) + a @ a.T) @ d
-            noise = np.linalg.cholesky(mc[t, j]) @ rng.normal(size=3)
+            noise = np.linalg.cholesky(true_scales[j] * mc[t, j]) @ rng.normal(size=3)
             mm[t, j] = ref.between(poses[t - 1 - j], poses[t]) + noise
             mv[t, j] = True
-    odo, oc = np.zeros((T, 3)), np.tile(np.eye(3), (T, 1, 1))
+    return mm, mc, mv, np.zeros((T, 3)), np.tile(np.eye(3), (T, 1, 1))
+
+
+def test_innovations_of_consistent_matches_are_chi_square():
+    """Matches drawn from their stated covariances: over a run, the sum of the normalised
+    innovations squared is χ²(sum of their degrees of freedom); matches whose covariance
+    understates their noise by 2× in variance are detected by it."""
+    T, k = 120, 3
+    mm, mc, mv, odo, oc = _drawn_matches(T, k, seed=7, growth=0.3)
     ratios = []
     for scale in (1.0, 0.5):  # 0.5: the filter is told half the noise variance
         sol = _filter(k)(*map(jnp.asarray, (mm, mc * scale, mv, odo, oc)))
@@ -420,21 +427,8 @@ def test_match_covariance_scales_fitted_by_likelihood_recover_the_true_noise():
     maximum of the innovations' marginal likelihood, found by BFGS with gradients through
     the filter, gives those factors back (no ground truth used by the fit)."""
     T, k = 200, 2
-    controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
-    poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
-    rng = np.random.default_rng(5)
-    sig, true = np.array([12.0, 9.0, 0.006]), np.array([1.0, 2.5, 4.0])
-    mm = np.zeros((T, k + 1, 3))
-    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
-    mv = np.zeros((T, k + 1), bool)
-    for t in range(1, T):
-        for j in range(min(k + 1, t)):
-            a = rng.normal(size=(3, 3)) * 0.2
-            mc[t, j] = np.diag(sig) @ (np.eye(3) + a @ a.T) @ np.diag(sig)
-            noise = np.linalg.cholesky(true[j] * mc[t, j]) @ rng.normal(size=3)
-            mm[t, j] = ref.between(poses[t - 1 - j], poses[t]) + noise
-            mv[t, j] = True
-    odo, oc = np.zeros((T, 3)), np.tile(np.eye(3), (T, 1, 1))
+    true = np.array([1.0, 2.5, 4.0])
+    mm, mc, mv, odo, oc = _drawn_matches(T, k, seed=5, growth=0.0, true_scales=true)
     fit = fit_match_covariance_scales(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=k)
     np.testing.assert_allclose(fit.scales, true, rtol=0.2)  # measured 0.92, 2.38, 4.34
     assert fit.log_likelihood > fit.initial_log_likelihood + 100.0  # measured −2492 vs −2891
