@@ -210,9 +210,10 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["robust"]["dof"] == 2.5 and summary["robust"]["scale"] == 0.5
     assert robust_setting("off") is None and robust_setting("auto") == "auto"
-    with pytest.raises(ValueError, match="robust must be 'auto'"):
-        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
-                       robust="sometimes")  # fmt: skip
+    for bad in ("sometimes", "12", (2.5,), "2.5,0.5"):  # refused before any matching
+        with pytest.raises(ValueError, match="robust must be None, 'auto'"):
+            laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
+                           robust=bad)  # fmt: skip
     for bad in ("2.5", "x,1", "0,1", "2,0", "2,inf"):
         with pytest.raises(SystemExit):
             main(args + ["--robust", bad])

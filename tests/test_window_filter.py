@@ -19,15 +19,22 @@ from jaxego.geometry import se2_between
 
 from . import _window_reference as ref
 
+SIGMA = np.array([12.0, 9.0, 0.006])  # the matches' σ (mm, mm, rad) before growing with lag
 
-def _synthetic(T=11, k=3, seed=0, drop=()):
+
+def _drive(T, k):
+    """A simulated drive's poses `(T, 3)` and empty match arrays for window size k."""
     controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
     poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
-    rng = np.random.default_rng(seed)
-    sig = np.array([12.0, 9.0, 0.006])
     mm = np.zeros((T, k + 1, 3))
     mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
-    mv = np.zeros((T, k + 1), bool)
+    return poses, mm, mc, np.zeros((T, k + 1), bool)
+
+
+def _synthetic(T=11, k=3, seed=0, drop=()):
+    poses, mm, mc, mv = _drive(T, k)
+    rng = np.random.default_rng(seed)
+    sig = SIGMA
     for t in range(1, T):
         for j in range(k + 1):
             s = t - 1 - j
@@ -91,18 +98,13 @@ def test_masked_filter_equals_growing_dimension_reference(k, fuse):
 def _drawn_matches(T, k, *, seed, growth, true_scales=None):
     """Every match of a simulated drive drawn from its covariance (stated: SPD, correlated,
     its σ growing by `growth` per lag) times `true_scales[j]` (default ones); no odometry."""
-    controls = jnp.stack([jnp.full(T - 1, 200.0), 0.08 * jnp.sin(jnp.arange(T - 1.0))], -1)
-    poses = np.asarray(sim.drive(jnp.asarray([0.0, 0.0, 0.0]), controls))
+    poses, mm, mc, mv = _drive(T, k)
     true_scales = np.ones(k + 1) if true_scales is None else np.asarray(true_scales)
     rng = np.random.default_rng(seed)
-    sig = np.array([12.0, 9.0, 0.006])
-    mm = np.zeros((T, k + 1, 3))
-    mc = np.tile(np.eye(3), (T, k + 1, 1, 1))
-    mv = np.zeros((T, k + 1), bool)
     for t in range(1, T):
         for j in range(min(k + 1, t)):
             a = rng.normal(size=(3, 3)) * 0.2
-            d = np.diag(sig * (1.0 + growth * j))
+            d = np.diag(SIGMA * (1.0 + growth * j))
             mc[t, j] = d @ (np.eye(3) + a @ a.T) @ d
             noise = np.linalg.cholesky(true_scales[j] * mc[t, j]) @ rng.normal(size=3)
             mm[t, j] = ref.between(poses[t - 1 - j], poses[t]) + noise

@@ -51,10 +51,16 @@ class StudentTFit(NamedTuple):
     gaussian_log_likelihood: float
 
 
+def _positive(d):
+    """`d` clamped to the dtype's smallest normal number (its log stays finite)."""
+    d = jnp.asarray(d)
+    return jnp.maximum(d, jnp.finfo(jnp.result_type(d, float)).tiny)
+
+
 def t_log_density(d: Float[ArrayLike, "..."], dof, scale) -> Float[ArrayLike, "..."]:
     """Log-density of a 3-dof normalised innovation squared `d` when `d / (3 c)` is
     F(3, ν): the multivariate t innovation with scale matrix c S."""
-    d = jnp.maximum(jnp.asarray(d), 1e-300)
+    d = _positive(d)
     y = d / (3.0 * scale)
     log_f = (jax.scipy.special.gammaln((3.0 + dof) / 2) - jax.scipy.special.gammaln(1.5)
              - jax.scipy.special.gammaln(dof / 2) + 1.5 * jnp.log(3.0 / dof)
@@ -64,7 +70,7 @@ def t_log_density(d: Float[ArrayLike, "..."], dof, scale) -> Float[ArrayLike, ".
 
 def chi2_3_log_density(d: Float[ArrayLike, "..."]) -> Float[ArrayLike, "..."]:
     """Log-density of χ²(3) (the Gaussian limit of `t_log_density` with c = 1)."""
-    d = jnp.maximum(jnp.asarray(d), 1e-300)
+    d = _positive(d)
     return 0.5 * jnp.log(d) - 0.5 * d - 1.5 * jnp.log(2.0) - jax.scipy.special.gammaln(1.5)
 
 

@@ -291,6 +291,22 @@ def laser_match_lags(
     return check_match_lags(match_lags, k, method)
 
 
+def _robust_setting(robust):
+    """`laser_odometry`'s `robust` checked before any work: `None`, `"auto"`, a
+    `StudentTFit`, or `(ν, c)` (returned as a `StudentTFit` without fit statistics); the
+    values themselves are checked by `run_egomotion`."""
+    if robust is None or robust == "auto" or isinstance(robust, StudentTFit):
+        return robust
+    try:
+        if isinstance(robust, str):  # any word but "auto"
+            raise ValueError
+        dof, scale = (float(v) for v in robust)
+    except (TypeError, ValueError):
+        raise ValueError(f"robust must be None, 'auto', a StudentTFit or (dof, scale), got "
+                         f"{robust!r}") from None  # fmt: skip
+    return StudentTFit(dof, scale, 0, float("nan"), float("nan"))
+
+
 def calibrate_robust_update(
     log: CarmenLog,
     *,
@@ -333,7 +349,7 @@ def laser_odometry(
     lattice_shape: LatticeShape | None = None,
     keyframes: tuple[float, float] | None = None,
     match_lags: tuple[int, ...] | str | None = "ends",
-    robust: str | StudentTFit | tuple[float, float] | None = None,
+    robust: str | StudentTFit | tuple | None = None,
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -363,6 +379,7 @@ def laser_odometry(
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
     start = time.perf_counter()
     match_lags = laser_match_lags(match_lags, k, method)
+    robust = _robust_setting(robust)
     sensor = LaserSensor(LASER_SIGMA_MM) if sensor is None else sensor
     params = laser_match_parameters() if params is None else params
     noise = calibrate_odometry_noise(log, sensor=sensor, params=params) if noise is None else noise
@@ -373,17 +390,11 @@ def laser_odometry(
     if method != "proposed" or robust is None:
         fit, robust_kw = None, {}
     else:
-        if isinstance(robust, str):
-            if robust != "auto":
-                raise ValueError(f"robust must be 'auto', a StudentTFit, (dof, scale) or None, "
-                                 f"got {robust!r}")  # fmt: skip
+        if robust == "auto":
             robust = calibrate_robust_update(
                 log, k=k, match_lags=match_lags, sensor=sensor, params=params, noise=noise,
                 lattice_shape=lattice_shape, chunk_size=chunk_size,
             )  # fmt: skip
-        if robust is not None and not isinstance(robust, StudentTFit):
-            dof, scale = (float(v) for v in robust)  # given (ν, c): no fit statistics
-            robust = StudentTFit(dof, scale, 0, float("nan"), float("nan"))
         fit = robust
         dof, scale = (np.inf, 1.0) if robust is None else (robust.dof, robust.scale)
         robust_kw = dict(robust_dof=float(dof), robust_scale=float(scale))
