@@ -10,19 +10,70 @@ Gauss–Newton by default (from the closed-form start it converges in a handful 
 our tests optimistix's Levenberg–Marquardt needed ~3× more steps for the same optimum) or any
 optimistix least-squares solver passed as `least_squares_solver`; gradients flow by
 optimistix's implicit differentiation.
+
+Layout: the residual is computed *per component* over `(n,)` arrays (points, innovations and
+the lower entries of the covariances extracted once per solve) and returned as `(3, n)`, so
+that every operation of a Gauss–Newton step — the residual, its six tangents and the normal
+equations' sums — runs over contiguous arrays of points. XLA's CPU backend vectorises that,
+but not the same algebra on `(n, 3)` / `(n, 3, 3)` blocks (measured in `bench_registration.py`).
 """
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from .._numerics import rotated_lower, small_matmul, whiten3, whiten_lower
+from .._numerics import fused_sums, rotated_lower, whiten3, whiten_lower
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
 from ._objectives import Mahalanobis, MaximumLikelihood
 from ._problem import RegistrationProblem
+
+_LOWER = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+
+class NormalCholesky(lx.AbstractLinearSolver):
+    r"""Least squares $\min_x |Ax - b|$ through the normal equations $A^TA x = A^Tb$.
+
+    For the joint solve's tall, narrow Jacobians ($3n \times 6$, full column rank for any
+    solvable problem, dimensionless columns): the $6 \times 6$ Gram matrix is summed over the
+    rows in one vectorised pass and factorised by Cholesky, instead of a Householder QR of the
+    whole $3n \times 6$ matrix (optimistix's default). A singular Gram matrix gives
+    `lx.RESULTS.singular`. The Gram matrix squares the condition number; the joint solve's
+    scaled tangent keeps it near that of the problem itself (tested equal to QR to 1e-12).
+    """
+
+    def init(self, operator, options):
+        del options
+        a = operator.as_matrix()
+        gram = fused_sums([a[:, i] * a[:, j] for i in range(a.shape[1]) for j in range(i + 1)])
+        m = a.shape[1]
+        full = jnp.zeros((m, m), a.dtype)
+        idx = [(i, j) for i in range(m) for j in range(i + 1)]
+        for (i, j), g in zip(idx, gram):
+            full = full.at[i, j].set(g).at[j, i].set(g)
+        return a, jnp.linalg.cholesky(full)
+
+    def compute(self, state, vector, options):
+        del options
+        a, chol = state
+        b = jnp.concatenate([x.reshape(-1) for x in jax.tree.leaves(vector)])
+        atb = jnp.stack(fused_sums([a[:, i] * b for i in range(a.shape[1])]))
+        x = jax.scipy.linalg.cho_solve((chol, True), atb)
+        ok = jnp.all(jnp.isfinite(x))
+        x = jnp.where(ok, x, 0.0)
+        return x, lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular), {}
+
+    def transpose(self, state, options):
+        raise NotImplementedError("NormalCholesky solves least-squares problems only")
+
+    def conj(self, state, options):
+        raise NotImplementedError("NormalCholesky solves real least-squares problems only")
+
+    def assume_full_rank(self):
+        return True
 
 
 def solve_joint(
@@ -41,56 +92,99 @@ def solve_joint(
     r0 = jax.lax.stop_gradient(r0)
     t0 = jax.lax.stop_gradient(t0)
     scale = jax.lax.stop_gradient(_point_scale(problem))
+    src = tuple(problem.src[:, i] for i in range(3))
+    dst = tuple(problem.dst[:, i] for i in range(3))
+    weights = _per_point_weights(objective, aux)
 
     def residuals(y, args):
-        src, dst, aux, mask = args
-        rotation = small_matmul(so3_exp(y[:3]), r0)
-        v = dst - small_matmul(src, rotation.T) - (t0 + scale * y[3:])
-        return jnp.where(mask[:, None], whitened_innovations(objective, rotation, v, aux), 0.0)
+        src, dst, weights, mask = args
+        rotation = so3_exp(y[:3]) @ r0
+        translation = t0 + scale * y[3:]
+        v = [dst[i] - sum(rotation[i, j] * src[j] for j in range(3)) - translation[i]
+             for i in range(3)]  # fmt: skip
+        w = _whiten_components(objective, rotation, v, weights)
+        return jnp.where(mask[None, :], jnp.stack(w), 0.0)
 
     if least_squares_solver is None:
-        least_squares_solver = optx.GaussNewton(rtol=rtol, atol=atol)
+        least_squares_solver = optx.GaussNewton(
+            rtol=rtol, atol=atol, linear_solver=NormalCholesky()
+        )
     sol = optx.least_squares(
         residuals,
         least_squares_solver,
         jnp.zeros(6, dtype=problem.src.dtype),
-        args=(problem.src, problem.dst, aux, problem.mask),
+        args=(src, dst, weights, problem.mask),
         max_steps=max_steps,
         throw=False,
     )
     y = sol.value
-    rotation = small_matmul(so3_exp(y[:3]), r0)
+    rotation = so3_exp(y[:3]) @ r0
     return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
+
+
+def _per_point_weights(objective, aux):
+    """The rotation-independent per-point data of the objective, as the residual reads it:
+    for ML and Mahalanobis the lower entries of the two symmetric matrices (`(n,)` arrays),
+    otherwise the objective's own `aux`."""
+    if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
+        sym = lambda c, i, j: 0.5 * (c[:, i, j] + c[:, j, i])
+        src = {ij: sym(aux[:, 0], *ij) for ij in _LOWER}
+        dst = {ij: sym(aux[:, 1], *ij) for ij in _LOWER}
+        if isinstance(objective, MaximumLikelihood):
+            return src, dst
+        # σ̄² of Mahalanobis' floor: tr(Σ_t + Σ_{t−1}) / 6 with Σ = (Σ^½)²
+        sq = sum(jnp.sum(aux[:, k] ** 2, axis=(1, 2)) for k in range(2))
+        return src, dst, objective.floor * sq / 6.0
+    return aux
+
+
+def _whiten_components(objective, rotation, v, weights) -> list:
+    r"""$L_i^{-1} v_i$ per component (three `(n,)` arrays) with $S_i(R) = L_i L_i^T$."""
+    if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
+        r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+        c = weights[0]
+        cs = lambda i, j: c[max(i, j), min(i, j)]
+        rc = [[sum(r[i][k] * cs(k, j) for k in range(3)) for j in range(3)] for i in range(3)]
+        rot = {(i, j): sum(rc[i][k] * r[j][k] for k in range(3)) for (i, j) in _LOWER}
+        dst = weights[1]
+        if isinstance(objective, MaximumLikelihood):
+            s = {ij: rot[ij] + dst[ij] for ij in _LOWER}
+        else:
+            # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
+            d = {(i, j): dst[max(i, j), min(i, j)] - rot[max(i, j), min(i, j)]
+                 for i in range(3) for j in range(3)}  # fmt: skip
+            s = {(i, j): sum(d[i, k] * d[j, k] for k in range(3)) + (weights[2] if i == j else 0.0)
+                 for (i, j) in _LOWER}  # fmt: skip
+        return list(_whiten_lower_components(s, v))
+    s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, weights)
+    w = whiten3(s3, jnp.stack(v, axis=-1)[..., None])[..., 0]
+    return [w[:, i] for i in range(3)]
+
+
+def _whiten_lower_components(s: dict, v):
+    """`whiten_lower` on component arrays: $L^{-1} v$ from the lower entries of $S = LL^T$."""
+    l00 = jnp.sqrt(s[0, 0])
+    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
+    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
+    l21 = (s[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
+    w0 = v[0] / l00
+    w1 = (v[1] - l10 * w0) / l11
+    w2 = (v[2] - l20 * w0 - l21 * w1) / l22
+    return w0, w1, w2
 
 
 def whitened_innovations(
     objective, rotation: Float[Array, "3 3"], v: Float[Array, "n 3"], aux
 ) -> Float[Array, "n 3"]:
-    r"""$L_i^{-1} v_i$ with $S_i(R) = L_i L_i^T$ the objective's innovation covariance.
+    r"""$L_i^{-1} v_i$ with $S_i(R) = L_i L_i^T$ the objective's innovation covariance, `(n, 3)`.
 
-    For the ML and Mahalanobis objectives $S_i$ and its Cholesky factor are written per
-    component, over `(n,)` arrays of covariance entries: XLA's CPU backend vectorises that
-    over the points, but not the same algebra on `(n, 3, 3)` blocks — the joint ML solve ran
-    ~1.6× faster (measured, same steps and optimum to 1e-12). Other objectives take the
-    generic blockwise path.
+    The joint solve's residual (per component; see the module docstring) on `(n, 3)` input.
     """
-    if isinstance(objective, MaximumLikelihood):
-        s = rotated_lower(rotation, aux[:, 0])
-        dst = aux[:, 1]
-        s = {(i, j): s[i, j] + 0.5 * (dst[:, i, j] + dst[:, j, i]) for (i, j) in s}
-    elif isinstance(objective, Mahalanobis):
-        # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
-        rot = rotated_lower(rotation, aux[:, 0])
-        dst = aux[:, 1]
-        d = {(i, j): 0.5 * (dst[:, i, j] + dst[:, j, i]) - rot[max(i, j), min(i, j)]
-             for i in range(3) for j in range(3)}  # fmt: skip
-        floor = objective.floor * (jnp.sum(aux * aux, axis=(1, 2, 3)) / 6.0)
-        s = {(i, j): d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1] + d[i, 2] * d[j, 2]
-             + (floor if i == j else 0.0) for i in range(3) for j in range(i + 1)}  # fmt: skip
-    else:
-        s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-        return whiten3(s3, v[..., None])[..., 0]
-    return whiten_lower(s, v)
+    w = _whiten_components(
+        objective, rotation, [v[:, i] for i in range(3)], _per_point_weights(objective, aux)
+    )
+    return jnp.stack(w, axis=-1)
 
 
 def _point_scale(problem: RegistrationProblem):
