@@ -165,6 +165,33 @@ def _paper_gn_numpy(src, dst, sc, dc, q0, iters=60):
     return r, md - r @ ms
 
 
+def test_normal_equations_step_equals_qr():
+    """The joint solve's float64 Gauss–Newton step solves the 6×6 normal equations
+    (`NormalCholesky`); optimistix's QR of the whole Jacobian gives the same iterates, and the
+    solver flags a rank-deficient Jacobian instead of returning NaN."""
+    import lineax as lx
+    import optimistix as optx
+
+    from jaxego.registration._joint import NormalCholesky
+
+    s = stereo_pair(3, 40, 0.5, 48)
+    args = (s.src, s.dst, s.src_cov, s.dst_cov)
+    for objective in ("mahalanobis",):  # its ~20 steps from the closed form test the iterates
+        fast = jaxego.register(*args, objective=objective, mask=s.mask)
+        qr = jaxego.register(*args, objective=objective, mask=s.mask,
+                             least_squares_solver=optx.GaussNewton(1e-10, 1e-10, linear_solver=lx.QR()))  # fmt: skip
+        assert int(fast.num_steps) == int(qr.num_steps)
+        np.testing.assert_allclose(fast.translation, qr.translation, atol=1e-9)
+        np.testing.assert_allclose(fast.rotation, qr.rotation, atol=1e-13)
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(12, 3)))
+    b = jnp.arange(12.0)
+    x = lx.linear_solve(lx.MatrixLinearOperator(a), b, NormalCholesky()).value
+    np.testing.assert_allclose(x, np.linalg.lstsq(np.asarray(a), np.asarray(b), rcond=None)[0], atol=1e-12)
+    singular = lx.MatrixLinearOperator(a.at[:, 2].set(a[:, 0]))
+    out = lx.linear_solve(singular, b, NormalCholesky(), throw=False)
+    assert out.result == lx.RESULTS.singular and np.all(np.isfinite(np.asarray(out.value)))
+
+
 def test_paper_solver_matches_numpy_table1():
     s = stereo_pair(1, 12, 0.5, 16)
     mask = np.asarray(s.mask)

@@ -41,8 +41,9 @@ class NormalCholesky(lx.AbstractLinearSolver):
     solvable problem, dimensionless columns): the $6 \times 6$ Gram matrix is summed over the
     rows in one vectorised pass and factorised by Cholesky, instead of a Householder QR of the
     whole $3n \times 6$ matrix (optimistix's default). A singular Gram matrix gives
-    `lx.RESULTS.singular`. The Gram matrix squares the condition number; the joint solve's
-    scaled tangent keeps it near that of the problem itself (tested equal to QR to 1e-12).
+    `lx.RESULTS.singular`. The Gram matrix squares the condition number, so the joint solve
+    uses it in float64 only (there the scaled tangent keeps it harmless: the same steps and
+    optimum as QR to 1e-12, measured), and QR in float32.
     """
 
     def init(self, operator, options):
@@ -106,8 +107,11 @@ def solve_joint(
         return jnp.where(mask[None, :], jnp.stack(w), 0.0)
 
     if least_squares_solver is None:
+        # float32: QR, since the Gram matrix squares the condition number (with it, ~1 % of
+        # float32 ML problems cycled to the step cap on rounding noise; measured)
+        wide = jnp.dtype(problem.src.dtype) == jnp.float64
         least_squares_solver = optx.GaussNewton(
-            rtol=rtol, atol=atol, linear_solver=NormalCholesky()
+            rtol=rtol, atol=atol, linear_solver=NormalCholesky() if wide else lx.QR()
         )
     sol = optx.least_squares(
         residuals,
