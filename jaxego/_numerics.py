@@ -354,15 +354,27 @@ def whiten_lower(s: dict, v: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
     r"""$L_k^{-1} v_k$ with $S_k = L_k L_k^T$, $S_k$ given by its lower entries `s[i, j]` as
     `(n,)` arrays (`rotated_lower`); the closed-form Cholesky factor, per component. A
     non-SPD $S_k$ gives NaN (like `cholesky3`)."""
+    w = forward_substitute_lower(cholesky_lower(s), (v[:, 0], v[:, 1], v[:, 2]))
+    return jnp.stack(w, axis=-1)
+
+
+def cholesky_lower(s: dict) -> dict:
+    r"""Closed-form lower Cholesky factor of SPD 3×3 matrices given by their lower entries
+    `s[i, j]`, $i \ge j$ (arrays of any one shape); the same layout out. NaN if not SPD."""
     l00 = jnp.sqrt(s[0, 0])
     l10, l20 = s[1, 0] / l00, s[2, 0] / l00
     l11 = jnp.sqrt(s[1, 1] - l10 * l10)
     l21 = (s[2, 1] - l20 * l10) / l11
     l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
-    w0 = v[:, 0] / l00
-    w1 = (v[:, 1] - l10 * w0) / l11
-    w2 = (v[:, 2] - l20 * w0 - l21 * w1) / l22
-    return jnp.stack([w0, w1, w2], axis=-1)
+    return {(0, 0): l00, (1, 0): l10, (1, 1): l11, (2, 0): l20, (2, 1): l21, (2, 2): l22}
+
+
+def forward_substitute_lower(l: dict, v: "tuple | list") -> tuple:
+    """$L^{-1} v$ for a factor from `cholesky_lower` and a vector of three component arrays."""
+    w0 = v[0] / l[0, 0]
+    w1 = (v[1] - l[1, 0] * w0) / l[1, 1]
+    w2 = (v[2] - l[2, 0] * w0 - l[2, 1] * w1) / l[2, 2]
+    return w0, w1, w2
 
 
 def sum_outer(x: Float[Array, "n a"], y: Float[Array, "n b"]) -> Float[Array, "a b"]:

@@ -12,7 +12,7 @@ optimistix least-squares solver passed as `least_squares_solver`; gradients flow
 optimistix's implicit differentiation.
 
 Layout: the residual is computed *per component* over `(n,)` arrays (points, innovations and
-the lower entries of the covariances extracted once per solve) and returned as `(3, n)`, so
+the lower entries of the covariances extracted once per solve; `_components`) and returned as `(3, n)`, so
 that every operation of a Gauss–Newton step — the residual, its six tangents and the normal
 equations' sums — runs over contiguous arrays of points. XLA's CPU backend vectorises that,
 but not the same algebra on `(n, 3)` / `(n, 3, 3)` blocks (measured in `bench_registration.py`).
@@ -24,14 +24,12 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from .._numerics import fused_sums, rotated_lower, whiten3, whiten_lower
+from .._numerics import fused_sums
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
-from ._objectives import Mahalanobis, MaximumLikelihood
+from ._components import component_weights, whiten
 from ._problem import RegistrationProblem
-
-_LOWER = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 
 
 class NormalCholesky(lx.AbstractLinearSolver):
@@ -95,7 +93,7 @@ def solve_joint(
     scale = jax.lax.stop_gradient(_point_scale(problem))
     src = tuple(problem.src[:, i] for i in range(3))
     dst = tuple(problem.dst[:, i] for i in range(3))
-    weights = _per_point_weights(objective, aux)
+    weights = component_weights(objective, aux)
 
     def residuals(y, args):
         src, dst, weights, mask = args
@@ -103,7 +101,7 @@ def solve_joint(
         translation = t0 + scale * y[3:]
         v = [dst[i] - sum(rotation[i, j] * src[j] for j in range(3)) - translation[i]
              for i in range(3)]  # fmt: skip
-        w = _whiten_components(objective, rotation, v, weights)
+        w = whiten(objective, rotation, v, weights)
         return jnp.where(mask[None, :], jnp.stack(w), 0.0)
 
     if least_squares_solver is None:
@@ -126,58 +124,6 @@ def solve_joint(
     return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
 
 
-def _per_point_weights(objective, aux):
-    """The rotation-independent per-point data of the objective, as the residual reads it:
-    for ML and Mahalanobis the lower entries of the two symmetric matrices (`(n,)` arrays),
-    otherwise the objective's own `aux`."""
-    if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
-        sym = lambda c, i, j: 0.5 * (c[:, i, j] + c[:, j, i])
-        src = {ij: sym(aux[:, 0], *ij) for ij in _LOWER}
-        dst = {ij: sym(aux[:, 1], *ij) for ij in _LOWER}
-        if isinstance(objective, MaximumLikelihood):
-            return src, dst
-        # σ̄² of Mahalanobis' floor: tr(Σ_t + Σ_{t−1}) / 6 with Σ = (Σ^½)²
-        sq = sum(jnp.sum(aux[:, k] ** 2, axis=(1, 2)) for k in range(2))
-        return src, dst, objective.floor * sq / 6.0
-    return aux
-
-
-def _whiten_components(objective, rotation, v, weights) -> list:
-    r"""$L_i^{-1} v_i$ per component (three `(n,)` arrays) with $S_i(R) = L_i L_i^T$."""
-    if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
-        r = [[rotation[i, j] for j in range(3)] for i in range(3)]
-        c = weights[0]
-        cs = lambda i, j: c[max(i, j), min(i, j)]
-        rc = [[sum(r[i][k] * cs(k, j) for k in range(3)) for j in range(3)] for i in range(3)]
-        rot = {(i, j): sum(rc[i][k] * r[j][k] for k in range(3)) for (i, j) in _LOWER}
-        dst = weights[1]
-        if isinstance(objective, MaximumLikelihood):
-            s = {ij: rot[ij] + dst[ij] for ij in _LOWER}
-        else:
-            # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
-            d = {(i, j): dst[max(i, j), min(i, j)] - rot[max(i, j), min(i, j)]
-                 for i in range(3) for j in range(3)}  # fmt: skip
-            s = {(i, j): sum(d[i, k] * d[j, k] for k in range(3)) + (weights[2] if i == j else 0.0)
-                 for (i, j) in _LOWER}  # fmt: skip
-        return list(_whiten_lower_components(s, v))
-    s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, weights)
-    w = whiten3(s3, jnp.stack(v, axis=-1)[..., None])[..., 0]
-    return [w[:, i] for i in range(3)]
-
-
-def _whiten_lower_components(s: dict, v):
-    """`whiten_lower` on component arrays: $L^{-1} v$ from the lower entries of $S = LL^T$."""
-    l00 = jnp.sqrt(s[0, 0])
-    l10, l20 = s[1, 0] / l00, s[2, 0] / l00
-    l11 = jnp.sqrt(s[1, 1] - l10 * l10)
-    l21 = (s[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(s[2, 2] - l20 * l20 - l21 * l21)
-    w0 = v[0] / l00
-    w1 = (v[1] - l10 * w0) / l11
-    w2 = (v[2] - l20 * w0 - l21 * w1) / l22
-    return w0, w1, w2
-
-
 def whitened_innovations(
     objective, rotation: Float[Array, "3 3"], v: Float[Array, "n 3"], aux
 ) -> Float[Array, "n 3"]:
@@ -185,9 +131,7 @@ def whitened_innovations(
 
     The joint solve's residual (per component; see the module docstring) on `(n, 3)` input.
     """
-    w = _whiten_components(
-        objective, rotation, [v[:, i] for i in range(3)], _per_point_weights(objective, aux)
-    )
+    w = whiten(objective, rotation, [v[:, i] for i in range(3)], component_weights(objective, aux))
     return jnp.stack(w, axis=-1)
 
 

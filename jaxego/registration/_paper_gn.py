@@ -19,32 +19,52 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import psd_solve, spd_solve3
+from .._numerics import cholesky_lower, forward_substitute_lower, fused_sums, psd_solve
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion, quaternion_normalize, quaternion_to_matrix
 from ._closed_form import centred, closed_form_rotation
+from ._components import component_weights, innovation_covariance_lower
 from ._problem import RegistrationProblem
 
 
 def solve_paper(
     objective, problem: RegistrationProblem, aux, *, max_steps: int, rtol: float, atol: float
 ):
-    """Run eqs. 12–15; returns `(rotation, translation, num_steps, result)`."""
+    r"""Run eqs. 12–15; returns `(rotation, translation, num_steps, result)`.
+
+    Each step is written per component over the points' `(n,)` arrays (`_components`): the
+    3×4 Jacobians and $G_i$ are whitened by the Cholesky factor of $S_i$, so that the 4×4
+    normal equations $\sum J_i^T S_i^{-1} J_i$ are ten sums of products.
+    """
     src_bar, dst_bar, src_c, dst_c = centred(problem)
     q_init = matrix_to_quaternion(closed_form_rotation(problem))
-    rotate = lambda q, p: quaternion_to_matrix(q) @ p
+    weights = component_weights(objective, aux)
+    src = tuple(src_c[:, i] for i in range(3))
+    dst = tuple(dst_c[:, i] for i in range(3))
+
+    def rotate(q, p):  # R(q) p, three (n,) arrays
+        r = quaternion_to_matrix(q)
+        return jnp.stack([sum(r[i, j] * p[j] for j in range(3)) for i in range(3)])
 
     def step(q0, args):
-        src_c, dst_c, aux, mask = args
+        src, dst, weights, mask = args
         r0 = quaternion_to_matrix(q0)
-        s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(r0, aux)
-        jac = jax.vmap(jax.jacfwd(rotate), in_axes=(None, 0))(q0, src_c)  # (n, 3, 4)
-        g = dst_c - src_c @ r0.T + jnp.einsum("nij,j->ni", jac, q0)
-        jac = jnp.where(mask[:, None, None], jac, 0.0)
-        w_jac = spd_solve3(s, jac)
-        normal = jnp.einsum("nki,nkj->ij", w_jac, jac)
-        rhs = jnp.einsum("nki,nk->i", w_jac, g)
-        q = psd_solve(normal, rhs)
+        chol = cholesky_lower(innovation_covariance_lower(objective, r0, weights))
+        rotated = rotate(q0, src)
+        jac = jax.vmap(lambda dq: jax.jvp(lambda q: rotate(q, src), (q0,), (dq,))[1])(
+            jnp.eye(4, dtype=q0.dtype)
+        )  # (4, 3, n): column a of every J_i
+        w = mask.astype(q0.dtype)
+        jq0 = sum(jac[a] * q0[a] for a in range(4))  # J_i q0 (= 2 R0 p_i: R(q) is quadratic)
+        g = forward_substitute_lower(chol, [w * (dst[i] - rotated[i] + jq0[i]) for i in range(3)])
+        jw = [forward_substitute_lower(chol, [w * jac[a, i] for i in range(3)]) for a in range(4)]
+        pairs = [(a, b) for a in range(4) for b in range(a + 1)]
+        sums = fused_sums([sum(jw[a][k] * jw[b][k] for k in range(3)) for a, b in pairs]
+                          + [sum(jw[a][k] * g[k] for k in range(3)) for a in range(4)])  # fmt: skip
+        normal = jnp.zeros((4, 4), q0.dtype)
+        for (a, b), v in zip(pairs, sums):
+            normal = normal.at[a, b].set(v).at[b, a].set(v)
+        q = psd_solve(normal, jnp.stack(sums[len(pairs):]))
         # sign-align with q0 so that the fixed point is unique (q and -q are one rotation)
         q = jnp.where(jnp.dot(q, q0) < 0, -q, q)
         q = quaternion_normalize(q)
@@ -54,7 +74,7 @@ def solve_paper(
         step,
         optx.FixedPointIteration(rtol=rtol, atol=atol),
         q_init,
-        args=(src_c, dst_c, aux, problem.mask),
+        args=(src, dst, weights, problem.mask),
         max_steps=max_steps,
         throw=False,
     )

@@ -1,0 +1,60 @@
+r"""Per-point innovation covariances $S_i(R)$ and their Cholesky factors, per component.
+
+The iterative solvers evaluate $S_i(R)$, its Cholesky factor $L_i$ and $L_i^{-1}x$ for every
+point at every step. Written over `(n,)` arrays — the lower entries `(i, j)`, $i \ge j$, of the
+symmetric matrices as a dict of `(n,)` arrays, vectors as tuples of three — XLA's CPU backend
+vectorises the arithmetic over the points; on `(n, 3, 3)` blocks it does not (the joint solve
+ran 2.3–2.6× faster, measured). ML and Mahalanobis are written out; any other objective's
+`innovation_covariance` is evaluated blockwise and then split into components.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from .._numerics import cholesky_lower, forward_substitute_lower
+from ._objectives import Mahalanobis, MaximumLikelihood
+
+#: lower-triangle index pairs of a symmetric 3×3 matrix
+LOWER = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+
+def component_weights(objective, aux):
+    """The objective's rotation-independent per-point data as the component functions read it:
+    for ML and Mahalanobis the lower entries of its two symmetric matrices (and Mahalanobis'
+    floor, an `(n,)` array), otherwise the objective's own `aux`. Extract once per solve."""
+    if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
+        sym = lambda c, i, j: 0.5 * (c[:, i, j] + c[:, j, i])  # noqa: E731
+        src = {ij: sym(aux[:, 0], *ij) for ij in LOWER}
+        dst = {ij: sym(aux[:, 1], *ij) for ij in LOWER}
+        if isinstance(objective, MaximumLikelihood):
+            return src, dst
+        # σ̄² of Mahalanobis' floor: tr(Σ_t + Σ_{t−1}) / 6 with Σ = (Σ^½)²
+        sq = sum(jnp.sum(aux[:, k] ** 2, axis=(1, 2)) for k in range(2))
+        return src, dst, objective.floor * sq / 6.0
+    return aux
+
+
+def innovation_covariance_lower(objective, rotation, weights) -> dict:
+    r"""Lower entries of $S_i(R)$ for every point (`(n,)` arrays), from `component_weights`."""
+    if not isinstance(objective, (MaximumLikelihood, Mahalanobis)):
+        s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, weights)
+        return {(i, j): 0.5 * (s3[:, i, j] + s3[:, j, i]) for (i, j) in LOWER}
+    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+    c = weights[0]
+    cs = lambda i, j: c[max(i, j), min(i, j)]  # noqa: E731
+    rc = [[sum(r[i][k] * cs(k, j) for k in range(3)) for j in range(3)] for i in range(3)]
+    rot = {(i, j): sum(rc[i][k] * r[j][k] for k in range(3)) for (i, j) in LOWER}
+    dst = weights[1]
+    if isinstance(objective, MaximumLikelihood):
+        return {ij: rot[ij] + dst[ij] for ij in LOWER}
+    # D = Σ_t^½ − R Σ_{t−1}^½ Rᵀ is symmetric, so S = D Dᵀ + ε σ̄² I = D² + ε σ̄² I
+    d = {(i, j): dst[max(i, j), min(i, j)] - rot[max(i, j), min(i, j)]
+         for i in range(3) for j in range(3)}  # fmt: skip
+    return {(i, j): sum(d[i, k] * d[j, k] for k in range(3)) + (weights[2] if i == j else 0.0)
+            for (i, j) in LOWER}  # fmt: skip
+
+
+def whiten(objective, rotation, v, weights) -> tuple:
+    r"""$L_i^{-1} v_i$ with $S_i(R) = L_i L_i^T$: three `(n,)` arrays."""
+    s = innovation_covariance_lower(objective, rotation, weights)
+    return forward_substitute_lower(cholesky_lower(s), v)
