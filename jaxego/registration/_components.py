@@ -10,8 +10,9 @@ ran 2.3–2.6× faster, measured). ML and Mahalanobis are written out; any other
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
-from .._numerics import cholesky_lower, forward_substitute_lower
+from .._numerics import cholesky_lower, forward_substitute_lower, fused_sums
 from ._objectives import Mahalanobis, MaximumLikelihood
 
 #: lower-triangle index pairs of a symmetric 3×3 matrix
@@ -58,3 +59,52 @@ def whiten(objective, rotation, v, weights) -> tuple:
     r"""$L_i^{-1} v_i$ with $S_i(R) = L_i L_i^T$: three `(n,)` arrays."""
     s = innovation_covariance_lower(objective, rotation, weights)
     return forward_substitute_lower(cholesky_lower(s), v)
+
+
+def inverse_lower(s: dict) -> dict:
+    r"""Lower entries of $S^{-1}$ for SPD $S$ given by its lower entries: $S^{-1} = M^T M$ with
+    $M = L^{-1}$ the inverse of the closed-form Cholesky factor (NaN if not SPD)."""
+    l = cholesky_lower(s)
+    m00, m11, m22 = 1.0 / l[0, 0], 1.0 / l[1, 1], 1.0 / l[2, 2]
+    m10 = -l[1, 0] * m00 * m11
+    m21 = -l[2, 1] * m11 * m22
+    m20 = -(l[2, 0] * m00 + l[2, 1] * m10) * m22
+    m = {(0, 0): m00, (1, 0): m10, (1, 1): m11, (2, 0): m20, (2, 1): m21, (2, 2): m22}
+    # (Mᵀ M)_ij = Σ_k M_ki M_kj over k ≥ max(i, j) (M is lower triangular)
+    return {(i, j): sum(m[k, i] * m[k, j] for k in range(i, 3)) for (i, j) in LOWER}
+
+
+def sandwich_lower(w: dict, c: dict) -> dict:
+    """Lower entries of $W C W$ for symmetric $W$, $C$ given by their lower entries."""
+    full = lambda a, i, j: a[max(i, j), min(i, j)]  # noqa: E731
+    wc = [[sum(full(w, i, k) * full(c, k, j) for k in range(3)) for j in range(3)]
+          for i in range(3)]  # fmt: skip
+    return {(i, j): sum(wc[i][k] * full(w, k, j) for k in range(3)) for (i, j) in LOWER}
+
+
+def normal_matrix(r: tuple, weight, g: dict | None) -> Float[Array, "6 6"]:
+    r"""$\sum_i w_i J_i^T G_i J_i$ for $J_i = [\,[r_i]_\times,\ -I\,]$, per component.
+
+    Blocks $-\sum [r]_\times G [r]_\times$, $\sum [r]_\times G$ and $\sum G$ (the sign of $J$
+    does not matter); $G_i = I$ when `g` is None. `r`: three `(n,)` arrays; `weight`: `(n,)`
+    (0 at padded points); `g`: lower entries. The 21 distinct entries are one variadic sum.
+    """
+    eye = {(i, j): 1.0 if i == j else 0.0 for i in range(3) for j in range(3)}
+    gf = eye if g is None else {(i, j): g[max(i, j), min(i, j)] for i in range(3) for j in range(3)}
+    h = [[None, -r[2], r[1]], [r[2], None, -r[0]], [-r[1], r[0], None]]  # [r]×, None = 0
+    hg = [[sum(h[i][k] * gf[k, j] for k in range(3) if h[i][k] is not None) for j in range(3)]
+          for i in range(3)]  # fmt: skip
+    a11 = {(i, j): -sum(hg[i][k] * h[k][j] for k in range(3) if h[k][j] is not None)
+           for i in range(3) for j in range(i + 1)}  # fmt: skip
+    entries = (
+        [(i, j, a11[i, j]) for i in range(3) for j in range(i + 1)]
+        + [(i, 3 + j, hg[i][j]) for i in range(3) for j in range(3)]
+        + [(3 + i, 3 + j, gf[i, j]) for i in range(3) for j in range(i + 1)]
+    )
+    dtype = r[0].dtype
+    sums = fused_sums([jnp.broadcast_to(weight * e, r[0].shape).astype(dtype)
+                       for _, _, e in entries])  # fmt: skip
+    out = jnp.zeros((6, 6), dtype)
+    for (i, j, _), v in zip(entries, sums):
+        out = out.at[i, j].set(v).at[j, i].set(v)
+    return out

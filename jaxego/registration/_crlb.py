@@ -4,8 +4,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._numerics import psd_inv, spd_solve3
-from ..geometry import hat
+from .._numerics import psd_inv
+from ._components import (
+    component_weights,
+    innovation_covariance_lower,
+    inverse_lower,
+    normal_matrix,
+)
+from ._objectives import MaximumLikelihood
 from ._problem import check_mask, check_points
 
 
@@ -43,11 +49,11 @@ def registration_crlb(
     if jnp.shape(rotation) != (3, 3):
         raise ValueError(f"rotation must have shape (3, 3), got {jnp.shape(rotation)}")
     mask = check_mask(mask, n)
-    dtype = src_points.dtype
-    rotated = src_points @ rotation.T
-    jac = jnp.concatenate([-hat(rotated), jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3))], -1)
-    s = rotation @ src_cov @ rotation.T + dst_cov
-    jac = jnp.where(mask[:, None, None], jac, 0.0)
-    s = jnp.where(mask[:, None, None], s, jnp.eye(3, dtype=dtype))
-    info = jnp.einsum("nki,nkj->ij", jac, spd_solve3(s, jac))
-    return psd_inv(info)
+    # per component over the points (`_components`): J_i = −[[R X_i]×, −I] gives the same JᵀGJ
+    x = [src_points[:, i] for i in range(3)]
+    rotated = tuple(sum(rotation[i, j] * x[j] for j in range(3)) for i in range(3))
+    covs = component_weights(MaximumLikelihood(), jnp.stack([src_cov, dst_cov], 1))
+    s = innovation_covariance_lower(MaximumLikelihood(), rotation, covs)
+    valid = mask.astype(src_points.dtype)
+    s = {(i, j): jnp.where(mask, v, 1.0 if i == j else 0.0) for (i, j), v in s.items()}
+    return psd_inv(normal_matrix(rotated, valid, inverse_lower(s)))

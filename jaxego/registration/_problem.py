@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._numerics import (
+    cholesky_lower,
     get_epsilon,
     is_positive_definite,
     masked_mean,
@@ -25,7 +26,16 @@ from .._numerics import (
 )
 from .._results import RESULTS
 from ..geometry import hat, so3_exp
-from ._objectives import AbstractRegistrationObjective, Euclidean
+from ._components import (
+    LOWER,
+    component_weights,
+    innovation_covariance_lower,
+    inverse_lower,
+    normal_matrix,
+    sandwich_lower,
+    whiten,
+)
+from ._objectives import AbstractRegistrationObjective, Euclidean, MaximumLikelihood
 
 #: Relative eigenvalue threshold under which the centred point scatter counts as collinear.
 DEGENERACY_RTOL = 1e-8
@@ -141,16 +151,18 @@ def make_problem(src, dst, src_cov, dst_cov, mask) -> tuple[RegistrationProblem,
 
 
 def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
-    """Symmetric (to $\\sqrt{\\epsilon}$ relative), Cholesky succeeds, and the conditioning is not
-    hopeless (min/max diagonal of $L^2$ > 100 eps)."""
+    r"""Symmetric (to $\sqrt{\epsilon}$ relative), Cholesky succeeds, and the conditioning is not
+    hopeless (min/max diagonal of $L^2$ > 100 eps). The closed-form factor per component
+    (`cholesky_lower`), not one LAPACK call per 3×3 matrix."""
     cov = jax.lax.stop_gradient(jnp.where(jnp.isfinite(cov), cov, 0.0))
     scale = jnp.max(jnp.abs(cov), axis=(-1, -2))
     asym = jnp.max(jnp.abs(cov - jnp.swapaxes(cov, -1, -2)), axis=(-1, -2))
     symmetric = asym <= jnp.sqrt(get_epsilon(cov.dtype)) * scale
-    chol = jnp.linalg.cholesky(symmetrize(cov))
-    d2 = jnp.diagonal(chol, axis1=-2, axis2=-1) ** 2
-    ok = jnp.all(jnp.isfinite(chol), axis=(-1, -2))
-    d2 = jnp.where(ok[:, None], d2, 0.0)
+    chol = cholesky_lower({(i, j): 0.5 * (cov[:, i, j] + cov[:, j, i]) for (i, j) in LOWER})
+    d = jnp.stack([chol[i, i] for i in range(3)], axis=-1)
+    ok = jnp.all(jnp.isfinite(jnp.stack(list(chol.values()), axis=-1)), axis=-1)
+    ok &= jnp.all(d > 0, axis=-1)
+    d2 = jnp.where(ok[:, None], d * d, 0.0)
     return symmetric & ok & (jnp.min(d2, -1) > 100 * get_epsilon(cov.dtype) * jnp.max(d2, -1))
 
 
@@ -211,9 +223,8 @@ def objective_cost(
     v = innovations(problem, rotation, translation)
     if isinstance(objective, Euclidean):
         return jnp.sum(v * v)
-    s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-    w = spd_solve3(s, v[..., None])[..., 0]
-    return jnp.sum(jnp.where(problem.mask, jnp.sum(v * w, -1), 0.0))
+    w = whiten(objective, rotation, [v[:, i] for i in range(3)], component_weights(objective, aux))
+    return jnp.sum(jnp.where(problem.mask, w[0] ** 2 + w[1] ** 2 + w[2] ** 2, 0.0))
 
 
 def rms_residual(problem: RegistrationProblem, rotation, translation) -> Float[Array, ""]:
@@ -239,58 +250,33 @@ def estimate_covariance(
     For the ML objective this is $A^{-1}$ (the inverse Gauss–Newton Hessian). Without point
     covariances, $C_i = \hat\sigma^2 I$ with $\hat\sigma^2 = \sum|v_i|^2 / (3n - 6)$, and for the
     Euclidean weights ($W_i = I$) then $\mathrm{Cov} = \hat\sigma^2 A^{-1}$.
+    Computed per component over the points (`_components`; XLA's CPU backend vectorises that).
     """
     dtype = problem.src.dtype
-    mask = problem.mask
-    eye = jnp.eye(3, dtype=dtype)
-    rotated = small_matmul(problem.src, rotation.T)
+    w = problem.mask.astype(dtype)
+    src = [problem.src[:, i] for i in range(3)]
+    rotated = tuple(sum(rotation[i, j] * src[j] for j in range(3)) for i in range(3))
     identity_weights = isinstance(objective, Euclidean)
     if identity_weights:
         weights = None
     else:
-        s = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, aux)
-        weights = jnp.where(mask[:, None, None], spd_solve3(s, jnp.broadcast_to(eye, s.shape)), 0.0)
-    info = _normal_matrix(rotated, mask, weights)
+        s = innovation_covariance_lower(objective, rotation, component_weights(objective, aux))
+        weights = inverse_lower(s)
+    info = normal_matrix(rotated, w, weights)
     if problem.has_covariances:
-        c = small_matmul(small_matmul(rotation, problem.src_cov), rotation.T) + problem.dst_cov
-        wcw = c if identity_weights else small_matmul(small_matmul(weights, c), weights)
-        meat = _normal_matrix(rotated, mask, symmetrize(wcw))
+        covs = component_weights(MaximumLikelihood(), jnp.stack([problem.src_cov, problem.dst_cov], 1))
+        c = innovation_covariance_lower(MaximumLikelihood(), rotation, covs)
+        meat = normal_matrix(rotated, w, c if identity_weights else sandwich_lower(weights, c))
         a_inv_b = psd_solve(info, meat)
         return symmetrize(psd_solve(info, a_inv_b.T))
     v = innovations(problem, rotation, translation)
-    dof = jnp.maximum(3 * jnp.sum(mask) - 6, 1).astype(dtype)
+    dof = jnp.maximum(3 * jnp.sum(problem.mask) - 6, 1).astype(dtype)
     sigma2 = jnp.sum(v * v) / dof
     if identity_weights:
         return sigma2 * psd_inv(info)
-    meat = _normal_matrix(rotated, mask, small_matmul(weights, weights))
+    eye = {(i, j): 1.0 if i == j else 0.0 for (i, j) in LOWER}
+    meat = normal_matrix(rotated, w, sandwich_lower(weights, eye))
     return symmetrize(psd_solve(info, psd_solve(info, sigma2 * meat).T))
-
-
-def _normal_matrix(
-    rotated: Float[Array, "n 3"], mask: Bool[Array, "n"], g: Float[Array, "n 3 3"] | None
-) -> Float[Array, "6 6"]:
-    r"""$\sum_i J_i^T G_i J_i$ for $J_i = [\,[r_i]_\times,\ -I\,]$ ($G_i = I$ when `g` is None).
-
-    Blocks: $-\sum [r]_\times G [r]_\times$, $\sum [r]_\times G$ and $\sum G$ (the Jacobian
-    is never formed); with $G = I$ the first is $\sum (|r|^2 I - r r^T)$.
-    """
-    dtype = rotated.dtype
-    eye = jnp.eye(3, dtype=dtype)
-    w = mask.astype(dtype)
-    r = rotated * w[:, None]
-    if g is None:
-        a11 = jnp.sum(r * r) * eye - sum_outer(r, r)
-        a12 = hat(jnp.sum(r, axis=0))
-        a22 = jnp.sum(w) * eye
-    else:
-        g = g * w[:, None, None]
-        hg = small_matmul(hat(r), g)
-        a11 = -jnp.sum(small_matmul(hg, hat(r)), axis=0)
-        a12 = jnp.sum(hg, axis=0)
-        a22 = jnp.sum(g, axis=0)
-    top = jnp.concatenate([a11, a12], axis=1)
-    bottom = jnp.concatenate([a12.T, a22], axis=1)
-    return symmetrize(jnp.concatenate([top, bottom], axis=0))
 
 
 def refine_rotation_implicitly(cost_fn, rotation: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
