@@ -5,13 +5,13 @@ triples $p_i = \pi(X_i) + e_i$ at $t-1$ and $p'_i = \pi(R X_i + T) + f_i$ at $t$
 independent Gaussian pixel noise. The negative log-likelihood is the reprojection error
 $\sum_i |W^{1/2}(p_i - \pi(X_i))|^2 + |W^{1/2}(p'_i - \pi(RX_i + T))|^2$ — two-view bundle
 adjustment with a known stereo rig. It is minimised by Levenberg–Marquardt in which the 3×3 point
-blocks are eliminated (Schur complement), so each step solves a 6×6 system: $O(n)$ per step. The
+blocks are eliminated (Schur complement), so each step solves a 6×6 system: $O(n)$ per step,
+written per component over the points' `(n,)` arrays (analytic projection Jacobians). The
 covariance is the inverse of the reduced (Schur) information, i.e. the pixel-level CRLB evaluated
 at the estimate. Gradients: a last exact-Newton step (exact per-point Hessian blocks) on
 `stop_gradient`-ed values attaches implicit-function derivatives.
 """
 
-import functools
 
 import equinox as eqx
 import jax
@@ -19,11 +19,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._numerics import psd_inv, psd_solve, small_matmul, spd_solve3, symmetrize
+from .._numerics import fused_sums, psd_inv, psd_solve, small_matmul, symmetrize
 from .._results import RESULTS
 from ..geometry import quaternion_to_matrix, so3_exp
 from ..sensors import StereoCamera
 from ._closed_form import horn_quaternion, solve_closed_form
+from ._components import LOWER, inverse_lower
 from ._joint import solve_joint
 from ._objectives import MaximumLikelihood
 from ._problem import RegistrationProblem, check_mask, check_points, make_problem
@@ -41,65 +42,118 @@ class _LMState(eqx.Module):
     done: Array
 
 
-def _point_residual(camera, weights_sqrt, rotation, translation, pix_src, pix_dst, m, x):
-    """Whitened 6-vector of one point; `m = (δω, δT)` perturbs the motion."""
-    r = small_matmul(so3_exp(m[:3]), rotation)
-    t = translation + m[3:]
-    r_src = (camera.project(x) - pix_src) * weights_sqrt
-    r_dst = (camera.project(small_matmul(r, x[:, None])[:, 0] + t) - pix_dst) * weights_sqrt
-    return jnp.concatenate([r_src, r_dst])
+def _projection_jacobian(camera, p):
+    r"""Rows of $\partial(u_l, v, u_r)/\partial p$ at points `p` (three `(n,)` arrays):
+    $\frac{f}{Z}[1, 0, -X/Z]$, $\frac{f}{Z}[0, 1, -Y/Z]$, $\frac{f}{Z}[1, 0, -(X - b)/Z]$,
+    with `project`'s depth floor; and the projected pixels themselves."""
+    x, y, z = p
+    tiny = jnp.finfo(z.dtype).tiny ** 0.5
+    z = jnp.where(z > tiny, z, tiny)
+    f = camera.focal_px
+    fz = f / z
+    xb = x - camera.baseline
+    pixels = (camera.cx + fz * x, camera.cy + fz * y, camera.cx + fz * xb)
+    zero = jnp.zeros_like(z)
+    rows = ((fz, zero, -fz * x / z), (zero, fz, -fz * y / z), (fz, zero, -fz * xb / z))
+    return pixels, rows
 
 
-@functools.partial(jax.jit, static_argnames="exact")  # traced once per `exact` per shape
-def _blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, mask, *, exact: bool):
-    """Per-point normal-equation blocks at m = 0: U_i (6×6), W_i (6×3), V_i (3×3), g_m, g_x."""
-    dtype = points.dtype
-    zero = jnp.zeros(6, dtype=dtype)
+def _lm_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, weight):
+    r"""Gauss–Newton blocks of the reprojection error at $m = 0$, per component (`(n,)`
+    arrays; XLA's CPU backend vectorises that, not the per-point `jacfwd` of `_blocks`).
 
-    def one(ps, pd, x):
-        f = lambda m, x: _point_residual(camera, w_sqrt, rotation, translation, ps, pd, m, x)
-        res = f(zero, x)
-        if exact:
-            c = lambda z: 0.5 * jnp.sum(f(z[:6], z[6:]) ** 2)
-            z = jnp.concatenate([zero, x])
-            h = jax.hessian(c)(z)
-            g = jax.grad(c)(z)
-            return h[:6, :6], h[:6, 6:], h[6:, 6:], g[:6], g[6:], res
-        jm, jx = jax.jacfwd(f, argnums=(0, 1))(zero, x)
-        jmt, jxt = jm.T, jx.T
-        return (
-            small_matmul(jmt, jm),
-            small_matmul(jmt, jx),
-            small_matmul(jxt, jx),
-            small_matmul(jmt, res[:, None])[:, 0],
-            small_matmul(jxt, res[:, None])[:, 0],
-            res,
-        )
+    Only the destination view depends on the motion: with $y_i = R X_i + T$ and
+    $P = \partial\pi/\partial y$, $J_m = W^{1/2} P\,[-[RX_i]_\times,\ I]$,
+    $J_x = W^{1/2} P R$ (and $W^{1/2}\,\partial\pi/\partial X$ for the source view). Returns
+    `U` (6×6, summed), `W_i` as `w[a][k]` (a: motion, k: point coordinate), `V_i` lower
+    entries, `g_m` (6,), `g_x` (three arrays) and the squared residual norm; `weight` (0/1)
+    removes padded points (their `V_i` becomes the identity).
+    """
+    rx = [sum(rotation[i, j] * points[j] for j in range(3)) for i in range(3)]
+    y = [rx[i] + translation[i] for i in range(3)]
+    pix_s, jac_s = _projection_jacobian(camera, points)
+    pix_d, jac_d = _projection_jacobian(camera, y)
+    res_s = [weight * w_sqrt[c] * (pix_s[c] - pix_src[c]) for c in range(3)]
+    res_d = [weight * w_sqrt[c] * (pix_d[c] - pix_dst[c]) for c in range(3)]
+    ps = [[weight * w_sqrt[c] * jac_s[c][k] for k in range(3)] for c in range(3)]
+    pd = [[weight * w_sqrt[c] * jac_d[c][k] for k in range(3)] for c in range(3)]
+    # ∂y/∂δω = −[RX]×, ∂y/∂δT = I; ∂y/∂X = R
+    minus_hat = [[None, rx[2], -rx[1]], [-rx[2], None, rx[0]], [rx[1], -rx[0], None]]
+    jm = [[sum(pd[c][k] * minus_hat[k][a] for k in range(3) if minus_hat[k][a] is not None)
+           for a in range(3)] + [pd[c][a] for a in range(3)] for c in range(3)]  # fmt: skip
+    jx = [[sum(pd[c][k] * rotation[k, j] for k in range(3)) for j in range(3)] for c in range(3)]
+    pairs = [(a, b) for a in range(6) for b in range(a + 1)]
+    sums = fused_sums(
+        [sum(jm[c][a] * jm[c][b] for c in range(3)) for a, b in pairs]
+        + [sum(jm[c][a] * res_d[c] for c in range(3)) for a in range(6)]
+        + [sum(r * r for r in res_s + res_d)]
+    )
+    u = jnp.zeros((6, 6), rotation.dtype)
+    for (a, b), val in zip(pairs, sums):
+        u = u.at[a, b].set(val).at[b, a].set(val)
+    gm = jnp.stack(sums[len(pairs) : len(pairs) + 6])
+    w = [[sum(jm[c][a] * jx[c][k] for c in range(3)) for k in range(3)] for a in range(6)]
+    v = {(i, j): sum(ps[c][i] * ps[c][j] + jx[c][i] * jx[c][j] for c in range(3))
+         + (1.0 - weight) * (1.0 if i == j else 0.0) for (i, j) in LOWER}  # fmt: skip
+    gx = [sum(ps[c][k] * res_s[c] + jx[c][k] * res_d[c] for c in range(3)) for k in range(3)]
+    return u, w, v, gm, gx, sums[-1]
 
-    u, w, v, gm, gx, res = jax.vmap(one)(pix_src, pix_dst, points)
-    m3 = mask[:, None, None]
-    eye3 = jnp.eye(3, dtype=dtype)
-    u = jnp.where(m3, u, 0.0)
-    w = jnp.where(m3, w, 0.0)
-    v = jnp.where(m3, v, eye3)
-    gm = jnp.where(mask[:, None], gm, 0.0)
-    gx = jnp.where(mask[:, None], gx, 0.0)
-    res = jnp.where(mask[:, None], res, 0.0)
-    return u.sum(0), w, v, gm.sum(0), gx, res
 
-
-def _schur_step(u, w, v, gm, gx, damping):
-    """Damped Newton/GN step with the point blocks eliminated; returns (δm, δx, reduced info)."""
-    eye3 = jnp.eye(3, dtype=u.dtype)
+def _lm_step(u, w, v, gm, gx, damping):
+    """`_schur_step` on per-component blocks (`_lm_blocks`, `_exact_blocks`): returns
+    `(δm, δx, reduced)`, the last the Schur complement (the motion's reduced information)."""
     u_d = u + damping * jnp.diag(jnp.diag(u))
-    v_d = v + damping * (jnp.diagonal(v, axis1=-2, axis2=-1)[..., None] * eye3)
-    v_inv_wt = spd_solve3(v_d, jnp.swapaxes(w, -1, -2))  # (n, 3, 6)
-    v_inv_gx = spd_solve3(v_d, gx[..., None])[..., 0]
-    reduced = symmetrize(u_d - jnp.sum(small_matmul(w, v_inv_wt), axis=0))
-    rhs = -gm + jnp.sum(small_matmul(w, v_inv_gx[..., None])[..., 0], axis=0)
-    dm = psd_solve(reduced, rhs)
-    dx = -v_inv_gx - jnp.sum(v_inv_wt * dm, axis=-1)
-    return dm, dx, reduced
+    v_inv = inverse_lower({(i, j): x * (1.0 + damping) if i == j else x for (i, j), x in v.items()})
+    full = lambda i, j: v_inv[max(i, j), min(i, j)]  # noqa: E731
+    apply = lambda x: [sum(full(i, k) * x[k] for k in range(3)) for i in range(3)]  # noqa: E731
+    v_inv_wt = [apply(w[a]) for a in range(6)]
+    v_inv_gx = apply(gx)
+    pairs = [(a, b) for a in range(6) for b in range(a + 1)]
+    sums = fused_sums(
+        [sum(w[a][k] * v_inv_wt[b][k] for k in range(3)) for a, b in pairs]
+        + [sum(w[a][k] * v_inv_gx[k] for k in range(3)) for a in range(6)]
+    )
+    reduced = u_d
+    for (a, b), val in zip(pairs, sums):
+        reduced = reduced.at[a, b].add(-val)
+        if a != b:
+            reduced = reduced.at[b, a].add(-val)
+    dm = psd_solve(reduced, -gm + jnp.stack(sums[len(pairs) :]))
+    dx = [-v_inv_gx[k] - sum(v_inv_wt[a][k] * dm[a] for a in range(6)) for k in range(3)]
+    return dm, dx, symmetrize(reduced)
+
+
+def _exact_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, weight):
+    r"""The blocks of `_lm_blocks` with the *exact* second derivatives of $rac12|r|^2$:
+    forward-over-reverse derivatives of the per-component cost along the six motion
+    directions and the three point coordinates (one tangent moves every point's coordinate
+    $k$ at once; the points do not interact, so it gives column $k$ of every $V_i$ and
+    $W_i$)."""
+    dtype = rotation.dtype
+    n = points.shape[1]
+
+    def cost(m, x):
+        r = so3_exp(m[:3]) @ rotation
+        y = [sum(r[i, j] * x[j] for j in range(3)) + translation[i] + m[3 + i] for i in range(3)]
+        pix_s, _ = _projection_jacobian(camera, x)
+        pix_d, _ = _projection_jacobian(camera, y)
+        sq = sum(w_sqrt[c] ** 2 * ((pix_s[c] - pix_src[c]) ** 2 + (pix_d[c] - pix_dst[c]) ** 2)
+                 for c in range(3))  # fmt: skip
+        return 0.5 * jnp.sum(weight * sq)
+
+    m0 = jnp.zeros(6, dtype)
+    grad = jax.grad(cost, argnums=(0, 1))
+    gm, gx = grad(m0, points)
+    eye6, eye3 = jnp.eye(6, dtype=dtype), jnp.eye(3, dtype=dtype)
+    dirs_m = jnp.concatenate([eye6, jnp.zeros((3, 6), dtype)])
+    dirs_x = jnp.concatenate([jnp.zeros((6, 3, n), dtype),
+                              jnp.broadcast_to(eye3[:, :, None], (3, 3, n))])  # fmt: skip
+    hm, hx = jax.vmap(lambda dm, dx: jax.jvp(grad, (m0, points), (dm, dx))[1])(dirs_m, dirs_x)
+    u = symmetrize(hm[:6])
+    w = [[hx[a, k] for k in range(3)] for a in range(6)]
+    v = {(i, j): 0.5 * (hx[6 + j, i] + hx[6 + i, j]) + (1.0 - weight) * (1.0 if i == j else 0.0)
+         for (i, j) in LOWER}  # fmt: skip
+    return u, w, v, gm, [gx[k] for k in range(3)]
 
 
 def _check_initial(initial, dtype):
@@ -225,34 +279,23 @@ def register_pixels(
     x0 = jnp.where(unsolvable, problem.src, src_pts)
     consts = jax.lax.stop_gradient((src_pixels, dst_pixels, w_sqrt))
 
-    def total_cost(r, t, x):
-        res = jax.vmap(
-            lambda ps, pd, xi: _point_residual(
-                camera, consts[2], r, t, ps, pd, jnp.zeros(6, dtype), xi
-            )
-        )(consts[0], consts[1], x)
-        return jnp.sum(jnp.where(use[:, None], res, 0.0) ** 2)
+    weight = use.astype(dtype)
+    pix_src_c = tuple(consts[0][:, c] for c in range(3))
+    pix_dst_c = tuple(consts[1][:, c] for c in range(3))
+
+    def blocks(r, t, x):  # x: (3, n), the points per component
+        return _lm_blocks(camera, consts[2], r, t, pix_src_c, pix_dst_c, x, weight)
 
     def cond(s):
         return ~s.done & (s.step < max_steps)
 
     def body(s):
-        u, w, v, gm, gx, _ = _blocks(
-            camera,
-            consts[2],
-            s.rotation,
-            s.translation,
-            consts[0],
-            consts[1],
-            s.points,
-            use,
-            exact=False,
-        )
-        dm, dx, _ = _schur_step(u, w, v, gm, gx, s.damping)
-        r_new = small_matmul(so3_exp(dm[:3]), s.rotation)
+        u, w, v, gm, gx, _ = blocks(s.rotation, s.translation, s.points)
+        dm, dx, _ = _lm_step(u, w, v, gm, gx, s.damping)
+        r_new = so3_exp(dm[:3]) @ s.rotation
         t_new = s.translation + dm[3:]
-        x_new = s.points + jnp.where(use[:, None], dx, 0.0)
-        c_new = total_cost(r_new, t_new, x_new)
+        x_new = s.points + weight * jnp.stack(dx)
+        c_new = blocks(r_new, t_new, x_new)[-1]
         accept = jnp.isfinite(c_new) & (c_new < s.cost)
         small = accept & ((s.cost - c_new) <= rtol * s.cost)
         return _LMState(
@@ -265,12 +308,12 @@ def register_pixels(
             done=small | (s.damping > 1e12) | (s.cost <= 0),
         )
 
-    r0s, t0s, x0s = jax.lax.stop_gradient((r0, t0, x0))
+    r0s, t0s, x0s = jax.lax.stop_gradient((r0, t0, x0.T))
     state = _LMState(
         r0s,
         t0s,
         x0s,
-        total_cost(r0s, t0s, x0s),
+        blocks(r0s, t0s, x0s)[-1],
         jnp.asarray(1e-3, dtype),
         jnp.array(0),
         jnp.array(False),
@@ -283,23 +326,22 @@ def register_pixels(
     r_bar, t_bar, x_bar = jax.lax.stop_gradient((state.rotation, state.translation, state.points))
     pix_src_live = jnp.where(unsolvable, stand_px, src_pixels)
     pix_dst_live = jnp.where(unsolvable, stand_px, dst_pixels)
-    exact = _blocks(
-        camera, w_sqrt, r_bar, t_bar, pix_src_live, pix_dst_live, x_bar, use, exact=True
-    )
-    gn = _blocks(camera, w_sqrt, r_bar, t_bar, pix_src_live, pix_dst_live, x_bar, use, exact=False)
+    live = (tuple(pix_src_live[:, c] for c in range(3)), tuple(pix_dst_live[:, c] for c in range(3)))
+    exact = _exact_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
+    gn = _lm_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)[:5]
     # exact curvature where it is positive definite (it is at a well-posed optimum), else GN
-    dm_try, _, _ = _schur_step(*jax.lax.stop_gradient(exact[:5]), 0.0)
+    dm_try, _, _ = _lm_step(*jax.lax.stop_gradient(exact), 0.0)
     ok = jnp.all(jnp.isfinite(dm_try))
-    u, w, v, gm, gx = jax.tree.map(lambda a, b: jnp.where(ok, a, b), exact[:5], gn[:5])
-    dm, _, _ = _schur_step(u, w, v, gm, gx, 0.0)
-    _, _, reduced_gn = _schur_step(*jax.lax.stop_gradient(gn[:5]), 0.0)
+    u, w, v, gm, gx = jax.tree.map(lambda a, b: jnp.where(ok, a, b), exact, gn)
+    dm, _, _ = _lm_step(u, w, v, gm, gx, 0.0)
+    _, _, reduced_gn = _lm_step(*jax.lax.stop_gradient(gn), 0.0)
     rotation = small_matmul(so3_exp(dm[:3]), r_bar)
     translation = t_bar + dm[3:]
     covariance = psd_inv(reduced_gn)
     cost = jax.lax.stop_gradient(state.cost)
     return finalize(
         objective,
-        RegistrationProblem(x_bar, problem.dst, problem.src_cov, problem.dst_cov, use, True),
+        RegistrationProblem(x_bar.T, problem.dst, problem.src_cov, problem.dst_cov, use, True),
         aux,
         rotation,
         translation,
