@@ -203,3 +203,37 @@ def test_moments_float32_cost_is_exact_pass():
     loss = lambda d: jaxego.register(src32, d, mask=mask, throw=False).residual
     g = jax.jit(jax.grad(loss))(jnp.asarray(dst, jnp.float32))
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+
+
+def test_per_component_algebra_equals_numpy():
+    """`_components`' per-point algebra over `(n,)` arrays (what every solver's step and
+    covariance now runs on) against NumPy's blockwise matrices: the inverse of SPD 3×3
+    matrices, W C W, and Σ Jᵢᵀ Gᵢ Jᵢ for Jᵢ = [[rᵢ]×, −I] with padded points weighted out."""
+    from jaxego.registration._components import (
+        LOWER,
+        inverse_lower,
+        normal_matrix,
+        sandwich_lower,
+    )
+
+    rng = np.random.default_rng(8)
+    a, b = rng.normal(size=(2, 9, 3, 3))
+    s = a @ a.transpose(0, 2, 1) + 0.2 * np.eye(3)
+    c = b @ b.transpose(0, 2, 1) + 0.2 * np.eye(3)
+    lower = lambda m: {(i, j): jnp.asarray(m[:, i, j]) for (i, j) in LOWER}  # noqa: E731
+    full = lambda d: np.stack([np.stack([np.asarray(d[max(i, j), min(i, j)]) for j in range(3)],  # noqa: E731
+                                        -1) for i in range(3)], -2)  # fmt: skip
+    inv = np.linalg.inv(s)
+    np.testing.assert_allclose(full(inverse_lower(lower(s))), inv, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(full(sandwich_lower(lower(inv), lower(c))), inv @ c @ inv,
+                               rtol=1e-10, atol=1e-12)  # fmt: skip
+    r = rng.normal(size=(9, 3)) * 100.0
+    weight = (np.arange(9) < 7).astype(float)  # two padded points
+    hat = np.zeros((9, 3, 3))
+    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -r[:, 2], r[:, 1], -r[:, 0]
+    hat -= hat.transpose(0, 2, 1)
+    jac = np.concatenate([hat, -np.broadcast_to(np.eye(3), (9, 3, 3))], axis=-1)
+    for g, g_np in ((lower(inv), inv), (None, np.broadcast_to(np.eye(3), (9, 3, 3)))):
+        ref = np.einsum("n,nki,nkl,nlj->ij", weight, jac, g_np, jac)
+        out = normal_matrix(tuple(jnp.asarray(r[:, k]) for k in range(3)), jnp.asarray(weight), g)
+        np.testing.assert_allclose(out, ref, rtol=1e-10, atol=1e-8)
