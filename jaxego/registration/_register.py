@@ -81,7 +81,8 @@ def register(
         max_steps: iteration cap of the iterative solvers (static).
         rtol, atol: convergence tolerances (defaults from the dtype).
         least_squares_solver: optimistix solver of the `"joint"` solve (default
-            `optx.GaussNewton(rtol, atol)`; pass `optx.LevenbergMarquardt(...)` for far starts).
+            `optx.GaussNewton(rtol, atol)`, its step through the 6×6 normal equations in
+            float64 and QR in float32; pass `optx.LevenbergMarquardt(...)` for far starts).
         throw: raise (via `eqx.error_if`) if the result is not successful; use `False` in
             batches and count `solution.result` instead.
 
