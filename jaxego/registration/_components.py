@@ -1,7 +1,8 @@
-r"""Per-point innovation covariances $S_i(R)$ and their Cholesky factors, per component.
+r"""Per-point registration algebra, per component: $S_i(R)$, whitening, inverses, normal matrices.
 
 The iterative solvers evaluate $S_i(R)$, its Cholesky factor $L_i$ and $L_i^{-1}x$ for every
-point at every step. Written over `(n,)` arrays — the lower entries `(i, j)`, $i \ge j$, of the
+point at every step, and the covariances need $S_i^{-1}$, $W_i C_i W_i$ and
+$\sum_i J_i^T G_i J_i$. Written over `(n,)` arrays — the lower entries `(i, j)`, $i \ge j$, of the
 symmetric matrices as a dict of `(n,)` arrays, vectors as tuples of three — XLA's CPU backend
 vectorises the arithmetic over the points; on `(n, 3, 3)` blocks it does not (the joint solve
 ran 2.3–2.6× faster, measured). ML and Mahalanobis are written out; any other objective's

@@ -46,6 +46,9 @@ class NormalCholesky(lx.AbstractLinearSolver):
 
     def init(self, operator, options):
         del options
+        leaves = jax.tree.leaves(operator.in_structure())
+        if len(leaves) != 1 or len(leaves[0].shape) != 1:
+            raise ValueError("NormalCholesky solves for one flat vector of unknowns")
         a = operator.as_matrix()
         gram = fused_sums([a[:, i] * a[:, j] for i in range(a.shape[1]) for j in range(i + 1)])
         m = a.shape[1]
