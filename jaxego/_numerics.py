@@ -335,6 +335,24 @@ def _fused_sums_jvp(primals, tangents):
     return fused_sums(terms), [jnp.sum(t) for t in dterms]
 
 
+#: lower-triangle index pairs `(i, j)`, $i \ge j$, of a symmetric 3×3 matrix
+LOWER = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+
+def lower_entries(c: Float[Array, "n 3 3"]) -> dict:
+    r"""Entries `(i, j)`, $i \ge j$, of the symmetrised matrices $\frac12(C_k + C_k^T)$, each
+    an `(n,)` array: the per-component layout of `rotate_lower`, `cholesky_lower` & co."""
+    return {(i, j): 0.5 * (c[:, i, j] + c[:, j, i]) for (i, j) in LOWER}
+
+
+def rotate_lower(rotation: Float[Array, "3 3"], c: dict) -> dict:
+    r"""Lower entries of $R C_k R^T$ from the lower entries of symmetric $C_k$ (`(n,)` arrays)."""
+    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
+    cs = lambda i, j: c[max(i, j), min(i, j)]  # noqa: E731
+    rc = [[sum(r[i][k] * cs(k, j) for k in range(3)) for j in range(3)] for i in range(3)]
+    return {(i, j): sum(rc[i][k] * r[j][k] for k in range(3)) for (i, j) in LOWER}
+
+
 def rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> dict:
     r"""Entries `(i, j)`, $i \ge j$, of $R C_k R^T$ (with $C_k$ symmetrised), each an `(n,)` array.
 
@@ -342,12 +360,21 @@ def rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> di
     this form over `n` but not the blockwise one (RANSAC's MSAC scoring and the joint
     registration's whitening were 1.15–1.6× faster, measured).
     """
-    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
-    cs = [[0.5 * (c[:, i, j] + c[:, j, i]) for j in range(3)] for i in range(3)]
-    rc = [[r[i][0] * cs[0][j] + r[i][1] * cs[1][j] + r[i][2] * cs[2][j] for j in range(3)]
-          for i in range(3)]  # fmt: skip
-    return {(i, j): rc[i][0] * r[j][0] + rc[i][1] * r[j][1] + rc[i][2] * r[j][2]
-            for i in range(3) for j in range(i + 1)}  # fmt: skip
+    return rotate_lower(rotation, lower_entries(c))
+
+
+def symmetric_from_lower(values, size: int, base=None) -> Float[Array, "size size"]:
+    """A `(size, size)` symmetric matrix from its lower-triangle `values` in row order
+    (`(0, 0), (1, 0), (1, 1), (2, 0), …`), added to `base` when given."""
+    pairs = [(i, j) for i in range(size) for j in range(i + 1)]
+    if len(values) != len(pairs):
+        raise ValueError(f"{size}×{size} needs {len(pairs)} lower entries, got {len(values)}")
+    rows, cols = zip(*pairs)
+    v = jnp.stack(values)
+    out = jnp.zeros((size, size), v.dtype) if base is None else base
+    out = out.at[rows, cols].add(v)
+    off = [k for k, (i, j) in enumerate(pairs) if i != j]
+    return out.at[[cols[k] for k in off], [rows[k] for k in off]].add(v[jnp.asarray(off)])
 
 
 def whiten_lower(s: dict, v: Float[Array, "n 3"]) -> Float[Array, "n 3"]:

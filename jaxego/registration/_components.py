@@ -13,11 +13,16 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import cholesky_lower, forward_substitute_lower, fused_sums
+from .._numerics import (
+    LOWER,
+    cholesky_lower,
+    forward_substitute_lower,
+    fused_sums,
+    lower_entries,
+    rotate_lower,
+    symmetric_from_lower,
+)
 from ._objectives import Mahalanobis, MaximumLikelihood
-
-#: lower-triangle index pairs of a symmetric 3×3 matrix
-LOWER = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 
 
 def component_weights(objective, aux):
@@ -25,9 +30,7 @@ def component_weights(objective, aux):
     for ML and Mahalanobis the lower entries of its two symmetric matrices (and Mahalanobis'
     floor, an `(n,)` array), otherwise the objective's own `aux`. Extract once per solve."""
     if isinstance(objective, (MaximumLikelihood, Mahalanobis)):
-        sym = lambda c, i, j: 0.5 * (c[:, i, j] + c[:, j, i])  # noqa: E731
-        src = {ij: sym(aux[:, 0], *ij) for ij in LOWER}
-        dst = {ij: sym(aux[:, 1], *ij) for ij in LOWER}
+        src, dst = lower_entries(aux[:, 0]), lower_entries(aux[:, 1])
         if isinstance(objective, MaximumLikelihood):
             return src, dst
         # σ̄² of Mahalanobis' floor: tr(Σ_t + Σ_{t−1}) / 6 with Σ = (Σ^½)²
@@ -40,12 +43,8 @@ def innovation_covariance_lower(objective, rotation, weights) -> dict:
     r"""Lower entries of $S_i(R)$ for every point (`(n,)` arrays), from `component_weights`."""
     if not isinstance(objective, (MaximumLikelihood, Mahalanobis)):
         s3 = jax.vmap(objective.innovation_covariance, in_axes=(None, 0))(rotation, weights)
-        return {(i, j): 0.5 * (s3[:, i, j] + s3[:, j, i]) for (i, j) in LOWER}
-    r = [[rotation[i, j] for j in range(3)] for i in range(3)]
-    c = weights[0]
-    cs = lambda i, j: c[max(i, j), min(i, j)]  # noqa: E731
-    rc = [[sum(r[i][k] * cs(k, j) for k in range(3)) for j in range(3)] for i in range(3)]
-    rot = {(i, j): sum(rc[i][k] * r[j][k] for k in range(3)) for (i, j) in LOWER}
+        return lower_entries(s3)
+    rot = rotate_lower(rotation, weights[0])
     dst = weights[1]
     if isinstance(objective, MaximumLikelihood):
         return {ij: rot[ij] + dst[ij] for ij in LOWER}
@@ -54,6 +53,13 @@ def innovation_covariance_lower(objective, rotation, weights) -> dict:
          for i in range(3) for j in range(3)}  # fmt: skip
     return {(i, j): sum(d[i, k] * d[j, k] for k in range(3)) + (weights[2] if i == j else 0.0)
             for (i, j) in LOWER}  # fmt: skip
+
+
+def propagated_lower(rotation, src_cov, dst_cov) -> dict:
+    r"""Lower entries of $C_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$, the innovation covariance
+    that the points' covariances imply (`(n, 3, 3)` inputs)."""
+    rot, dst = rotate_lower(rotation, lower_entries(src_cov)), lower_entries(dst_cov)
+    return {ij: rot[ij] + dst[ij] for ij in LOWER}
 
 
 def whiten(objective, rotation, v, weights) -> tuple:
@@ -105,7 +111,5 @@ def normal_matrix(r: tuple, weight, g: dict | None) -> Float[Array, "6 6"]:
     dtype = r[0].dtype
     sums = fused_sums([jnp.broadcast_to(weight * e, r[0].shape).astype(dtype)
                        for _, _, e in entries])  # fmt: skip
-    out = jnp.zeros((6, 6), dtype)
-    for (i, j, _), v in zip(entries, sums):
-        out = out.at[i, j].set(v).at[j, i].set(v)
-    return out
+    by_place = {(max(i, j), min(i, j)): v for (i, j, _), v in zip(entries, sums)}
+    return symmetric_from_lower([by_place[i, j] for i in range(6) for j in range(i + 1)], 6)

@@ -5,13 +5,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
 from .._numerics import psd_inv
-from ._components import (
-    component_weights,
-    innovation_covariance_lower,
-    inverse_lower,
-    normal_matrix,
-)
-from ._objectives import MaximumLikelihood
+from ._components import inverse_lower, normal_matrix, propagated_lower
 from ._problem import check_mask, check_points
 
 
@@ -52,8 +46,7 @@ def registration_crlb(
     # per component over the points (`_components`): J_i = −[[R X_i]×, −I] gives the same JᵀGJ
     x = [src_points[:, i] for i in range(3)]
     rotated = tuple(sum(rotation[i, j] * x[j] for j in range(3)) for i in range(3))
-    covs = component_weights(MaximumLikelihood(), jnp.stack([src_cov, dst_cov], 1))
-    s = innovation_covariance_lower(MaximumLikelihood(), rotation, covs)
+    s = propagated_lower(rotation, jnp.asarray(src_cov), jnp.asarray(dst_cov))
     valid = mask.astype(src_points.dtype)
     s = {(i, j): jnp.where(mask, v, 1.0 if i == j else 0.0) for (i, j), v in s.items()}
     return psd_inv(normal_matrix(rotated, valid, inverse_lower(s)))

@@ -24,7 +24,7 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from .._numerics import fused_sums
+from .._numerics import fused_sums, symmetric_from_lower
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
@@ -50,13 +50,9 @@ class NormalCholesky(lx.AbstractLinearSolver):
         if len(leaves) != 1 or len(leaves[0].shape) != 1:
             raise ValueError("NormalCholesky solves for one flat vector of unknowns")
         a = operator.as_matrix()
-        gram = fused_sums([a[:, i] * a[:, j] for i in range(a.shape[1]) for j in range(i + 1)])
         m = a.shape[1]
-        full = jnp.zeros((m, m), a.dtype)
-        idx = [(i, j) for i in range(m) for j in range(i + 1)]
-        for (i, j), g in zip(idx, gram):
-            full = full.at[i, j].set(g).at[j, i].set(g)
-        return a, jnp.linalg.cholesky(full)
+        gram = fused_sums([a[:, i] * a[:, j] for i in range(m) for j in range(i + 1)])
+        return a, jnp.linalg.cholesky(symmetric_from_lower(gram, m))
 
     def compute(self, state, vector, options):
         del options

@@ -19,7 +19,13 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import cholesky_lower, forward_substitute_lower, fused_sums, psd_solve
+from .._numerics import (
+    cholesky_lower,
+    forward_substitute_lower,
+    fused_sums,
+    psd_solve,
+    symmetric_from_lower,
+)
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion, quaternion_normalize, quaternion_to_matrix
 from ._closed_form import centred, closed_form_rotation
@@ -61,10 +67,8 @@ def solve_paper(
         pairs = [(a, b) for a in range(4) for b in range(a + 1)]
         sums = fused_sums([sum(jw[a][k] * jw[b][k] for k in range(3)) for a, b in pairs]
                           + [sum(jw[a][k] * g[k] for k in range(3)) for a in range(4)])  # fmt: skip
-        normal = jnp.zeros((4, 4), q0.dtype)
-        for (a, b), v in zip(pairs, sums):
-            normal = normal.at[a, b].set(v).at[b, a].set(v)
-        q = psd_solve(normal, jnp.stack(sums[len(pairs):]))
+        normal = symmetric_from_lower(sums[: len(pairs)], 4)
+        q = psd_solve(normal, jnp.stack(sums[len(pairs) :]))
         # sign-align with q0 so that the fixed point is unique (q and -q are one rotation)
         q = jnp.where(jnp.dot(q, q0) < 0, -q, q)
         q = quaternion_normalize(q)

@@ -12,19 +12,26 @@ at the estimate. Gradients: a last exact-Newton step (exact per-point Hessian bl
 `stop_gradient`-ed values attaches implicit-function derivatives.
 """
 
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._numerics import fused_sums, psd_inv, psd_solve, small_matmul, symmetrize
+from .._numerics import (
+    LOWER,
+    fused_sums,
+    psd_inv,
+    psd_solve,
+    small_matmul,
+    symmetric_from_lower,
+    symmetrize,
+)
 from .._results import RESULTS
 from ..geometry import quaternion_to_matrix, so3_exp
 from ..sensors import StereoCamera
 from ._closed_form import horn_quaternion, solve_closed_form
-from ._components import LOWER, inverse_lower
+from ._components import inverse_lower
 from ._joint import solve_joint
 from ._objectives import MaximumLikelihood
 from ._problem import RegistrationProblem, check_mask, check_points, make_problem
@@ -58,16 +65,27 @@ def _projection_jacobian(camera, p):
     return pixels, rows
 
 
+def _reprojection_cost(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, weight):
+    r"""$\sum_i |W^{1/2}(p_i - \pi(X_i))|^2 + |W^{1/2}(p'_i - \pi(RX_i + T))|^2$ over the points
+    with `weight` 1 (points `(3, n)`, pixels three `(n,)` arrays each)."""
+    y = [sum(rotation[i, j] * points[j] for j in range(3)) + translation[i] for i in range(3)]
+    pix_s, _ = _projection_jacobian(camera, points)
+    pix_d, _ = _projection_jacobian(camera, y)
+    sq = sum(w_sqrt[c] ** 2 * ((pix_s[c] - pix_src[c]) ** 2 + (pix_d[c] - pix_dst[c]) ** 2)
+             for c in range(3))  # fmt: skip
+    return jnp.sum(weight * sq)
+
+
 def _lm_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, weight):
     r"""Gauss–Newton blocks of the reprojection error at $m = 0$, per component (`(n,)`
-    arrays; XLA's CPU backend vectorises that, not the per-point `jacfwd` of `_blocks`).
+    arrays; XLA's CPU backend vectorises that, not a per-point `jacfwd` on `(n, 3)` blocks).
 
     Only the destination view depends on the motion: with $y_i = R X_i + T$ and
     $P = \partial\pi/\partial y$, $J_m = W^{1/2} P\,[-[RX_i]_\times,\ I]$,
     $J_x = W^{1/2} P R$ (and $W^{1/2}\,\partial\pi/\partial X$ for the source view). Returns
     `U` (6×6, summed), `W_i` as `w[a][k]` (a: motion, k: point coordinate), `V_i` lower
-    entries, `g_m` (6,), `g_x` (three arrays) and the squared residual norm; `weight` (0/1)
-    removes padded points (their `V_i` becomes the identity).
+    entries, `g_m` (6,) and `g_x` (three arrays); `weight` (0/1) removes padded points (their
+    `V_i` becomes the identity).
     """
     rx = [sum(rotation[i, j] * points[j] for j in range(3)) for i in range(3)]
     y = [rx[i] + translation[i] for i in range(3)]
@@ -86,22 +104,20 @@ def _lm_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, 
     sums = fused_sums(
         [sum(jm[c][a] * jm[c][b] for c in range(3)) for a, b in pairs]
         + [sum(jm[c][a] * res_d[c] for c in range(3)) for a in range(6)]
-        + [sum(r * r for r in res_s + res_d)]
     )
-    u = jnp.zeros((6, 6), rotation.dtype)
-    for (a, b), val in zip(pairs, sums):
-        u = u.at[a, b].set(val).at[b, a].set(val)
+    u = symmetric_from_lower(sums[: len(pairs)], 6)
     gm = jnp.stack(sums[len(pairs) : len(pairs) + 6])
     w = [[sum(jm[c][a] * jx[c][k] for c in range(3)) for k in range(3)] for a in range(6)]
     v = {(i, j): sum(ps[c][i] * ps[c][j] + jx[c][i] * jx[c][j] for c in range(3))
          + (1.0 - weight) * (1.0 if i == j else 0.0) for (i, j) in LOWER}  # fmt: skip
     gx = [sum(ps[c][k] * res_s[c] + jx[c][k] * res_d[c] for c in range(3)) for k in range(3)]
-    return u, w, v, gm, gx, sums[-1]
+    return u, w, v, gm, gx
 
 
 def _lm_step(u, w, v, gm, gx, damping):
-    """`_schur_step` on per-component blocks (`_lm_blocks`, `_exact_blocks`): returns
-    `(δm, δx, reduced)`, the last the Schur complement (the motion's reduced information)."""
+    """A damped Newton/Gauss–Newton step with the point blocks eliminated (Schur complement),
+    on per-component blocks (`_lm_blocks`, `_exact_blocks`): returns `(δm, δx, reduced)`, the
+    last the Schur complement (the motion's reduced information)."""
     u_d = u + damping * jnp.diag(jnp.diag(u))
     v_inv = inverse_lower({(i, j): x * (1.0 + damping) if i == j else x for (i, j), x in v.items()})
     full = lambda i, j: v_inv[max(i, j), min(i, j)]  # noqa: E731
@@ -113,18 +129,14 @@ def _lm_step(u, w, v, gm, gx, damping):
         [sum(w[a][k] * v_inv_wt[b][k] for k in range(3)) for a, b in pairs]
         + [sum(w[a][k] * v_inv_gx[k] for k in range(3)) for a in range(6)]
     )
-    reduced = u_d
-    for (a, b), val in zip(pairs, sums):
-        reduced = reduced.at[a, b].add(-val)
-        if a != b:
-            reduced = reduced.at[b, a].add(-val)
+    reduced = symmetric_from_lower([-x for x in sums[: len(pairs)]], 6, base=u_d)
     dm = psd_solve(reduced, -gm + jnp.stack(sums[len(pairs) :]))
     dx = [-v_inv_gx[k] - sum(v_inv_wt[a][k] * dm[a] for a in range(6)) for k in range(3)]
     return dm, dx, symmetrize(reduced)
 
 
 def _exact_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, points, weight):
-    r"""The blocks of `_lm_blocks` with the *exact* second derivatives of $rac12|r|^2$:
+    r"""The blocks of `_lm_blocks` with the *exact* second derivatives of $\frac12|r|^2$:
     forward-over-reverse derivatives of the per-component cost along the six motion
     directions and the three point coordinates (one tangent moves every point's coordinate
     $k$ at once; the points do not interact, so it gives column $k$ of every $V_i$ and
@@ -133,13 +145,8 @@ def _exact_blocks(camera, w_sqrt, rotation, translation, pix_src, pix_dst, point
     n = points.shape[1]
 
     def cost(m, x):
-        r = so3_exp(m[:3]) @ rotation
-        y = [sum(r[i, j] * x[j] for j in range(3)) + translation[i] + m[3 + i] for i in range(3)]
-        pix_s, _ = _projection_jacobian(camera, x)
-        pix_d, _ = _projection_jacobian(camera, y)
-        sq = sum(w_sqrt[c] ** 2 * ((pix_s[c] - pix_src[c]) ** 2 + (pix_d[c] - pix_dst[c]) ** 2)
-                 for c in range(3))  # fmt: skip
-        return 0.5 * jnp.sum(weight * sq)
+        r, t = so3_exp(m[:3]) @ rotation, translation + m[3:]
+        return 0.5 * _reprojection_cost(camera, w_sqrt, r, t, pix_src, pix_dst, x, weight)
 
     m0 = jnp.zeros(6, dtype)
     grad = jax.grad(cost, argnums=(0, 1))
@@ -286,16 +293,19 @@ def register_pixels(
     def blocks(r, t, x):  # x: (3, n), the points per component
         return _lm_blocks(camera, consts[2], r, t, pix_src_c, pix_dst_c, x, weight)
 
+    def total_cost(r, t, x):
+        return _reprojection_cost(camera, consts[2], r, t, pix_src_c, pix_dst_c, x, weight)
+
     def cond(s):
         return ~s.done & (s.step < max_steps)
 
     def body(s):
-        u, w, v, gm, gx, _ = blocks(s.rotation, s.translation, s.points)
+        u, w, v, gm, gx = blocks(s.rotation, s.translation, s.points)
         dm, dx, _ = _lm_step(u, w, v, gm, gx, s.damping)
         r_new = so3_exp(dm[:3]) @ s.rotation
         t_new = s.translation + dm[3:]
         x_new = s.points + weight * jnp.stack(dx)
-        c_new = blocks(r_new, t_new, x_new)[-1]
+        c_new = total_cost(r_new, t_new, x_new)
         accept = jnp.isfinite(c_new) & (c_new < s.cost)
         small = accept & ((s.cost - c_new) <= rtol * s.cost)
         return _LMState(
@@ -313,7 +323,7 @@ def register_pixels(
         r0s,
         t0s,
         x0s,
-        blocks(r0s, t0s, x0s)[-1],
+        total_cost(r0s, t0s, x0s),
         jnp.asarray(1e-3, dtype),
         jnp.array(0),
         jnp.array(False),
@@ -328,7 +338,7 @@ def register_pixels(
     pix_dst_live = jnp.where(unsolvable, stand_px, dst_pixels)
     live = (tuple(pix_src_live[:, c] for c in range(3)), tuple(pix_dst_live[:, c] for c in range(3)))
     exact = _exact_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
-    gn = _lm_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)[:5]
+    gn = _lm_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
     # exact curvature where it is positive definite (it is at a well-posed optimum), else GN
     dm_try, _, _ = _lm_step(*jax.lax.stop_gradient(exact), 0.0)
     ok = jnp.all(jnp.isfinite(dm_try))

@@ -13,9 +13,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._numerics import (
+    LOWER,
     cholesky_lower,
     get_epsilon,
     is_positive_definite,
+    lower_entries,
     masked_mean,
     psd_inv,
     psd_solve,
@@ -27,15 +29,15 @@ from .._numerics import (
 from .._results import RESULTS
 from ..geometry import hat, so3_exp
 from ._components import (
-    LOWER,
     component_weights,
     innovation_covariance_lower,
     inverse_lower,
     normal_matrix,
+    propagated_lower,
     sandwich_lower,
     whiten,
 )
-from ._objectives import AbstractRegistrationObjective, Euclidean, MaximumLikelihood
+from ._objectives import AbstractRegistrationObjective, Euclidean
 
 #: Relative eigenvalue threshold under which the centred point scatter counts as collinear.
 DEGENERACY_RTOL = 1e-8
@@ -158,7 +160,7 @@ def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
     scale = jnp.max(jnp.abs(cov), axis=(-1, -2))
     asym = jnp.max(jnp.abs(cov - jnp.swapaxes(cov, -1, -2)), axis=(-1, -2))
     symmetric = asym <= jnp.sqrt(get_epsilon(cov.dtype)) * scale
-    chol = cholesky_lower({(i, j): 0.5 * (cov[:, i, j] + cov[:, j, i]) for (i, j) in LOWER})
+    chol = cholesky_lower(lower_entries(cov))
     d = jnp.stack([chol[i, i] for i in range(3)], axis=-1)
     ok = jnp.all(jnp.isfinite(jnp.stack(list(chol.values()), axis=-1)), axis=-1)
     ok &= jnp.all(d > 0, axis=-1)
@@ -264,8 +266,7 @@ def estimate_covariance(
         weights = inverse_lower(s)
     info = normal_matrix(rotated, w, weights)
     if problem.has_covariances:
-        covs = component_weights(MaximumLikelihood(), jnp.stack([problem.src_cov, problem.dst_cov], 1))
-        c = innovation_covariance_lower(MaximumLikelihood(), rotation, covs)
+        c = propagated_lower(rotation, problem.src_cov, problem.dst_cov)
         meat = normal_matrix(rotated, w, c if identity_weights else sandwich_lower(weights, c))
         a_inv_b = psd_solve(info, meat)
         return symmetrize(psd_solve(info, a_inv_b.T))
