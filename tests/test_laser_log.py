@@ -5,10 +5,12 @@ import bz2
 import gzip
 import itertools
 import json
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jax.random as jr
 import numpy as np
 import pytest
 
@@ -20,10 +22,13 @@ from jaxego import (
     io,
     run_egomotion,
     scan_match,
+    sim,
     trajectory,
 )
 from jaxego.cli import main
 from jaxego.cli._laser_odometry import robust_setting
+from jaxego.experiments import study_room
+from jaxego.geometry import se2_between
 from jaxego.pipelines import (
     OdometryNoise,
     calibrate_odometry_noise,
@@ -309,3 +314,69 @@ def _lines_until(path, num_scans):
             if n > num_scans:
                 return
             yield ln
+
+
+@pytest.mark.parametrize(
+    "message,num_beams", [("FLASER", 180), ("FLASER", 361), ("ROBOTLASER1", 361)]
+)
+def test_write_carmen_round_trips(tmp_path, message, num_beams):
+    """`write_carmen` writes what `read_carmen` reads back: the simulator's log (missing
+    readings, odometry, timestamps, the old FLASER beam convention or ROBOTLASER1's stored
+    angles and maximum range), plain and compressed."""
+    controls = jnp.asarray([(55.0, 0.0)] * 6 + [(20.0, 0.17)] * 3)
+    start = jnp.asarray([-2500.0, -1500.0, 0.0])
+    log, truth = sim.simulate_laser_log(jr.PRNGKey(0), study_room(), start, controls,
+                                        num_beams=num_beams, message=message)  # fmt: skip
+    assert truth.shape == (10, 3) and log.num_scans == 10 and log.num_beams == num_beams
+    assert 0 < (~log.valid).sum() < log.valid.size  # dropouts and no-return bearings
+    for name in ("x.clf", "x.clf.gz"):
+        io.write_carmen(tmp_path / name, log)
+        back = io.read_carmen(tmp_path / name)
+        assert back.message == message and back.skipped_lines == 0
+        np.testing.assert_array_equal(back.valid, log.valid)
+        ok = back.valid
+        np.testing.assert_allclose(back.ranges[ok], log.ranges[ok], atol=5e-5, rtol=0)
+        for field in ("timestamps", "logger_timestamps", "laser_poses", "robot_poses",
+                      "odometry_timestamps", "odometry_poses"):
+            np.testing.assert_allclose(getattr(back, field), getattr(log, field),
+                                       atol=5e-7, rtol=0)  # fmt: skip
+        assert back.bearing_min == pytest.approx(log.bearing_min, abs=1e-11)
+        assert back.bearing_step == pytest.approx(log.bearing_step, abs=1e-11)
+    # FLASER stores no angles: a log with other bearings must be written as ROBOTLASER1
+    if message == "FLASER":
+        with pytest.raises(ValueError, match="write it as ROBOTLASER1"):
+            io.write_carmen(tmp_path / "y.clf", log.with_beam_spacing(np.pi / 179))
+    with pytest.raises(ValueError, match="message must be"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2)),
+                               message="LASER")  # fmt: skip
+
+
+def test_laser_odometry_cli_on_a_half_degree_log(tmp_path):
+    """A 361-beam, 0.5° `FLASER` log (the classic logs other than Intel, e.g. Freiburg 079)
+    through `jaxego laser-odometry LOG --output` without flags: it finishes, writes one TUM
+    line per scan, calibrates the odometry noise from the log, and its one-second relative
+    poses beat odometry against the simulated truth (measured: 4.8 vs 41.7 mm)."""
+    turn = [(20.0, np.radians(10.0))] * 9
+    log, truth = sim.simulate_laser_log(
+        jr.PRNGKey(3), study_room(), jnp.asarray([-2500.0, -1500.0, 0.0]),
+        jnp.asarray(([(55.0, 0.0)] * 40 + turn) * 2), num_beams=361,
+        robot=sim.DifferentialDrive(wheel_slip=0.7, lateral_slip=2.0),
+    )  # fmt: skip
+    src = tmp_path / "half_degree.clf.gz"
+    io.write_carmen(src, log)
+    out = tmp_path / "out"
+    args = ["laser-odometry", str(src), "--output", str(tmp_path / "traj.txt"), "--out", str(out)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # the noise calibration runs (98 moving pairs)
+        assert main(args + ["--no-progress"]) == 0
+    rows = np.loadtxt(tmp_path / "traj.txt")
+    assert rows.shape == (log.num_scans, 8)
+    np.testing.assert_allclose(rows[:, 0], log.timestamps, atol=1e-6, rtol=0)
+    est = np.asarray(io.read_tum(tmp_path / "traj.txt").se2())
+
+    def one_second_error(poses):
+        poses, ref = jnp.asarray(poses), jnp.asarray(truth)
+        a, b = se2_between(poses[:-10], poses[10:]), se2_between(ref[:-10], ref[10:])
+        return float(np.mean(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])))
+
+    assert one_second_error(est) < 0.3 * one_second_error(log.laser_poses)

@@ -5,6 +5,7 @@ from ._carmen import (
     CarmenLog as CarmenLog,
     flaser_bearings as flaser_bearings,
     read_carmen as read_carmen,
+    write_carmen as write_carmen,
 )
 from ._relations import Relations as Relations, read_relations as read_relations
 from ._stereo_folders import (

@@ -257,3 +257,69 @@ def _no_return_code(ranges: np.ndarray) -> float:
     if np.mean(finite >= top - 1e-6) >= NO_RETURN_FRACTION:
         return float(top - 1e-6)
     return np.inf
+
+
+def write_carmen(path: str | Path, log: CarmenLog, *, host: str = "jaxego") -> None:
+    """Write a `CarmenLog` as a CARMEN log that `read_carmen` reads back.
+
+    One `ODOM` line per odometry message and one laser line per scan (`log.message`:
+    `FLASER` or `ROBOTLASER1`, see the module docs), in ipc-time order, preceded by the
+    `PARAM` lines; `.gz`/`.bz2` paths are compressed. Readings are written in metres to
+    0.1 mm. A missing reading is written as `0` in `FLASER` (never a return) and as the
+    stored maximum range in `ROBOTLASER1`. `FLASER` stores no beam angles: they must be
+    `flaser_bearings(num_beams)`, or the log would read back with other bearings.
+    Velocities (not kept by `CarmenLog`) are written as zeros.
+
+    Raises:
+        ValueError: a `FLASER` log whose bearings are not the format's, a `ROBOTLASER1` log
+            without a finite maximum range, or inconsistent array shapes.
+    """
+    n_scans, n_beams = log.ranges.shape
+    shapes = {"timestamps": (n_scans,), "logger_timestamps": (n_scans,),
+              "valid": (n_scans, n_beams), "laser_poses": (n_scans, 3),
+              "robot_poses": (n_scans, 3)}  # fmt: skip
+    for name, shape in shapes.items():
+        if np.shape(getattr(log, name)) != shape:
+            raise ValueError(f"log.{name} has shape {np.shape(getattr(log, name))}, "
+                             f"expected {shape}")  # fmt: skip
+    if np.shape(log.odometry_poses) != (len(log.odometry_timestamps), 3):
+        raise ValueError("log.odometry_poses must have one (x, y, θ) row per odometry timestamp")
+    if log.message == "FLASER":
+        start, step = flaser_bearings(n_beams)
+        if not (np.isclose(log.bearing_min, start) and np.isclose(log.bearing_step, step)):
+            raise ValueError(
+                f"FLASER stores no beam angles: {n_beams} beams read back at "
+                f"({start:.6f}, {step:.6f}) rad, not ({log.bearing_min:.6f}, "
+                f"{log.bearing_step:.6f}); write it as ROBOTLASER1"
+            )
+    elif log.message == "ROBOTLASER1":
+        if not np.isfinite(log.max_range):
+            raise ValueError("ROBOTLASER1 stores a finite maximum range; log.max_range is inf")
+    else:
+        raise ValueError(f"log.message must be one of {LASER_MESSAGES}, got {log.message!r}")
+    missing = 0.0 if log.message == "FLASER" else log.max_range
+    ranges = np.where(log.valid, log.ranges, missing)
+    lines = []  # (ipc timestamp, order, text)
+    for name, value in log.params:
+        lines.append((-np.inf, len(lines), f"PARAM {name} {value}"))
+    log_start = log.timestamps[0] - log.logger_timestamps[0] if n_scans else 0.0
+    for t, pose in zip(log.odometry_timestamps, log.odometry_poses):
+        x, y, th = (f"{v:.6f}" for v in pose)
+        lines.append((t, len(lines), f"ODOM {x} {y} {th} 0 0 0 {t:.6f} {host} {t - log_start:.6f}"))
+    fov = log.bearing_step * (n_beams - 1)
+    for i in range(n_scans):
+        r = " ".join(f"{v:.4f}" for v in ranges[i])
+        laser = " ".join(f"{v:.6f}" for v in log.laser_poses[i])
+        robot = " ".join(f"{v:.6f}" for v in log.robot_poses[i])
+        stamp = f"{log.timestamps[i]:.6f} {host} {log.logger_timestamps[i]:.6f}"
+        if log.message == "FLASER":
+            text = f"FLASER {n_beams} {r} {laser} {robot} {stamp}"
+        else:
+            text = (f"ROBOTLASER1 0 {log.bearing_min:.12f} {fov:.12f} {log.bearing_step:.12f} "
+                    f"{log.max_range:.4f} 0.01 0 {n_beams} {r} 0 {laser} {robot} 0 0 0 0 0 "
+                    f"{stamp}")  # fmt: skip
+        lines.append((log.timestamps[i], len(lines), text))
+    lines.sort(key=lambda x: (x[0], x[1]))
+    with open_text(path, "wt") as fh:
+        fh.write("# CARMEN log written by jaxego.io.write_carmen\n")
+        fh.writelines(text + "\n" for _, _, text in lines)
