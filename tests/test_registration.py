@@ -1,5 +1,7 @@
 """Registration against independent references (SVD, scipy, brute force, pixel-level FIM)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,14 +55,17 @@ def test_closed_form_matches_svd_and_scipy():
 def test_noise_free_recovery_every_solver():
     rng = np.random.default_rng(2)
     src, dst, r, t = rigid_problem(rng, 12)
-    cov = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 30.0])), (12, 3, 3))
+    # padded to 48 points, the shape of notebook 01's registrations: one compile for both
+    src, dst = (jnp.concatenate([x, jnp.zeros((36, 3))]) for x in (src, dst))
+    cov = jnp.broadcast_to(jnp.diag(jnp.array([1.0, 2.0, 30.0])), (48, 3, 3))
+    mask = jnp.arange(48) < 12
     for objective, solver in [
         ("euclidean", "closed_form"),
         ("ml", "paper"),
         ("ml", "joint"),
         ("mahalanobis", "joint"),
     ]:
-        sol = jaxego.register(src, dst, cov, cov, objective=objective, solver=solver)
+        sol = jaxego.register(src, dst, cov, cov, objective=objective, solver=solver, mask=mask)
         np.testing.assert_allclose(sol.rotation, r, atol=1e-8, err_msg=f"{objective}/{solver}")
         np.testing.assert_allclose(sol.translation, t, atol=1e-5, err_msg=f"{objective}/{solver}")
         assert float(sol.residual) < 1e-5
@@ -334,41 +339,50 @@ def test_register_pixels_from_an_initial_motion():
         )
 
 
-def test_covariances_are_consistent_monte_carlo(getkey):
+@functools.cache
+def _monte_carlo_trials():
+    """One compiled, vmapped study trial for both Monte Carlo tests below (the point count
+    and the pixel variance are traced): Euclidean, paper GN ML, joint ML, image-space ML, at
+    depths where linearisation holds."""
+    from jaxego.experiments import paper_b_motion, registration_trial
+
+    rotation, translation = paper_b_motion()
+    methods = (
+        ("e", "euclidean", "closed_form"),
+        ("p", "ml", "paper"),
+        ("j", "ml", "joint"),
+        ("i", "ml", "pixels"),
+    )
+    one = lambda k, n, var: registration_trial(
+        k,
+        n,
+        var,
+        camera=CAMERA,
+        rotation=rotation,
+        translation=translation,
+        max_points=24,
+        depth_range=(600.0, 2500.0),
+        methods=methods,
+    )
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+
+
+def test_covariances_are_consistent_monte_carlo():
     """NEES of the image-space ML covariance over 200 fixed-key trials is in its 95 % band, and
     the 3D ML sandwich covariance is consistent where linearisation holds (near points)."""
     import jax.random as jr
 
-    from jaxego.experiments import REGISTRATION_METHODS, paper_b_motion, registration_trial
-
-    rotation, translation = paper_b_motion()
-    methods = (REGISTRATION_METHODS[4], REGISTRATION_METHODS[5])  # ml joint, ml image space
-    trial = jax.jit(
-        jax.vmap(
-            lambda k: registration_trial(
-                k,
-                15,
-                0.1,
-                camera=CAMERA,
-                rotation=rotation,
-                translation=translation,
-                max_points=16,
-                depth_range=(600.0, 2500.0),
-                methods=methods,
-            )
-        )
-    )
-    m = trial(jr.split(jr.PRNGKey(42), 200))
+    m = _monte_carlo_trials()(jr.split(jr.PRNGKey(42), 200), 15, 0.1)
     assert np.all(np.asarray(m.result) == 0)
     mean_nees = np.asarray(m.nees).mean(0)
     lo, hi = (
         scipy.stats.chi2.ppf(0.025, 6 * 200) / 200,
         scipy.stats.chi2.ppf(0.975, 6 * 200) / 200,
     )
-    assert lo < mean_nees[1] < hi, mean_nees
-    assert lo < mean_nees[0] < hi, mean_nees
+    assert lo < mean_nees[3] < hi, mean_nees  # image-space ML
+    assert lo < mean_nees[2] < hi, mean_nees  # joint 3D ML
     # MSE of the image-space ML within 15 % of the CRLB (efficiency), 3σ sampling margin included
-    mse = np.asarray(m.squared_error)[:, 1, 3:].sum(-1).mean()
+    mse = np.asarray(m.squared_error)[:, 3, 3:].sum(-1).mean()
     bound = np.asarray(m.crlb_diagonal)[:, 3:].sum(-1).mean()
     assert 0.8 < mse / bound < 1.2
 
@@ -376,28 +390,7 @@ def test_covariances_are_consistent_monte_carlo(getkey):
 def test_ml_beats_euclidean_and_paper_gn_rotation_error_is_unbiased_in_sign():
     import jax.random as jr
 
-    from jaxego.experiments import paper_b_motion, registration_trial
-
-    rotation, translation = paper_b_motion()
-    trial = jax.jit(
-        jax.vmap(
-            lambda k: registration_trial(
-                k,
-                20,
-                0.5,
-                camera=CAMERA,
-                rotation=rotation,
-                translation=translation,
-                max_points=24,
-                methods=(
-                    ("e", "euclidean", "closed_form"),
-                    ("p", "ml", "paper"),
-                    ("j", "ml", "joint"),
-                ),
-            )
-        )
-    )
-    m = trial(jr.split(jr.PRNGKey(7), 100))
+    m = _monte_carlo_trials()(jr.split(jr.PRNGKey(7), 200), 20, 0.5)  # 200: one shape
     t_err = np.asarray(m.translation_error).mean(0)
     r_err = np.asarray(m.rotation_error).mean(0)
     assert t_err[2] < t_err[1] < t_err[0], t_err  # joint ML < paper ML < Euclidean

@@ -1,5 +1,7 @@
 """Bad input: boundary errors, flagged finite results inside jit/vmap, NaN-free gradients."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,15 +114,22 @@ def test_nonfinite_point_that_is_masked_is_ignored():
     np.testing.assert_allclose(sol.translation, ref.translation, atol=1e-9)
 
 
-@pytest.mark.parametrize("code", ["degenerate_points", "too_few_points", "nonfinite_data"])
-def test_gradients_are_nan_free_on_degenerate_input(code):
-    src, dst, cov, _, mask = _case(code)
+@functools.cache
+def _nan_free_grad():
+    """One compiled gradient for every degenerate case (the case's arrays are arguments, not
+    constants of the program)."""
 
-    def loss(dst):
+    def loss(dst, src, cov, mask):
         sol = jaxego.register(src, dst, cov, cov, objective="ml", mask=mask, throw=False)
         return jnp.sum(sol.translation) + jnp.sum(sol.rotation) + jnp.trace(sol.covariance)
 
-    g = jax.jit(jax.grad(loss))(dst)
+    return jax.jit(jax.grad(loss))
+
+
+@pytest.mark.parametrize("code", ["degenerate_points", "too_few_points", "nonfinite_data"])
+def test_gradients_are_nan_free_on_degenerate_input(code):
+    src, dst, cov, _, mask = _case(code)
+    g = _nan_free_grad()(dst, src, cov, mask)
     assert np.all(np.isfinite(np.asarray(g)))
 
 

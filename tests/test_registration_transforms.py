@@ -72,7 +72,11 @@ def _loss(objective, solver):
             sol.rotation * jnp.arange(9.0).reshape(3, 3)
         )
 
-    return jax.jit(loss), jax.jit(jax.grad(loss)), np.asarray(p.dst).ravel(), np.asarray(p.mask)
+    # one compiled program gives the gradient and, for the finite differences, the value
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    value = lambda x: value_and_grad(x)[0]
+    grad = lambda x: value_and_grad(x)[1]
+    return value, grad, np.asarray(p.dst).ravel(), np.asarray(p.mask)
 
 
 @pytest.mark.parametrize(
@@ -97,15 +101,16 @@ def test_gradient_matches_finite_differences(objective, solver):
 def test_register_pixels_gradient_matches_finite_differences():
     p = stereo_pair(16, 6, 0.5, 8)
 
-    @jax.jit
     def loss(px_dst_flat):
         sol = jaxego.register_pixels(
             CAMERA, p.pixels_src, px_dst_flat.reshape(-1, 3), 0.5, mask=p.mask, throw=False
         )
         return jnp.sum(sol.translation * jnp.array([1.0, -2.0, 0.5])) + 1e3 * sol.rotation[0, 1]
 
+    value_and_grad = jax.jit(jax.value_and_grad(loss))  # one compile for both
+    loss = lambda x: value_and_grad(x)[0]
     x0 = np.asarray(p.pixels_dst).ravel()
-    g = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(x0)))
+    g = np.asarray(value_and_grad(jnp.asarray(x0))[1])
     idx = np.arange(6)
     fd = finite_difference_grad(lambda x: loss(jnp.asarray(x0).at[idx].set(x)), x0[idx], eps=1e-4)
     np.testing.assert_allclose(g[idx], fd, rtol=1e-3, atol=1e-5 * np.abs(fd).max())
