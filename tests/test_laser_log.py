@@ -355,11 +355,12 @@ def test_laser_odometry_cli_on_a_half_degree_log(tmp_path):
     """A 361-beam, 0.5° `FLASER` log (the classic logs other than Intel, e.g. Freiburg 079)
     through `jaxego laser-odometry LOG --output` without flags: it finishes, writes one TUM
     line per scan, calibrates the odometry noise from the log, and its one-second relative
-    poses beat odometry against the simulated truth (measured: 4.8 vs 41.7 mm)."""
-    turn = [(20.0, np.radians(10.0))] * 9
+    poses beat odometry against the simulated truth (measured: 2.4 vs 40.2 mm, 0.08° vs
+    1.81°). The robot drives the study room's clear loop path: a 5 m side, a 90° turn."""
+    controls = [(55.0, 0.0)] * 91 + [(20.0, np.radians(10.0))] * 9 + [(55.0, 0.0)] * 10
     log, truth = sim.simulate_laser_log(
         jr.PRNGKey(3), study_room(), jnp.asarray([-2500.0, -1500.0, 0.0]),
-        jnp.asarray(([(55.0, 0.0)] * 40 + turn) * 2), num_beams=361,
+        jnp.asarray(controls), num_beams=361,
         robot=sim.DifferentialDrive(wheel_slip=0.7, lateral_slip=2.0),
     )  # fmt: skip
     src = tmp_path / "half_degree.clf.gz"
@@ -367,16 +368,18 @@ def test_laser_odometry_cli_on_a_half_degree_log(tmp_path):
     out = tmp_path / "out"
     args = ["laser-odometry", str(src), "--output", str(tmp_path / "traj.txt"), "--out", str(out)]
     with warnings.catch_warnings():
-        warnings.simplefilter("error", UserWarning)  # the noise calibration runs (98 moving pairs)
+        warnings.simplefilter("error", UserWarning)  # the noise calibration runs (109 pairs)
         assert main(args + ["--no-progress"]) == 0
     rows = np.loadtxt(tmp_path / "traj.txt")
     assert rows.shape == (log.num_scans, 8)
     np.testing.assert_allclose(rows[:, 0], log.timestamps, atol=1e-6, rtol=0)
     est = np.asarray(io.read_tum(tmp_path / "traj.txt").se2())
 
-    def one_second_error(poses):
+    def one_second_errors(poses):
         poses, ref = jnp.asarray(poses), jnp.asarray(truth)
         a, b = se2_between(poses[:-10], poses[10:]), se2_between(ref[:-10], ref[10:])
-        return float(np.mean(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])))
+        turn = np.angle(np.exp(1j * np.asarray(a[:, 2] - b[:, 2])))
+        return float(np.mean(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]))), np.abs(turn).mean()
 
-    assert one_second_error(est) < 0.3 * one_second_error(log.laser_poses)
+    (t_est, r_est), (t_odo, r_odo) = one_second_errors(est), one_second_errors(log.laser_poses)
+    assert t_est < 0.2 * t_odo and r_est < 0.2 * r_odo, (t_est, t_odo, r_est, r_odo)
