@@ -13,6 +13,7 @@ The world, the robot and the noise models are the simulator's (millimetres insid
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -80,23 +81,10 @@ def simulate_laser_log(
     robot = DifferentialDrive() if robot is None else robot
     start_pose = jnp.asarray(start_pose, controls.dtype)
     bearing_min, bearing_step = flaser_bearings(num_beams)
-    sensor = LaserSensor(sigma)
-    k_odo, k_scan = jr.split(key)
-
-    @jax.jit
-    def run(k_odo, k_scan, start_pose, controls):
-        poses = drive(start_pose, controls)
-        odo = simulate_odometry(k_odo, controls, robot)
-        profiles = jax.vmap(
-            lambda kk, p: simulate_range_profile(
-                kk, world, p, sensor, num_bearings=num_beams, bearing_min=bearing_min,
-                bearing_step=bearing_step, max_range=max_range, dropout=dropout,
-                outlier_fraction=outlier_fraction,
-            )
-        )(jr.split(k_scan, poses.shape[0]), poses)  # fmt: skip
-        return poses, dead_reckoning(start_pose, odo.increments), profiles
-
-    poses, odometry_poses, profiles = run(k_odo, k_scan, start_pose, controls)
+    poses, odometry_poses, profiles = _drive_and_scan(
+        key, world, start_pose, controls, robot, LaserSensor(sigma), num_beams=num_beams,
+        max_range=max_range, dropout=dropout, outlier_fraction=outlier_fraction,
+    )  # fmt: skip
     to_metres = np.array([1 / MM, 1 / MM, 1.0])
     truth = np.asarray(poses, np.float64) * to_metres
     odometry = np.asarray(odometry_poses, np.float64) * to_metres
@@ -118,3 +106,21 @@ def simulate_laser_log(
         message=message,
     )
     return log, truth
+
+
+@eqx.filter_jit
+def _drive_and_scan(key, world, start_pose, controls, robot, sensor, *, num_beams, max_range,
+                    dropout, outlier_fraction):  # fmt: skip
+    """True poses, odometry poses (mm) and range profiles; one compiled program per shape."""
+    k_odo, k_scan = jr.split(key)
+    bearing_min, bearing_step = flaser_bearings(num_beams)
+    poses = drive(start_pose, controls)
+    odo = simulate_odometry(k_odo, controls, robot)
+    profiles = jax.vmap(
+        lambda kk, p: simulate_range_profile(
+            kk, world, p, sensor, num_bearings=num_beams, bearing_min=bearing_min,
+            bearing_step=bearing_step, max_range=max_range, dropout=dropout,
+            outlier_fraction=outlier_fraction,
+        )
+    )(jr.split(k_scan, poses.shape[0]), poses)  # fmt: skip
+    return poses, dead_reckoning(start_pose, odo.increments), profiles
