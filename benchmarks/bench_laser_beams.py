@@ -26,6 +26,7 @@ import _timing
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+from study_laser_keyframes import loop_controls  # one lap of the room's clear loop path
 
 from jaxego import sim
 from jaxego.experiments import study_room
@@ -34,15 +35,6 @@ from jaxego.geometry import se2_between
 from jaxego.pipelines import laser_odometry
 
 SEPARATIONS_S = (1, 5, 15)
-
-
-def loop_controls(step: float = 55.0, turn_step: float = math.radians(10.0)) -> np.ndarray:
-    """One lap `(T - 1, 2)` of the room's 5 × 3 m loop path (as `study_laser_keyframes.py`)."""
-    out = []
-    for side in (5000.0, 3000.0, 5000.0, 3000.0):
-        out += [(step, 0.0)] * int(round(side / step))
-        out += [(20.0, turn_step)] * int(round(math.pi / 2 / turn_step))
-    return np.asarray(out)
 
 
 def relative_errors(poses, truth, rate_hz=10.0) -> list[tuple[float, float]]:
@@ -65,7 +57,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     print(_timing.environment())
-    controls = jnp.asarray(np.concatenate([loop_controls()] * args.laps))
+    controls = jnp.concatenate([loop_controls()] * args.laps)
     robot = sim.DifferentialDrive(**STUDY_ROBOT)
     start = jnp.asarray([-2500.0, -1500.0, 0.0])
     rows = {}

@@ -37,6 +37,8 @@ from jaxego.pipelines import (
 )
 from jaxego.pipelines._laser_odometry import _features, _irls
 
+from .helpers import raises_bad_input
+
 
 @pytest.fixture(scope="module")
 def intel_lines():
@@ -346,9 +348,16 @@ def test_write_carmen_round_trips(tmp_path, message, num_beams):
     if message == "FLASER":
         with pytest.raises(ValueError, match="write it as ROBOTLASER1"):
             io.write_carmen(tmp_path / "y.clf", log.with_beam_spacing(np.pi / 179))
+    with pytest.raises(ValueError, match="non-finite readings marked valid"):
+        io.write_carmen(tmp_path / "z.clf", eqx.tree_at(lambda g: g.ranges, log,
+                                                        np.full_like(log.ranges, np.nan)))  # fmt: skip
     with pytest.raises(ValueError, match="message must be"):
         sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2)),
                                message="LASER")  # fmt: skip
+    with raises_bad_input(r"start_pose must have shape \(3,\)"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(2), jnp.ones((2, 2)))
+    with raises_bad_input("controls must be floating point"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2), int))
 
 
 def test_laser_odometry_cli_on_a_half_degree_log(tmp_path):

@@ -272,8 +272,11 @@ def write_carmen(path: str | Path, log: CarmenLog, *, host: str = "jaxego") -> N
 
     Raises:
         ValueError: a `FLASER` log whose bearings are not the format's, a `ROBOTLASER1` log
-            without a finite maximum range, or inconsistent array shapes.
+            without a finite maximum range, inconsistent array shapes, or a non-finite
+            reading marked valid.
     """
+    if np.ndim(log.ranges) != 2:
+        raise ValueError(f"log.ranges must be (scans, beams), got shape {np.shape(log.ranges)}")
     n_scans, n_beams = log.ranges.shape
     shapes = {"timestamps": (n_scans,), "logger_timestamps": (n_scans,),
               "valid": (n_scans, n_beams), "laser_poses": (n_scans, 3),
@@ -282,6 +285,8 @@ def write_carmen(path: str | Path, log: CarmenLog, *, host: str = "jaxego") -> N
         if np.shape(getattr(log, name)) != shape:
             raise ValueError(f"log.{name} has shape {np.shape(getattr(log, name))}, "
                              f"expected {shape}")  # fmt: skip
+    if not np.all(np.isfinite(np.where(log.valid, log.ranges, 0.0))):
+        raise ValueError("log.ranges has non-finite readings marked valid")
     if np.shape(log.odometry_poses) != (len(log.odometry_timestamps), 3):
         raise ValueError("log.odometry_poses must have one (x, y, θ) row per odometry timestamp")
     if log.message == "FLASER":

@@ -66,7 +66,8 @@ def simulate_laser_log(
         true laser poses (metres, rad) in the world frame.
 
     Raises:
-        ValueError: bad `num_beams`, `rate_hz`, `sigma`, `max_range`, `message` or `controls`.
+        ValueError: bad `num_beams`, `rate_hz`, `sigma`, `max_range`, `start_time`, `message`,
+            `start_pose` or `controls` (shape, dtype).
     """
     if message not in ("FLASER", "ROBOTLASER1"):
         raise ValueError(f"message must be 'FLASER' or 'ROBOTLASER1', got {message!r}")
@@ -75,15 +76,22 @@ def simulate_laser_log(
     for name, value in (("rate_hz", rate_hz), ("sigma", sigma), ("max_range", max_range)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    if not math.isfinite(start_time):
+        raise ValueError(f"start_time must be finite, got {start_time!r}")
     controls = jnp.asarray(controls)
     if controls.ndim != 2 or controls.shape[1] != 2 or controls.shape[0] < 1:
         raise ValueError(f"controls must have shape (T - 1, 2) with T >= 2, got {controls.shape}")
+    if not jnp.issubdtype(controls.dtype, jnp.floating):
+        raise ValueError(f"controls must be floating point, got {controls.dtype}")
+    if jnp.shape(start_pose) != (3,):
+        raise ValueError(f"start_pose must have shape (3,), got {jnp.shape(start_pose)}")
     robot = DifferentialDrive() if robot is None else robot
     start_pose = jnp.asarray(start_pose, controls.dtype)
     bearing_min, bearing_step = flaser_bearings(num_beams)
     poses, odometry_poses, profiles = _drive_and_scan(
         key, world, start_pose, controls, robot, LaserSensor(sigma), num_beams=num_beams,
-        max_range=max_range, dropout=dropout, outlier_fraction=outlier_fraction,
+        bearing_min=bearing_min, bearing_step=bearing_step, max_range=max_range,
+        dropout=dropout, outlier_fraction=outlier_fraction,
     )  # fmt: skip
     to_metres = np.array([1 / MM, 1 / MM, 1.0])
     truth = np.asarray(poses, np.float64) * to_metres
@@ -109,11 +117,10 @@ def simulate_laser_log(
 
 
 @eqx.filter_jit
-def _drive_and_scan(key, world, start_pose, controls, robot, sensor, *, num_beams, max_range,
-                    dropout, outlier_fraction):  # fmt: skip
+def _drive_and_scan(key, world, start_pose, controls, robot, sensor, *, num_beams, bearing_min,
+                    bearing_step, max_range, dropout, outlier_fraction):  # fmt: skip
     """True poses, odometry poses (mm) and range profiles; one compiled program per shape."""
     k_odo, k_scan = jr.split(key)
-    bearing_min, bearing_step = flaser_bearings(num_beams)
     poses = drive(start_pose, controls)
     odo = simulate_odometry(k_odo, controls, robot)
     profiles = jax.vmap(
