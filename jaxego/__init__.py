@@ -1,6 +1,6 @@
 """jaxego: differentiable, uncertainty-aware ego-motion estimation in JAX."""
 
-import importlib.metadata
+import importlib.metadata as _metadata
 
 from . import (
     data as data,
@@ -43,6 +43,6 @@ from .sensors import (
 )
 
 try:
-    __version__ = importlib.metadata.version("jaxego")
-except importlib.metadata.PackageNotFoundError:  # running from a source tree
+    __version__ = _metadata.version("jaxego")
+except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+unknown"

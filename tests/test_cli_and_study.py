@@ -144,3 +144,57 @@ def test_cli_compile_cache_location():
     assert compile_cache_dir({"JAXEGO_CACHE_DIR": "off"}) is None
     assert compile_cache_dir({"JAXEGO_CACHE_DIR": " OFF "}) is None
     assert compile_cache_dir({}) == str(Path.home() / ".cache" / "jaxego" / "jax")
+
+
+def test_cli_reproduce_runs_each_reproduction_and_writes_an_index(tmp_path, monkeypatch, capsys):
+    """`jaxego reproduce` routes each reproduction's quick arguments and its own output folder
+    to the sub-command, in order, and writes INDEX.md with each command, time and file; an
+    unknown name is refused before anything runs (stand-in sub-commands, no compiles)."""
+    import types
+    from pathlib import Path
+
+    import jaxego
+    from jaxego import cli
+
+    calls = []
+
+    def fake(name, files):
+        def add_arguments(p):
+            p.add_argument("--out", type=Path)
+            p.add_argument("--trials", type=int, default=500)
+
+        def run(args):
+            calls.append((name, args.trials, args.out))
+            for f in files:
+                (args.out / f).parent.mkdir(parents=True, exist_ok=True)
+                (args.out / f).write_text(name)
+
+        return types.SimpleNamespace(add_arguments=add_arguments, run=run)
+
+    monkeypatch.setattr(cli, "COMMANDS", {
+        "first-study": (fake("first-study", ["table.md", "figs/a.png"]), "first"),
+        "second-study": (fake("second-study", []), "second"),
+    })  # fmt: skip
+    monkeypatch.setattr(cli, "REPRODUCTIONS", {"first-study": ["--trials", "7"],
+                                               "second-study": []})  # fmt: skip
+    monkeypatch.setattr(cli, "_enable_compile_cache", lambda: None)
+    assert cli.main(["reproduce", "--out", str(tmp_path), "--quick"]) == 0
+    assert calls == [("first-study", 7, tmp_path / "first_study"),
+                     ("second-study", 500, tmp_path / "second_study")]  # fmt: skip
+    index = (tmp_path / "INDEX.md").read_text()
+    assert index.index("## first-study") < index.index("## second-study")
+    assert f"`jaxego first-study --trials 7 --out {tmp_path / 'first_study'}`" in index
+    assert "- `figs/a.png`\n- `table.md`" in index
+    assert "0 files in `second_study/`" in index and "- (no files)" in index
+    assert f"jaxego {jaxego.__version__}" in index
+
+    calls.clear()
+    assert cli.main(["reproduce", "--out", str(tmp_path), "--only", "second-study"]) == 0
+    assert calls == [("second-study", 500, tmp_path / "second_study")]
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--out", str(tmp_path), "--only", "second-study,nope"])
+    assert len(calls) == 1  # refused before running anything
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli.main(["--version"])
+    assert capsys.readouterr().out.strip() == f"jaxego {jaxego.__version__}"

@@ -1,13 +1,18 @@
-"""The `jaxego` command line: paper reproductions and (later) runs on real logs.
+"""The `jaxego` command line: paper reproductions and runs on real logs and image folders.
 
 Each sub-command lives in its own module with `add_arguments(parser)` and `run(args)`;
 `REPRODUCTIONS` lists those that `jaxego reproduce` runs, in order, with the arguments of a
-reproduction run. New sub-commands register themselves in `COMMANDS`.
+quick reproduction run. New sub-commands register themselves in `COMMANDS`. `jaxego reproduce`
+writes `INDEX.md` into its output folder: each reproduction's command, wall time and files.
 """
 
 import argparse
+import datetime
 import os
+import platform
+import shlex
 import sys
+import time
 from pathlib import Path
 
 from . import (
@@ -68,15 +73,68 @@ def _enable_compile_cache() -> None:
         jax.config.update("jax_compilation_cache_dir", path)
 
 
+def _version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+def _files_under(folder: Path) -> list[str]:
+    if not folder.is_dir():
+        return []
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
+def write_reproduction_index(out: Path, runs: list[dict]) -> Path:
+    """Write `out/INDEX.md`: one section per reproduction run (its command, wall time, files).
+
+    Args:
+        out: the `jaxego reproduce` output folder.
+        runs: in order, `{"name", "argv", "seconds", "folder"}` per reproduction.
+
+    Returns:
+        The path of the index.
+    """
+    import jax
+
+    lines = [
+        "# jaxego reproduce",
+        "",
+        f"jaxego {_version()}, jax {jax.__version__}, {jax.default_backend()} backend, "
+        f"Python {platform.python_version()}, "
+        f"{datetime.datetime.now().astimezone().isoformat(timespec='seconds')}.",
+        f"Total wall time {sum(r['seconds'] for r in runs):.0f} s.",
+        "",
+    ]
+    for run in runs:
+        folder = Path(run["folder"])
+        files = _files_under(folder)
+        shown = folder.relative_to(out) if folder.is_relative_to(out) else folder
+        lines += [
+            f"## {run['name']}",
+            "",
+            f"`jaxego {shlex.join([run['name'], *run['argv']])}` — {run['seconds']:.1f} s wall, "
+            f"{len(files)} files in `{shown}/`:",
+            "",
+        ]
+        lines += [f"- `{f}`" for f in files] or ["- (no files)"]
+        lines.append("")
+    path = out / "INDEX.md"
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `jaxego` console script."""
     parser = argparse.ArgumentParser(prog="jaxego", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"jaxego {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module, help_text) in COMMANDS.items():
         module.add_arguments(sub.add_parser(name, help=help_text))
     rep = sub.add_parser("reproduce", help="run every paper reproduction into one folder")
     rep.add_argument("--out", type=Path, default=Path("reproduce_out"))
-    rep.add_argument("--quick", action="store_true", help="small sizes (smoke run, ~1 min)")
+    rep.add_argument("--quick", action="store_true", help="small sizes (smoke run, ~6 min)")
     rep.add_argument("--only", type=str, default=None, help="comma-separated subset")
     args = parser.parse_args(argv)
     _enable_compile_cache()
@@ -85,13 +143,21 @@ def main(argv: list[str] | None = None) -> int:
         for name in chosen:
             if name not in REPRODUCTIONS:
                 parser.error(f"unknown reproduction {name!r}; choose from {sorted(REPRODUCTIONS)}")
+        runs = []
+        for name in chosen:
             module, _ = COMMANDS[name]
             p = argparse.ArgumentParser(prog=f"jaxego {name}")
             module.add_arguments(p)
-            extra = REPRODUCTIONS[name] if args.quick else []
-            sub_args = p.parse_args(extra + ["--out", str(args.out / name.replace("-", "_"))])
+            folder = args.out / name.replace("-", "_")
+            sub_argv = (REPRODUCTIONS[name] if args.quick else []) + ["--out", str(folder)]
+            sub_args = p.parse_args(sub_argv)
             print(f"== {name}")
+            start = time.perf_counter()
             module.run(sub_args)
+            runs.append(dict(name=name, argv=sub_argv, seconds=time.perf_counter() - start,
+                             folder=folder))  # fmt: skip
+            write_reproduction_index(args.out, runs)  # after each run: a partial run keeps one
+        print(f"index: {args.out / 'INDEX.md'}")
         return 0
     module, _ = COMMANDS[args.command]
     module.run(args)
