@@ -6,7 +6,7 @@ rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 �
 next to the published figures, with the wall time of a second (compiled) run.
 
     python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
-        [--lags ends|all|1,2,6] [--robust auto|off] [--jitter N] [--x64]
+        [--lags ends|all|1,2,6] [--robust auto|off] [--symmetric] [--jitter N] [--x64]
 
 `--jitter N` also reruns each proposed setting N times on the log with its odometry poses
 moved by 1 µm (seeded Gaussian noise; the robust fit and lattice of the first run reused) and
@@ -53,6 +53,8 @@ def main():
     ap.add_argument("--robust", default="off", choices=["off", "auto"],
                     help="the proposed method's update: Gaussian (off, the pipeline's default) or "
                          "the Student-t update fitted to a Gaussian pilot run (auto)")
+    ap.add_argument("--symmetric", action="store_true",
+                    help="symmetric matches for the proposed method (both directions, midpoint)")
     ap.add_argument("--jitter", type=int, default=0, metavar="N",
                     help="N reruns of each proposed setting with 1 µm odometry jitter")
     args = ap.parse_args()
@@ -104,6 +106,9 @@ def main():
             kw["match_lags"] = laser_match_lags(lags_setting(args.lags), k)
             if kw["match_lags"] is not None:
                 name = f"{name} (lags {kw['match_lags']})"
+        if method.startswith("proposed") and args.symmetric:
+            kw["symmetric"] = True
+            name = f"{name} (symmetric)"
         if method.startswith("proposed"):
             kw["robust"] = "auto" if args.robust == "auto" else None
             if args.robust == "auto":

@@ -22,6 +22,9 @@ Usage: python benchmarks/study_laser_match_consistency.py [--windows 512] [--log
 
 4. With `--innovations`: the window filter's own outlying updates on the whole log (default
    window), broken down by the step's length and turn.
+5. With `--symmetric`: checks 1–3 with `symmetric_scan_match` (each pair matched both ways,
+   the midpoint), and the disagreement of the forward and the inverted backward match on the
+   consecutive pairs.
 
 The pipeline's priors and lattice (odometry with its calibrated noise, twice the covariance
 for the window), σ = 10 mm unless `--sigma`.
@@ -37,7 +40,7 @@ import numpy as np
 from scipy.stats import norm
 
 from jaxego import data, io
-from jaxego.geometry import se2_between, se2_compose
+from jaxego.geometry import se2_between, se2_compose, se2_inverse
 from jaxego.pipelines import (
     calibrate_odometry_noise,
     laser_match_parameters,
@@ -45,20 +48,21 @@ from jaxego.pipelines import (
     plan_laser_lattice,
 )
 from jaxego.pipelines._laser_odometry import LASER_SIGMA_MM, MM
-from jaxego.scan_matching import predicted_view, scan_match
+from jaxego.scan_matching import predicted_view, scan_match, symmetric_scan_match
 from jaxego.sensors import LaserSensor, RangeProfile
 
 BATCH = 64
 
 
-def make_matcher(grid, shape, params):
+def make_matcher(grid, shape, params, symmetric=False):
     """A jitted, vmapped match of stacked pairs: mean, covariance, RESULTS code and the
     normalised bearing differences at the match (`z`, `common`), for a traced σ."""
+    matcher = symmetric_scan_match if symmetric else scan_match
 
     def one(cur_v, cur_ok, prev_v, prev_ok, mu, c, sigma):
         cur, prev = RangeProfile(cur_v, cur_ok, *grid), RangeProfile(prev_v, prev_ok, *grid)
-        res = scan_match(cur, prev, mu, c, sensor=LaserSensor(sigma), lattice_shape=shape,
-                         params=params, throw=False)  # fmt: skip
+        res = matcher(cur, prev, mu, c, sensor=LaserSensor(sigma), lattice_shape=shape,
+                      params=params, throw=False)  # fmt: skip
         view = predicted_view(prev, res.mean[:2], res.mean[2], sensor=LaserSensor(1.0),
                               max_gap=params.max_gap, gap_ratio=params.gap_ratio,
                               max_hole_bins=params.max_hole_bins)  # fmt: skip
@@ -132,6 +136,32 @@ def innovation_breakdown(log, noise):
           f"{100 * np.mean(gaps <= 5):.0f} % within 5 scans")  # fmt: skip
 
 
+def forward_backward(fn, prof, inc, cov, moving, args):
+    """5. Consecutive moving pairs matched forward and backward (the swapped scans from the
+    inverted prior, J Σ Jᵀ), the backward estimate inverted: their difference against the
+    stated covariances."""
+    rng = np.random.default_rng(5)
+    cands = np.nonzero(moving)[0]
+    ts = np.sort(rng.choice(cands[cands > 0], size=min(args.windows, len(cands) - 1),
+                            replace=False))  # fmt: skip
+    jac = np.asarray(jax.vmap(jax.jacfwd(se2_inverse))(jnp.asarray(inc[ts])))
+    prior_b = np.asarray(se2_inverse(jnp.asarray(inc[ts])))
+    cov_b = jac @ cov[ts] @ np.swapaxes(jac, -1, -2)
+    mf, cf, kf, _, _ = match(fn, prof, ts, ts - 1, inc[ts], cov[ts], args.sigma)
+    mb, cb, kb, _, _ = match(fn, prof, ts - 1, ts, prior_b, cov_b, args.sigma)
+    jb = np.asarray(jax.vmap(jax.jacfwd(se2_inverse))(jnp.asarray(mb)))
+    mbi, cbi = np.asarray(se2_inverse(jnp.asarray(mb))), jb @ cb @ np.swapaxes(jb, -1, -2)
+    ok = (kf == 0) & (kb == 0)
+    d = np.array(se2_between(jnp.asarray(mf[ok]), jnp.asarray(mbi[ok])))
+    d[:, 2] = np.angle(np.exp(1j * d[:, 2]))
+    nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cf[ok] + cbi[ok]), d)
+    rms = np.sqrt(np.mean(d**2, axis=0))
+    print(f"\nforward vs inverted backward match on {ok.sum()} consecutive pairs: RMS "
+          f"{rms[0]:.2f} / {rms[1]:.2f} mm, {np.degrees(rms[2]):.4f}° (stated median σ_θ "
+          f"{np.degrees(np.sqrt(np.median(cf[ok, 2, 2]))):.4f}° each); NEES of the difference "
+          f"mean {nees.mean():.2f}, median {np.median(nees):.2f} (χ²(3): 3, 2.37)")  # fmt: skip
+
+
 def standard_error(x):
     return float(np.std(x, ddof=1) / np.sqrt(len(x)))
 
@@ -145,6 +175,7 @@ def main():
                     help="also run the pipeline over the whole log and break its outlying "
                          "filter updates down by motion")  # fmt: skip
     ap.add_argument("--log", default=None, help="a CARMEN log (default: the vendored Intel log)")
+    ap.add_argument("--symmetric", action="store_true", help="symmetric matches (check 5)")
     args = ap.parse_args()
     log = io.read_carmen(args.log or data.intel_log())
     params = laser_match_parameters()
@@ -153,12 +184,16 @@ def main():
     cov = 2.0 * np.asarray(noise.covariance(jnp.asarray(inc)))  # the window's prior
     shape = plan_laser_lattice(cov / 2.0, bearing_step=log.bearing_step, params=params)
     prof = log.profiles(scale=MM)
-    fn = make_matcher((log.bearing_min, log.bearing_step), shape, params)
+    fn = make_matcher((log.bearing_min, log.bearing_step), shape, params, args.symmetric)
     dist = np.hypot(inc[:, 0], inc[:, 1])
     moving = dist > 20.0
     rng = np.random.default_rng(2)
     print(f"{log.num_scans} scans; lattice {shape}; σ = {args.sigma} mm; windows of moving "
-          f"scans (every step > 20 mm)")  # fmt: skip
+          f"scans (every step > 20 mm); "
+          f"{'symmetric' if args.symmetric else 'forward'} matches")  # fmt: skip
+    if args.symmetric:
+        forward_backward(make_matcher((log.bearing_min, log.bearing_step), shape, params), prof,
+                         inc, cov, moving, args)  # fmt: skip
 
     # 1. chains against direct matches
     print("\n| L | windows | baseline (mm) | chain − direct: forward (mm) | per extra match (mm) | "

@@ -35,7 +35,7 @@ SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 
 @functools.cache
-def _jitted(method, k=3, match_lags=None):
+def _jitted(method, k=3, match_lags=None, symmetric=False):
     params = recommended_parameters(0.4) if method != "without_uncertainty" else (
         jaxego.MatchParameters(n_sigma=3.0)
     )
@@ -43,6 +43,7 @@ def _jitted(method, k=3, match_lags=None):
         lambda profiles, odo, cov: jaxego.run_egomotion(
             profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
             params=params, method=method, lattice_shape=SHAPE, match_lags=match_lags,
+            symmetric_matches=symmetric,
         )
     )  # fmt: skip
 
@@ -105,6 +106,29 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     assert np.linalg.norm(err[:2]) < 0.6 * np.linalg.norm(dead[-1, :2]), err  # measured 52.9 mm
     nees = err @ np.linalg.solve(np.asarray(ends.covariances[-1]), err)
     assert nees < 11.34, nees
+
+
+def test_symmetric_matches_in_the_whole_run():
+    """`symmetric_matches=True` routes every match through `symmetric_scan_match`: the first
+    ego-motion (one match, from the odometry prior) is that match's mean, not the forward
+    match's; the run still removes the injected odometry error."""
+    run = _run()
+    args = (run.profiles, run.odometry, run.odometry_cov)
+    sym = _jitted("proposed", match_lags=(1, 4), symmetric=True)(*args)
+    fwd = _jitted("proposed", match_lags=(1, 4))(*args)
+    profile = lambda t: jaxego.RangeProfile(run.profiles.values[t], run.profiles.valid[t],  # noqa: E731
+                                            run.profiles.bearing_min, run.profiles.bearing_step)  # fmt: skip
+    one = jaxego.scan_matching.symmetric_scan_match(
+        profile(1), profile(0), run.odometry[1], run.odometry_cov[1],
+        sensor=jaxego.sensors.paper_a_omnistereo(), lattice_shape=SHAPE,
+        params=recommended_parameters(0.4), throw=False,
+    )  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sym.ego_motions[1]), np.asarray(one.mean), atol=1e-9)
+    assert np.abs(np.asarray(fwd.ego_motions[1] - one.mean)).max() > 1e-4
+    err = np.array(sym.poses[-1] - run.true_relative[-1])
+    dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
+    assert np.linalg.norm(err[:2]) < 0.6 * np.linalg.norm(dead[-1, :2]), err
+    assert np.all(np.isfinite(np.asarray(sym.covariances)))
 
 
 @functools.cache

@@ -66,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "filter), 'auto' (a Student-t model fitted to a Gaussian pilot run "
                         "over the first 3000 scans) or a given Student-t NU,C")  # fmt: skip
     p.add_argument("--method", choices=METHODS, default="proposed")
+    p.add_argument("--symmetric", action="store_true",
+                   help="symmetric matches (each pair matched both ways, the midpoint; ~1.7x "
+                        "the run time; proposed method)")  # fmt: skip
     p.add_argument("--keyframes", type=str, default=None, metavar="METRES,DEGREES",
                    help="a scan enters the window only after moving this far from the last "
                         "keyframe (e.g. 0.2,10); default every scan")  # fmt: skip
@@ -114,9 +117,11 @@ def run(args: argparse.Namespace) -> dict:
         lags = laser_match_lags(lags_setting(args.lags), args.k, args.method)
     except (argparse.ArgumentTypeError, ValueError) as e:
         raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
+    if args.symmetric and args.method != "proposed":
+        raise SystemExit("jaxego laser-odometry: error: --symmetric needs --method proposed")
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
                          keyframes=keyframes, match_lags=lags, robust=args.robust,
-                         progress=not args.no_progress)  # fmt: skip
+                         symmetric=args.symmetric, progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip
@@ -142,7 +147,7 @@ def run(args: argparse.Namespace) -> dict:
     summary = {"log": str(log_path), "scans": log.num_scans, "method": args.method,
                "seconds": res.seconds, "k": args.k,
                "innovation_consistency": consistency._asdict(),
-               "match_lags": list(lags) if lags else None,
+               "match_lags": list(lags) if lags else None, "symmetric": args.symmetric,
                "robust": None if res.robust is None else res.robust._asdict(),
                "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip

@@ -43,6 +43,7 @@ from ..scan_matching import (
     match_without_uncertainty,
     plan_lattice,
     scan_match,
+    symmetric_scan_match,
 )
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._window_filter import (
@@ -148,12 +149,13 @@ def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=N
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
                     observation_model="se2", fuse_odometry=False,
                     match_correlation=0.0, keyframes=None, match_lags=None,
-                    robust_dof=None, robust_scale=1.0):  # fmt: skip
+                    robust_dof=None, robust_scale=1.0, symmetric=False):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
     dtype = xs[0].dtype
     match_kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
+    match = symmetric_scan_match if symmetric else scan_match
 
     def push(hist, cur_v, cur_ok):
         hv, hok, hex_ = hist
@@ -197,7 +199,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             hv, hok, hex_ = hist
             pos = jnp.minimum(jnp.asarray(match_lags) - 1, jnp.sum(state.active))
             prev = RangeProfile(hv[pos], hok[pos], *grid)
-            res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
+            res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(
                 prev, mean[pos], cov[pos]
             )
             ok = hex_[pos] & (res.result._value == RESULTS.successful._value)
@@ -216,7 +218,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             hv, hok, hex_ = hist
             if match_lags is None:  # the paper: all k + 1 matches
                 prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
-                res = jax.vmap(lambda p, mu, c: scan_match(cur, p, mu, c, **match_kw))(
+                res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(
                     prev, mean, cov
                 )
                 ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
@@ -361,6 +363,7 @@ def run_egomotion(
     match_lags: tuple[int, ...] | None = None,
     robust_dof: ScalarLike | None = None,
     robust_scale: ScalarLike = 1.0,
+    symmetric_matches: bool = False,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -404,6 +407,9 @@ def run_egomotion(
             of the window filter's Student-t update (proposed method; see `window_step` and
             `fit_innovation_t`; ν = ∞ runs the Gaussian update in the same compiled program).
         robust_scale: the traced c > 0 of that update.
+        symmetric_matches: static (proposed method): each match is
+            `scan_matching.symmetric_scan_match` — both scans in turn as the current one,
+            the midpoint of the two estimates — at twice the matching cost (beyond the paper).
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -441,6 +447,10 @@ def run_egomotion(
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     match_lags = check_match_lags(match_lags, k, method)
+    if not isinstance(symmetric_matches, bool):
+        raise ValueError(f"symmetric_matches must be a bool, got {symmetric_matches!r}")
+    if symmetric_matches and method != "proposed":
+        raise ValueError("symmetric_matches are only supported for method='proposed'")
     if timestamps is not None:
         ts = np.asarray(timestamps, np.float64)
         if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
@@ -488,7 +498,7 @@ def run_egomotion(
                   fuse_odometry=fuse_odometry,
                   match_correlation=match_correlation, keyframes=keyframes,
                   match_lags=match_lags, robust_dof=robust_dof,
-                  robust_scale=robust_scale)  # fmt: skip
+                  robust_scale=robust_scale, symmetric=symmetric_matches)  # fmt: skip
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
                            keyframes=keyframes)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])

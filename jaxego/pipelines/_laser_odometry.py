@@ -318,6 +318,7 @@ def calibrate_robust_update(
     lattice_shape: LatticeShape | None = None,
     num_scans: int = ROBUST_PILOT_SCANS,
     chunk_size: int = 1024,
+    symmetric: bool = False,
 ) -> StudentTFit | None:
     """Fit the window filter's Student-t update to the log's own matches (no ground truth).
 
@@ -329,7 +330,7 @@ def calibrate_robust_update(
     pilot = log.take(slice(0, min(num_scans, log.num_scans)))
     run = laser_odometry(pilot, k=k, match_lags=match_lags, sensor=sensor, params=params,
                          noise=noise, lattice_shape=lattice_shape, robust=(np.inf, 1.0),
-                         chunk_size=chunk_size)  # fmt: skip
+                         chunk_size=chunk_size, symmetric=symmetric)  # fmt: skip
     try:
         return fit_innovation_t(np.asarray(run.solution.observation_nis))
     except ValueError as err:
@@ -350,6 +351,7 @@ def laser_odometry(
     keyframes: tuple[float, float] | None = None,
     match_lags: tuple[int, ...] | str | None = "ends",
     robust: str | StudentTFit | tuple | None = None,
+    symmetric: bool = False,
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -372,6 +374,8 @@ def laser_odometry(
             (`calibrate_robust_update`, included in `seconds`); a `StudentTFit` or `(ν, c)`
             uses that model (one compiled program for every model). Not the default: on the
             Intel log it did not lower the relation errors (README, session 15).
+        symmetric: symmetric matches (proposed method; `scan_matching.symmetric_scan_match`:
+            each pair matched both ways, the midpoint), twice the matching cost.
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
@@ -393,7 +397,7 @@ def laser_odometry(
         if robust == "auto":
             robust = calibrate_robust_update(
                 log, k=k, match_lags=match_lags, sensor=sensor, params=params, noise=noise,
-                lattice_shape=lattice_shape, chunk_size=chunk_size,
+                lattice_shape=lattice_shape, chunk_size=chunk_size, symmetric=symmetric,
             )  # fmt: skip
         fit = robust
         dof, scale = (np.inf, 1.0) if robust is None else (robust.dof, robust.scale)
@@ -404,7 +408,9 @@ def laser_odometry(
                         k=k, params=params, method=method, lattice_shape=lattice_shape,
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
                         keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
-                        match_lags=match_lags, progress=progress, **robust_kw)  # fmt: skip
+                        match_lags=match_lags, progress=progress,
+                        symmetric_matches=symmetric and method == "proposed",
+                        **robust_kw)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)

@@ -20,3 +20,4 @@ from ._response import (
     response_moments as response_moments,
     response_weights as response_weights,
 )
+from ._symmetric import symmetric_scan_match as symmetric_scan_match

@@ -1,0 +1,120 @@
+r"""Symmetric scan matching: both scans take the role of the current one (beyond paper A).
+
+`scan_match(current, previous, μ, Σ)` is not symmetric in its two profiles: it compares the
+*current* readings with a *predicted view* of the previous ones, and the predicted view
+interpolates the previous scan between its readings (hole filling, surface interpolation
+across bins). The interpolation's error is a property of the previous scan at the candidate
+poses, so matching the other way round — the previous profile against a view of the current
+one, from the inverted prior $\ominus\mu$ with covariance $J\Sigma J^T$ — gives a second
+estimate whose view error comes from the other scan. `symmetric_scan_match` returns the
+midpoint of the forward estimate $p_f$ and the inverted backward one $\ominus p_b$:
+
+$$ \delta = p_f^{-1} \oplus (\ominus p_b), \qquad p = p_f \oplus \tfrac12\delta $$
+
+(the half step taken in $p_f$'s frame, θ not wrapped, like `scan_match`'s mean), so that
+swapping the two scans and inverting the prior inverts the estimate (to second order in δ,
+tested). The two directions read the same readings, so their sensor-noise errors are
+strongly correlated: the covariance is the average $\tfrac12(\Sigma_f + J_b\Sigma_b J_b^T)$,
+which claims no information from the second match (fused as independent, the covariance
+would halve). Where one direction is flagged the other is used alone; where both are, the
+forward result (the prior, flagged) is returned.
+
+Measured on the Intel log's own scans (`benchmarks/study_laser_match_consistency.py
+--symmetric`, no ground truth): consecutive forward and inverted backward matches differ by
+0.043° RMS in heading (stated σ_θ 0.018° each), and chains of symmetric matches agree with a
+direct symmetric match over the same scans 17–19 % better in heading than forward matches do
+(L = 2 / 3 / 6 scans: 0.062 → 0.051°, 0.090 → 0.075°, 0.132 → 0.112° RMS). It costs two
+matches; the two directions run as one `vmap`ped batch.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._compiled import compiled
+from .._numerics import wrap_angle
+from .._results import RESULTS
+from ..geometry import se2_between, se2_inverse
+from ..sensors import AbstractSensorModel, RangeProfile
+from ._lattice import LatticeShape
+from ._match import MatchResult, check_profiles, scan_match
+from ._parameters import MatchParameters
+
+
+def _inverted(mean: Float[Array, "3"], cov: Float[Array, "3 3"]):
+    r"""$\ominus p$ and its first-order covariance."""
+    jac = jax.jacfwd(se2_inverse)(mean)
+    c = jac @ cov @ jac.T
+    return se2_inverse(mean), 0.5 * (c + c.T)
+
+
+@compiled
+def symmetric_scan_match(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+    throw: bool = True,
+) -> MatchResult:
+    r"""`scan_match` in both directions, averaged (see the module docstring).
+
+    Args:
+        current: profile $D_t$ `(M,)`, as for `scan_match`.
+        previous: profile $D_{t-i}$ `(M,)` on the same bearing grid.
+        prior_mean: `(3,)` prior of the current frame in the previous one.
+        prior_cov: `(3, 3)` its covariance; the backward match starts from
+            $\ominus\mu$ with $J\Sigma J^T$.
+        sensor: the sensor model.
+        lattice_shape: static lattice shape, used in both directions.
+        params: `MatchParameters`.
+        throw: raise where both directions are flagged.
+
+    Returns:
+        A `MatchResult` whose `mean`, `covariance` and `result` are the symmetric ones; its
+        lattice fields (`diff`, `response`, `best_pose`, …) are the forward match's.
+    """
+    check_profiles(current, previous, batched=False)
+    prior_mean = jnp.asarray(prior_mean)
+    prior_cov = jnp.asarray(prior_cov)
+    back_mean, back_cov = _inverted(prior_mean, prior_cov)
+    stack = lambda a, b: jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)  # noqa: E731
+    both = jax.vmap(
+        lambda c, p, mu, cv: scan_match(c, p, mu, cv, sensor=sensor, lattice_shape=lattice_shape,
+                                        params=params, throw=False)  # fmt: skip
+    )(stack(current, previous), stack(previous, current), jnp.stack([prior_mean, back_mean]),
+      jnp.stack([prior_cov, back_cov]))  # fmt: skip
+    forward = jax.tree.map(lambda x: x[0], both)
+    f_mean, f_cov = both.mean[0], both.covariance[0]
+    b_mean, b_cov = _inverted(both.mean[1], both.covariance[1])
+    # b_mean is wrapped; put its θ next to the forward one's (unwrapped) θ
+    b_mean = b_mean.at[2].set(f_mean[2] + wrap_angle(b_mean[2] - f_mean[2]))
+    delta = se2_between(f_mean, b_mean)
+    c, s = jnp.cos(f_mean[2]), jnp.sin(f_mean[2])
+    half = 0.5 * delta
+    mid = jnp.stack([f_mean[0] + c * half[0] - s * half[1],
+                     f_mean[1] + s * half[0] + c * half[1],
+                     f_mean[2] + half[2]])  # fmt: skip
+    f_ok = both.result._value[0] == RESULTS.successful._value
+    b_ok = both.result._value[1] == RESULTS.successful._value
+    mean = jnp.where(f_ok & b_ok, mid, jnp.where(b_ok, b_mean, f_mean))
+    cov = jnp.where(f_ok & b_ok, 0.5 * (f_cov + b_cov), jnp.where(b_ok, b_cov, f_cov))
+    code = RESULTS.where(f_ok | ~b_ok, forward.result, RESULTS.successful)
+    out = MatchResult(
+        mean=mean,
+        covariance=cov,
+        best_pose=forward.best_pose,
+        diff=forward.diff,
+        response=forward.response,
+        num_common_bearings=forward.num_common_bearings,
+        candidate_valid=forward.candidate_valid,
+        num_valid_bearings=forward.num_valid_bearings,
+        lattice=forward.lattice,
+        result=code,
+    )
+    if throw:
+        out = out.result.error_if(out, out.result != RESULTS.successful)
+    return out

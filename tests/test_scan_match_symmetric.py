@@ -1,0 +1,117 @@
+"""Symmetric scan matching: both directions, the midpoint, inversion symmetry (float64)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxego
+from jaxego.geometry import se2_inverse
+from jaxego.pipelines import laser_match_parameters
+from jaxego.scan_matching import symmetric_scan_match
+
+from ._scan_problems import LASER_STEP, jitted_scan_match, prior_for, scan_pair
+from .helpers import raises_bad_input
+
+
+def _inverse_prior(mean, cov):
+    """⊖μ and J Σ Jᵀ in NumPy (the SE(2) inverse's Jacobian written out)."""
+    x, y, th = (float(v) for v in mean)
+    c, s = np.cos(th), np.sin(th)
+    jac = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])
+    inv = np.array([-c * x - s * y, s * x - c * y, -th])
+    return inv, jac @ np.asarray(cov) @ jac.T
+
+
+@functools.cache
+def _problem():
+    cur, prev, truth, sensor = scan_pair("laser")
+    mean, cov = prior_for(truth)
+    params = laser_match_parameters()
+    shape = jaxego.plan_lattice(cov, bearing_step=LASER_STEP, spacing=float(params.spacing),
+                                n_sigma=float(params.n_sigma))  # fmt: skip
+    sym = jax.jit(
+        lambda c, p, mu, cv, params: symmetric_scan_match(
+            c, p, mu, cv, sensor=sensor, lattice_shape=shape, params=params, throw=False
+        )
+    )
+    return cur, prev, truth, sensor, mean, cov, params, shape, sym
+
+
+def test_symmetric_match_is_the_midpoint_of_both_directions_and_inversion_symmetric():
+    """The symmetric estimate is the midpoint (in the forward estimate's frame) of the forward
+    match and the inverted match of the swapped scans from the inverted prior, its covariance
+    the two directions' average; swapping the scans (and inverting the prior) inverts it to
+    second order in their disagreement; it is close to the truth."""
+    cur, prev, truth, sensor, mean, cov, params, shape, sym = _problem()
+    res = sym(cur, prev, mean, cov, params)
+    assert res.result == jaxego.RESULTS.successful
+    one = jitted_scan_match(shape)
+    fwd = one(cur, prev, mean, cov, sensor, params)
+    b_mean, b_cov = _inverse_prior(mean, cov)
+    back = one(prev, cur, jnp.asarray(b_mean), jnp.asarray(b_cov), sensor, params)
+    # independent reference: NumPy homogeneous matrices
+    hom = lambda p: np.array([[np.cos(p[2]), -np.sin(p[2]), p[0]],  # noqa: E731
+                              [np.sin(p[2]), np.cos(p[2]), p[1]], [0, 0, 1.0]])  # fmt: skip
+    f = np.asarray(fwd.mean, np.float64)
+    b_inv = np.linalg.inv(hom(np.asarray(back.mean)))
+    delta = np.linalg.inv(hom(f)) @ b_inv
+    d = np.array([delta[0, 2], delta[1, 2], np.arctan2(delta[1, 0], delta[0, 0])])
+    r = hom(f)[:2, :2]
+    expected = np.r_[f[:2] + r @ (d[:2] / 2), f[2] + d[2] / 2]
+    np.testing.assert_allclose(np.asarray(res.mean), expected, rtol=0, atol=1e-9)
+    _, cov_b = _inverse_prior(np.asarray(back.mean), back.covariance)
+    average = 0.5 * (np.asarray(fwd.covariance) + cov_b)
+    np.testing.assert_allclose(np.asarray(res.covariance), average, rtol=1e-9, atol=1e-12)
+    # the two directions disagree by more than rounding: the midpoint is not the forward match
+    assert np.hypot(d[0], d[1]) > 1e-3
+    assert np.hypot(*(np.asarray(res.mean[:2]) - f[:2])) > 5e-4
+    # swapping the scans inverts the estimate (the midpoint is symmetric to second order)
+    swapped = sym(prev, cur, jnp.asarray(b_mean), jnp.asarray(b_cov), params)
+    again = np.asarray(se2_inverse(swapped.mean))
+    tol = 2.0 * np.hypot(d[0], d[1]) * abs(d[2]) + 0.1 * np.hypot(d[0], d[1]) ** 2 / 1e3 + 1e-6
+    np.testing.assert_allclose(again[:2], np.asarray(res.mean[:2]), rtol=0, atol=tol)
+    np.testing.assert_allclose(again[2], float(res.mean[2]), rtol=0, atol=1e-9)
+    err = np.asarray(res.mean) - np.asarray(truth)
+    assert np.hypot(err[0], err[1]) < 15.0 and abs(err[2]) < 0.01, err
+
+
+def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_grids():
+    """An all-missing current profile fails both directions: the flagged forward result (the
+    prior), finite values and a finite gradient in κ; mismatched grids raise at the boundary."""
+    cur, prev, _, sensor, mean, cov, params, shape, sym = _problem()
+    empty = jaxego.RangeProfile(cur.values, jnp.zeros_like(cur.valid), cur.bearing_min,
+                                cur.bearing_step)  # fmt: skip
+    res = sym(empty, prev, mean, cov, params)
+    assert res.result == jaxego.RESULTS.too_few_bearings
+    np.testing.assert_allclose(np.asarray(res.mean), np.asarray(mean), atol=1e-9)
+    assert np.all(np.isfinite(np.asarray(res.covariance)))
+    grad = jax.grad(lambda kappa: jnp.sum(sym(empty, prev, mean, cov,
+                                              eqx_replace(params, kappa)).mean))(1.0)  # fmt: skip
+    assert np.isfinite(float(grad))
+    other = jaxego.RangeProfile(prev.values, prev.valid, prev.bearing_min, prev.bearing_step * 2)
+    with raises_bad_input("bearing grid"):
+        symmetric_scan_match(cur, other, mean, cov, sensor=sensor, lattice_shape=shape,
+                             params=params)  # fmt: skip
+
+
+def eqx_replace(params, kappa):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa, jnp.float64))
+
+
+@pytest.mark.parametrize("method", ["without_uncertainty"])
+def test_symmetric_matches_only_for_the_proposed_method(method):
+    cur, prev, _, sensor, *_ = _problem()
+    profiles = jaxego.RangeProfile(jnp.stack([prev.values, cur.values]),
+                                   jnp.stack([prev.valid, cur.valid]), cur.bearing_min,
+                                   cur.bearing_step)  # fmt: skip
+    odo, odo_cov = jnp.zeros((2, 3)), jnp.broadcast_to(jnp.eye(3), (2, 3, 3))
+    with raises_bad_input("symmetric_matches"):
+        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor, method=method,
+                             symmetric_matches=True)  # fmt: skip
+    with raises_bad_input("symmetric_matches must be a bool"):
+        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor, symmetric_matches=1)
