@@ -20,11 +20,15 @@ would halve). Where one direction is flagged the other is used alone; where both
 forward result (the prior, flagged) is returned.
 
 Measured on the Intel log's own scans (`benchmarks/study_laser_match_consistency.py
---symmetric`, no ground truth): consecutive forward and inverted backward matches differ by
-0.043° RMS in heading (stated σ_θ 0.018° each), and chains of symmetric matches agree with a
-direct symmetric match over the same scans 17–19 % better in heading than forward matches do
-(L = 2 / 3 / 6 scans: 0.062 → 0.051°, 0.090 → 0.075°, 0.132 → 0.112° RMS). It costs two
-matches; the two directions run as one `vmap`ped batch.
+--symmetric` against the same script without it, 512 windows of moving scans, no ground
+truth): the forward and the inverted backward match of consecutive scans differ by 5.3 /
+1.6 mm and 0.064° RMS (stated σ_θ 0.019° each; NEES of the difference median 0.87, mean 4.0:
+a heavy tail). Chains of L symmetric matches agree better with the direct symmetric match
+over the same scans than forward matches do — heading 0.067 → 0.054°, 0.100 → 0.086°,
+0.158 → 0.122° RMS for L = 2, 3, 6 — and their stated covariances fit the differences
+better (mean NEES 3.7 → 2.0, 5.3 → 3.1, 8.0 → 4.8). On the Intel relations this did **not**
+make the pipeline more accurate (README, Intel section, session 18). It costs two matches;
+the two directions run as one `vmap`ped batch.
 """
 
 import jax
