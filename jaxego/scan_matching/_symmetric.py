@@ -31,6 +31,7 @@ make the pipeline more accurate (README, Intel section, session 18). It costs tw
 the two directions run as one `vmap`ped batch.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -107,18 +108,7 @@ def symmetric_scan_match(
     mean = jnp.where(f_ok & b_ok, mid, jnp.where(b_ok, b_mean, f_mean))
     cov = jnp.where(f_ok & b_ok, 0.5 * (f_cov + b_cov), jnp.where(b_ok, b_cov, f_cov))
     code = RESULTS.where(f_ok | ~b_ok, forward.result, RESULTS.successful)
-    out = MatchResult(
-        mean=mean,
-        covariance=cov,
-        best_pose=forward.best_pose,
-        diff=forward.diff,
-        response=forward.response,
-        num_common_bearings=forward.num_common_bearings,
-        candidate_valid=forward.candidate_valid,
-        num_valid_bearings=forward.num_valid_bearings,
-        lattice=forward.lattice,
-        result=code,
-    )
+    out = eqx.tree_at(lambda r: (r.mean, r.covariance, r.result), forward, (mean, cov, code))
     if throw:
         out = out.result.error_if(out, out.result != RESULTS.successful)
     return out
