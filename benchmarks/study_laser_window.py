@@ -1,6 +1,6 @@
 r"""Choosing the laser pipeline's window in simulation (no real-data relations).
 
-Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0]
+Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0] [--symmetric]
 
 Cost is per match: the paper's window of k scans makes k + 1 matches a scan, so k = 5 costs
 ~2.6× k = 1 on the Intel log. `run_egomotion(match_lags=...)` keeps a window of k scans but
@@ -69,10 +69,12 @@ def relation_style_errors(poses, truth) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
-def laser_window_study(key, *, num_runs: int = 16, candidates=None) -> list[dict]:
+def laser_window_study(key, *, num_runs: int = 16, candidates=None,
+                       symmetric: bool = False) -> list[dict]:  # fmt: skip
     """One row per `(k, match_lags)` candidate: `mean_error` (mm, over the separations),
     `per_separation` (mm), `per_run` (mm, `(num_runs,)`), `matches_per_scan` and
-    `reference` (not a budget candidate)."""
+    `reference` (not a budget candidate). `symmetric`: symmetric matches for every candidate
+    (`run_egomotion(symmetric_matches=True)`, twice the matches)."""
     if candidates is None:
         candidates = [(c, False) for c in BUDGET_CANDIDATES]
         candidates += [(c, True) for c in REFERENCE_CANDIDATES]
@@ -92,7 +94,8 @@ def laser_window_study(key, *, num_runs: int = 16, candidates=None) -> list[dict
             def one(values, valid, odo, c):
                 prof = RangeProfile(values, valid, -np.pi / 2, np.pi / 180)
                 return run_egomotion(prof, odo, c, sensor=sensor, k=k, params=params,
-                                     lattice_shape=shape, match_lags=lags).poses  # fmt: skip
+                                     lattice_shape=shape, match_lags=lags,
+                                     symmetric_matches=symmetric).poses  # fmt: skip
 
             return jax.vmap(one)(values, valid, odo, c)
 
@@ -101,7 +104,8 @@ def laser_window_study(key, *, num_runs: int = 16, candidates=None) -> list[dict
         rows.append({"k": k, "match_lags": lags, "mean_error": float(np.mean(per_run)),
                      "per_separation": per_run.mean(0).tolist(),
                      "per_run": per_run.mean(1), "reference": reference,
-                     "matches_per_scan": k + 1 if lags is None else len(lags)})  # fmt: skip
+                     "matches_per_scan": (k + 1 if lags is None else len(lags))
+                                         * (2 if symmetric else 1)})  # fmt: skip
     return rows
 
 
@@ -119,11 +123,36 @@ def choose_laser_window(rows: list[dict]) -> tuple[int, tuple[int, ...] | None]:
     return best["k"], best["match_lags"]
 
 
+def compare_symmetric(key, num_runs):
+    """Forward against symmetric matches on the same simulated runs (paired differences)."""
+    cands = [((5, (1, 6)), False), ((5, None), True)]
+    fwd = laser_window_study(key, num_runs=num_runs, candidates=cands)
+    sym = laser_window_study(key, num_runs=num_runs, candidates=cands, symmetric=True)
+    print(f"{num_runs} simulated laser runs; relation-style translation error (mm) at "
+          f"{', '.join(str(s // 10) for s in SEPARATIONS)} s; forward vs symmetric matches")
+    print("| k | lags | forward: mean, per separation | symmetric: mean, per separation | "
+          "symmetric − forward (± standard error, paired) |")
+    print("|---|---|---|---|---|")
+    for f, s_ in zip(fwd, sym):
+        d = s_["per_run"] - f["per_run"]
+        se = np.std(d, ddof=1) / np.sqrt(len(d))
+        per = lambda r: " / ".join(f"{v:.2f}" for v in r["per_separation"])  # noqa: E731
+        lags = "all" if f["match_lags"] is None else str(f["match_lags"])
+        print(f"| {f['k']} | {lags} | {f['mean_error']:.2f}: {per(f)} | "
+              f"{s_['mean_error']:.2f}: {per(s_)} | {d.mean():+.2f} ± {se:.2f} |")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--symmetric", action="store_true",
+                    help="only compare forward and symmetric matches (k = 5: lags (1, 6) and "
+                         "all), paired over the runs")  # fmt: skip
     args = ap.parse_args()
+    if args.symmetric:
+        compare_symmetric(jr.PRNGKey(args.seed), args.runs)
+        return
     rows = laser_window_study(jr.PRNGKey(args.seed), num_runs=args.runs)
     print(f"{args.runs} simulated laser runs; relation-style translation error (mm) at "
           f"{', '.join(str(s // 10) for s in SEPARATIONS)} s")  # fmt: skip
