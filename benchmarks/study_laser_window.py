@@ -29,6 +29,12 @@ the best budget candidate paired over the runs ± its standard error):
 | 10 | (1, 11) | 2 | 10.59 | 3.21 / 5.46 / 13.23 / 20.48 | +0.55 ± 1.57 |
 | 5, reference | all | 6 | 8.73 | 2.33 / 4.09 / 11.33 / 17.15 | −1.32 ± 1.51 |
 
+`--symmetric` (session 18): the same runs with symmetric matches
+(`run_egomotion(symmetric_matches=True)`, four matches a scan for lags (1, 6), outside the
+budget), paired against forward matches: k = 5, lags (1, 6) 11.30 → 8.95 mm (−2.35 ± 0.86;
+1 / 5 / 15 / 30 s: 2.62 / 4.05 / 10.08 / 19.05); all six matches 8.73 → 5.53 mm (−3.19 ± 1.32;
+2.10 / 3.07 / 7.08 / 9.88). On the Intel relations they did not help (README).
+
 The rule chooses k = 5 with lags (1, 6) — the paper's window — which the laser pipeline uses.
 History, for honesty: k = 5 with lags (1, 6) was run on the Intel log first (0.295 m; chosen
 as the paper's window at the budget's two matches); this study was written next, first with
