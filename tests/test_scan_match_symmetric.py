@@ -78,6 +78,25 @@ def test_symmetric_match_is_the_midpoint_of_both_directions_and_inversion_symmet
     assert np.hypot(err[0], err[1]) < 15.0 and abs(err[2]) < 0.01, err
 
 
+def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
+    """Forward-mode derivative of the symmetric mean and covariance in κ (through both
+    directions' lattice passes and the midpoint) against central differences."""
+    cur, prev, _, _, mean, cov, params, _, sym = _problem()
+
+    def f(kappa):
+        r = sym(cur, prev, mean, cov, eqx_replace(params, kappa))
+        return r.mean, r.covariance
+
+    kappa, h = 1.0, 1e-5
+    (m0, c0), (dm, dc) = jax.jvp(f, (jnp.asarray(kappa),), (jnp.asarray(1.0),))
+    (mp, cp), (mm, cm) = f(kappa + h), f(kappa - h)
+    fd_m = (np.asarray(mp) - np.asarray(mm)) / (2 * h)
+    fd_c = (np.asarray(cp) - np.asarray(cm)) / (2 * h)
+    assert np.abs(np.asarray(dm)).max() > 1e-3  # κ moves the estimate: the check is not vacuous
+    np.testing.assert_allclose(np.asarray(dm), fd_m, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dc), fd_c, rtol=1e-4, atol=1e-6 * np.abs(fd_c).max())
+
+
 def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_grids():
     """An all-missing current profile fails both directions: the flagged forward result (the
     prior), finite values and a finite gradient in κ; mismatched grids raise at the boundary."""
