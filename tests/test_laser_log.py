@@ -238,6 +238,13 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     for bad in ("some", "1,x", "1,3"):
         with pytest.raises(SystemExit, match="--lags"):
             main(args + ["--lags", bad])
+    # --symmetric: symmetric matches through the pipeline (recorded), proposed method only
+    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+        assert main(args + ["--refinement", "1,2", "--symmetric"]) == 0
+    assert json.loads((out / "summary.json").read_text())["symmetric"] is True
+    assert np.all(np.isfinite(np.loadtxt(out / "trajectory.txt")))
+    with pytest.raises(SystemExit, match="--symmetric"):
+        main(args + ["--symmetric", "--method", "without_kalman"])
 
 
 def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):
