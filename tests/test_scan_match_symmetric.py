@@ -99,7 +99,8 @@ def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
 
 def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_grids():
     """An all-missing current profile fails both directions: the flagged forward result (the
-    prior), finite values and a finite gradient in κ; mismatched grids raise at the boundary."""
+    prior), finite values and a finite gradient in κ; mismatched grids and a prior of the wrong
+    shape or dtype raise at the boundary."""
     cur, prev, _, sensor, mean, cov, params, shape, sym = _problem()
     empty = jaxego.RangeProfile(cur.values, jnp.zeros_like(cur.valid), cur.bearing_min,
                                 cur.bearing_step)  # fmt: skip
@@ -111,9 +112,13 @@ def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_gri
                                               eqx_replace(params, kappa)).mean))(1.0)  # fmt: skip
     assert np.isfinite(float(grad))
     other = jaxego.RangeProfile(prev.values, prev.valid, prev.bearing_min, prev.bearing_step * 2)
+    kw = dict(sensor=sensor, lattice_shape=shape, params=params)
     with raises_bad_input("bearing grid"):
-        symmetric_scan_match(cur, other, mean, cov, sensor=sensor, lattice_shape=shape,
-                             params=params)  # fmt: skip
+        symmetric_scan_match(cur, other, mean, cov, **kw)
+    with raises_bad_input("prior_mean must have shape"):
+        symmetric_scan_match(cur, prev, mean[:2], cov, **kw)
+    with raises_bad_input("prior_cov must be floating"):
+        symmetric_scan_match(cur, prev, mean, jnp.eye(3, dtype=jnp.int32), **kw)
 
 
 def eqx_replace(params, kappa):

@@ -45,7 +45,7 @@ from .._results import RESULTS
 from ..geometry import se2_between, se2_inverse
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import LatticeShape
-from ._match import MatchResult, check_profiles, scan_match
+from ._match import MatchResult, check_prior, check_profiles, scan_match
 from ._parameters import MatchParameters
 
 
@@ -86,8 +86,11 @@ def symmetric_scan_match(
         lattice fields (`diff`, `response`, `best_pose`, …) are the forward match's.
     """
     check_profiles(current, previous, batched=False)
-    prior_mean = jnp.asarray(prior_mean)
-    prior_cov = jnp.asarray(prior_cov)
+    prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
+    dtype = jnp.result_type(current.values.dtype, prior_mean.dtype)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"range profiles must be floating point, got {dtype}")
+    prior_mean, prior_cov = prior_mean.astype(dtype), prior_cov.astype(dtype)
     back_mean, back_cov = _inverted(prior_mean, prior_cov)
     stack = lambda a, b: jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)  # noqa: E731
     both = jax.vmap(
