@@ -245,6 +245,9 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     assert np.all(np.isfinite(np.loadtxt(out / "trajectory.txt")))
     with pytest.raises(SystemExit, match="--symmetric"):
         main(args + ["--symmetric", "--method", "without_kalman"])
+    with pytest.raises(ValueError, match="symmetric matches are only supported"):
+        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
+                       method="without_kalman", symmetric=True)  # fmt: skip
 
 
 def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):
@@ -365,6 +368,10 @@ def test_write_carmen_round_trips(tmp_path, message, num_beams):
         sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(2), jnp.ones((2, 2)))
     with raises_bad_input("controls must be floating point"):
         sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2), int))
+    for name in ("dropout", "outlier_fraction"):
+        with pytest.raises(ValueError, match=f"{name} must be a probability"):
+            sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2)),
+                                   **{name: 1.5})  # fmt: skip
 
 
 def test_laser_odometry_cli_on_a_half_degree_log(tmp_path):

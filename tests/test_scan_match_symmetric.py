@@ -2,10 +2,10 @@
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import jaxego
 from jaxego.geometry import se2_inverse
@@ -88,7 +88,7 @@ def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
         return r.mean, r.covariance
 
     kappa, h = 1.0, 1e-5
-    (m0, c0), (dm, dc) = jax.jvp(f, (jnp.asarray(kappa),), (jnp.asarray(1.0),))
+    _, (dm, dc) = jax.jvp(f, (jnp.asarray(kappa),), (jnp.asarray(1.0),))
     (mp, cp), (mm, cm) = f(kappa + h), f(kappa - h)
     fd_m = (np.asarray(mp) - np.asarray(mm)) / (2 * h)
     fd_c = (np.asarray(cp) - np.asarray(cm)) / (2 * h)
@@ -122,20 +122,17 @@ def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_gri
 
 
 def eqx_replace(params, kappa):
-    import equinox as eqx
-
     return eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa, jnp.float64))
 
 
-@pytest.mark.parametrize("method", ["without_uncertainty"])
-def test_symmetric_matches_only_for_the_proposed_method(method):
+def test_symmetric_matches_only_for_the_proposed_method():
     cur, prev, _, sensor, *_ = _problem()
     profiles = jaxego.RangeProfile(jnp.stack([prev.values, cur.values]),
                                    jnp.stack([prev.valid, cur.valid]), cur.bearing_min,
                                    cur.bearing_step)  # fmt: skip
     odo, odo_cov = jnp.zeros((2, 3)), jnp.broadcast_to(jnp.eye(3), (2, 3, 3))
     with raises_bad_input("symmetric_matches"):
-        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor, method=method,
-                             symmetric_matches=True)  # fmt: skip
+        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor,
+                             method="without_uncertainty", symmetric_matches=True)  # fmt: skip
     with raises_bad_input("symmetric_matches must be a bool"):
         jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor, symmetric_matches=1)

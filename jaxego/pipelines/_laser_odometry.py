@@ -381,6 +381,8 @@ def laser_odometry(
     """
     if log.num_scans < 2:
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
+    if symmetric and method != "proposed":  # before the noise calibration's matches
+        raise ValueError("symmetric matches are only supported for method='proposed'")
     start = time.perf_counter()
     match_lags = laser_match_lags(match_lags, k, method)
     robust = _robust_setting(robust)
@@ -409,8 +411,7 @@ def laser_odometry(
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
                         keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
                         match_lags=match_lags, progress=progress,
-                        symmetric_matches=symmetric and method == "proposed",
-                        **robust_kw)  # fmt: skip
+                        symmetric_matches=symmetric, **robust_kw)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)

@@ -86,11 +86,7 @@ def symmetric_scan_match(
         lattice fields (`diff`, `response`, `best_pose`, …) are the forward match's.
     """
     check_profiles(current, previous, batched=False)
-    prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
-    dtype = jnp.result_type(current.values.dtype, prior_mean.dtype)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"range profiles must be floating point, got {dtype}")
-    prior_mean, prior_cov = prior_mean.astype(dtype), prior_cov.astype(dtype)
+    prior_mean, prior_cov = check_prior(prior_mean, prior_cov)  # before inverting the prior
     back_mean, back_cov = _inverted(prior_mean, prior_cov)
     stack = lambda a, b: jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)  # noqa: E731
     both = jax.vmap(

@@ -66,8 +66,9 @@ def simulate_laser_log(
         true laser poses (metres, rad) in the world frame.
 
     Raises:
-        ValueError: bad `num_beams`, `rate_hz`, `sigma`, `max_range`, `start_time`, `message`,
-            `start_pose` or `controls` (shape, dtype).
+        ValueError: bad `num_beams`, `rate_hz`, `sigma`, `max_range`, `dropout`,
+            `outlier_fraction`, `start_time`, `message`, `start_pose` or `controls` (shape,
+            dtype).
     """
     if message not in ("FLASER", "ROBOTLASER1"):
         raise ValueError(f"message must be 'FLASER' or 'ROBOTLASER1', got {message!r}")
@@ -76,6 +77,9 @@ def simulate_laser_log(
     for name, value in (("rate_hz", rate_hz), ("sigma", sigma), ("max_range", max_range)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    for name, value in (("dropout", dropout), ("outlier_fraction", outlier_fraction)):
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
     if not math.isfinite(start_time):
         raise ValueError(f"start_time must be finite, got {start_time!r}")
     controls = jnp.asarray(controls)
