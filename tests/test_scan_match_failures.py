@@ -131,6 +131,30 @@ def test_plan_lattice_and_parameter_errors():
         jaxego.plan_lattice(np.eye(2), bearing_step=0.01)
     with raises_bad_input("concrete covariance"):
         jax.jit(lambda c: jaxego.plan_lattice(c, bearing_step=0.01))(jnp.eye(3))
+    with raises_bad_input("not symmetric positive semi-definite$"):
+        jaxego.plan_lattice(np.diag([1.0, -1.0, 1.0]), bearing_step=0.01)
+    with raises_bad_input("not symmetric positive semi-definite$"):  # PD diagonal, indefinite
+        jaxego.plan_lattice(np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+                            bearing_step=0.01)  # fmt: skip
+    with raises_bad_input("not symmetric"):
+        jaxego.plan_lattice(np.array([[1.0, 1e-3, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+                            bearing_step=0.01)  # fmt: skip
+    with raises_bad_input(r"batch index \(1,\)"):
+        jaxego.plan_lattice(np.stack([np.eye(3), -np.eye(3)]), bearing_step=0.01)
+    rounded = np.diag([4.0, 1.0, 2e-4]) @ (np.eye(3) + 1e-8)  # float32-level asymmetry passes
+    assert jaxego.plan_lattice(rounded, bearing_step=0.01) == jaxego.plan_lattice(
+        np.diag([4.0, 1.0, 2e-4]), bearing_step=0.01)
+    assert jaxego.plan_lattice(np.zeros((3, 3)), bearing_step=0.01).num_cells == 27
+    for bad in (0.0, -1.0, np.nan, np.inf):
+        with raises_bad_input("LaserSensor.sigma must be finite and positive"):
+            jaxego.LaserSensor(bad)
+        with raises_bad_input("OmniStereoSensor.focal must be finite and positive"):
+            jaxego.OmniStereoSensor(150.0, bad, 1.0)
+    with raises_bad_input("OmniStereoSensor.baseline must be a scalar"):
+        jaxego.OmniStereoSensor(jnp.ones(2), 300.0)
+    # built from traced parameters (a gradient in σ) the check is left to the caller
+    grad = jax.grad(lambda s: jaxego.LaserSensor(s).measurement_variance(jnp.ones(2)).sum())
+    assert float(grad(2.0)) == pytest.approx(8.0)
     with raises_bad_input("positive odd int"):
         jaxego.LatticeShape(4, 3, 5)
     with raises_bad_input("kappa_rule"):

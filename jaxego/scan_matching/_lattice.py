@@ -113,6 +113,18 @@ def _odd_count(length: float, spacing: float) -> int:
     return max(3, n)
 
 
+def _check_psd(cov: np.ndarray) -> None:
+    """Raise unless every `(..., 3, 3)` matrix is symmetric (to float32 rounding, 1e-6
+    relative) and positive semi-definite (eigenvalues ≥ −1e-9 of the largest)."""
+    scale = np.abs(cov).max(axis=(-1, -2)) + np.finfo(np.float64).tiny
+    asym = np.abs(cov - np.swapaxes(cov, -1, -2)).max(axis=(-1, -2)) > 1e-6 * scale
+    eig = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+    bad = asym | (eig[..., 0] < -1e-9 * np.abs(eig).max(axis=-1))
+    if np.any(bad):
+        where = f" (batch index {tuple(np.argwhere(bad)[0].tolist())})" if bad.ndim else ""
+        raise ValueError(f"prior_cov is not symmetric positive semi-definite{where}")
+
+
 def plan_lattice(
     prior_cov: Float[ArrayLike, "*batch 3 3"],
     *,
@@ -137,8 +149,8 @@ def plan_lattice(
         `LatticeShape(n_u, n_v, n_theta)`.
 
     Raises:
-        ValueError: traced or non-finite covariance, wrong shape, non-positive parameters, or
-            a lattice larger than `max_cells`.
+        ValueError: traced, non-finite or non-PSD covariance, wrong shape, non-positive
+            parameters, or a lattice larger than `max_cells`.
 
     References:
         Paper A, §III-B (the 200 mm × 140 mm → 5 × 3 example).
@@ -150,6 +162,7 @@ def plan_lattice(
         raise ValueError(f"prior_cov must have shape (..., 3, 3), got {cov.shape}")
     if not np.all(np.isfinite(cov)):
         raise ValueError("prior_cov contains NaN or inf")
+    _check_psd(cov)
     if not (bearing_step > 0 and spacing > 0 and n_sigma > 0):
         raise ValueError(
             f"bearing_step, spacing and n_sigma must be positive, got {bearing_step}, "

@@ -13,7 +13,9 @@ pixels.
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 
@@ -22,6 +24,17 @@ def _as_float(x) -> Float[Array, ""]:
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     return x
+
+
+def _check_parameter(owner: str, name: str, value) -> None:
+    """A sensor parameter is a scalar, and (when concrete) finite and positive."""
+    if jnp.ndim(value) != 0:
+        raise ValueError(f"{owner}.{name} must be a scalar, got shape {jnp.shape(value)}")
+    if isinstance(value, jax.core.Tracer):  # built inside jit/grad: checked by the caller
+        return
+    v = float(np.asarray(value))
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{owner}.{name} must be finite and positive, got {v}")
 
 
 class AbstractSensorModel(eqx.Module):
@@ -72,8 +85,7 @@ class OmniStereoSensor(AbstractSensorModel):
 
     def __check_init__(self):
         for name in ("baseline", "focal", "sigma"):
-            if jnp.ndim(getattr(self, name)) != 0:
-                raise ValueError(f"OmniStereoSensor.{name} must be a scalar")
+            _check_parameter("OmniStereoSensor", name, getattr(self, name))
 
     def range_to_measurement(self, ranges: Float[Array, "..."]) -> Float[Array, "..."]:
         """$D = b f / r$."""
@@ -103,8 +115,7 @@ class LaserSensor(AbstractSensorModel):
         self.sigma = _as_float(sigma)
 
     def __check_init__(self):
-        if jnp.ndim(self.sigma) != 0:
-            raise ValueError("LaserSensor.sigma must be a scalar")
+        _check_parameter("LaserSensor", "sigma", self.sigma)
 
     def range_to_measurement(self, ranges: Float[Array, "..."]) -> Float[Array, "..."]:
         """$D = r$."""
