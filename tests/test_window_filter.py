@@ -18,6 +18,7 @@ from jaxego.filtering import (
 from jaxego.geometry import se2_between
 
 from . import _window_reference as ref
+from .helpers import raises_bad_input
 
 SIGMA = np.array([12.0, 9.0, 0.006])  # the matches' σ (mm, mm, rad) before growing with lag
 
@@ -213,6 +214,24 @@ def test_invalid_match_covariance_is_refused_at_the_boundary():
     mv2[3, 1] = False
     sol = _filter(2)(*map(jnp.asarray, (mm, bad, mv2, odo, oc)))
     assert np.all(np.isfinite(np.asarray(sol.poses)))
+
+
+def test_window_filter_refuses_bad_shapes_and_dtypes():
+    poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
+    args = lambda **kw: {**dict(match_means=mm, match_covariances=mc, match_valid=mv,
+                                odometry=odo, odometry_covariances=oc), **kw}  # fmt: skip
+    with raises_bad_input("window size k must be a positive int"):
+        window_filter(**args(), k=0)
+    with raises_bad_input(r"match_means must have shape \(5, 4, 3\)"):
+        window_filter(**args(), k=3)
+    with raises_bad_input("match_valid must be bool"):
+        window_filter(**args(match_valid=mv.astype(np.float64)), k=2)
+    with raises_bad_input("odometry must be floating point"):
+        window_filter(**args(odometry=odo.astype(np.int64)), k=2)
+    with raises_bad_input("at least one scan"):
+        window_filter(**{n: a[:0] for n, a in args().items()}, k=2)
+    one = window_filter(**{n: a[:1] for n, a in args().items()}, k=2)  # the first scan alone
+    np.testing.assert_array_equal(np.asarray(one.poses), np.zeros((1, 3)))
 
 
 def _inflated(mc, mv, k, rho):

@@ -542,6 +542,12 @@ def window_filter(
     for name, shape in want.items():
         if got[name].shape != shape:
             raise ValueError(f"{name} must have shape {shape}, got {got[name].shape}")
+        if name != "match_valid" and not jnp.issubdtype(got[name].dtype, jnp.floating):
+            raise ValueError(f"{name} must be floating point, got {got[name].dtype}")
+    if got["match_valid"].dtype != jnp.bool_:
+        raise ValueError(f"match_valid must be bool, got {got['match_valid'].dtype}")
+    if t_steps < 1:
+        raise ValueError("window_filter needs at least one scan (T ≥ 1), got T = 0")
     match_means, odometry = check_motion_inputs(
         match_means, match_covariances, match_valid, odometry, odometry_covariances
     )
