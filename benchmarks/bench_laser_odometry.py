@@ -6,7 +6,11 @@ rotational relation errors (all 2,984 relations and the 1,732 local ones, |t2 �
 next to the published figures, with the wall time of a second (compiled) run.
 
     python benchmarks/bench_laser_odometry.py [--scans N] [--methods proposed,...] [--k 1,3,5]
-        [--lags ends|all|1,2,6] [--robust auto|off] [--symmetric] [--jitter N] [--x64]
+        [--lags ends|all|1,2,6] [--robust auto|off] [--symmetric] [--map-scans N] [--jitter N]
+        [--x64]
+
+`--methods` also takes `local_map` (beyond the paper: one match a scan against a local map
+of the last `--map-scans` scans, `run_egomotion(method="local_map")`).
 
 `--jitter N` also reruns each proposed setting N times on the log with its odometry poses
 moved by 1 µm (seeded Gaussian noise; the robust fit and lattice of the first run reused) and
@@ -55,6 +59,8 @@ def main():
                          "the Student-t update fitted to a Gaussian pilot run (auto)")
     ap.add_argument("--symmetric", action="store_true",
                     help="symmetric matches for the proposed method (both directions, midpoint)")
+    ap.add_argument("--map-scans", type=int, default=None, metavar="N",
+                    help="the local_map method's map size (default: the pipeline's)")
     ap.add_argument("--jitter", type=int, default=0, metavar="N",
                     help="N reruns of each proposed setting with 1 µm odometry jitter")
     args = ap.parse_args()
@@ -113,6 +119,9 @@ def main():
             kw["robust"] = "auto" if args.robust == "auto" else None
             if args.robust == "auto":
                 name = f"{name} (Student-t)"
+        if method == "local_map" and args.map_scans is not None:
+            kw["map_scans"] = args.map_scans
+            name = f"{name} (map of {args.map_scans} scans)"
         if method == "proposed+keyframes":
             method, kw = "proposed", {**kw, "keyframes": keyframes}
             name = f"proposed (k = {k}, keyframes {args.keyframes})"
@@ -125,7 +134,7 @@ def main():
                                 lattice_shape=first.lattice_shape, **kw)  # fmt: skip
         rows[name] = second.poses
         times[name] = (first.seconds, second.seconds)
-        if method.startswith("proposed") and args.jitter:
+        if (method.startswith("proposed") or method == "local_map") and args.jitter:
             spread = []
             for seed in range(1, args.jitter + 1):
                 rng = np.random.default_rng(seed)

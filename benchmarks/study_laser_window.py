@@ -1,6 +1,6 @@
 r"""Choosing the laser pipeline's window in simulation (no real-data relations).
 
-Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0] [--symmetric]
+Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0] [--symmetric | --local-map]
 
 Cost is per match: the paper's window of k scans makes k + 1 matches a scan, so k = 5 costs
 ~2.6× k = 1 on the Intel log. `run_egomotion(match_lags=...)` keeps a window of k scans but
@@ -58,6 +58,9 @@ from jaxego.pipelines import laser_match_parameters, plan_laser_lattice
 from jaxego.sensors import LaserSensor, RangeProfile
 from jaxego.sim import DifferentialDrive
 
+#: map sizes of the `"local_map"` method (`--local-map`), one match a scan each
+LOCAL_MAP_CANDIDATES = (1, 6, 11, 21, 41, 81)
+
 #: (k, match_lags) at two matches a scan; `None` lags: all k + 1 matches
 BUDGET_CANDIDATES = ((1, None), (3, (1, 4)), (5, (1, 6)), (8, (1, 9)), (10, (1, 11)))
 REFERENCE_CANDIDATES = ((5, None),)
@@ -75,6 +78,42 @@ def relation_style_errors(poses, truth) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
+def simulated_laser_runs(key, num_runs):
+    """The study's simulated runs: `(profiles, odometry, odometry_cov, truth)`, batched."""
+    world, sensor = study_room(), LaserSensor(10.0)
+    robot = DifferentialDrive(**STUDY_ROBOT)
+    return jax.jit(jax.vmap(lambda kk: _laser_run(kk, world, loop_controls(), sensor, robot)))(
+        jr.split(key, num_runs)
+    )
+
+
+def local_map_study(key, *, num_runs: int = 16, candidates=LOCAL_MAP_CANDIDATES) -> list[dict]:
+    """One row per map size N of the `"local_map"` method, as `laser_window_study`'s rows
+    (`k` holds N): the same simulated runs, one match a scan."""
+    profiles, odometry, cov, truth = simulated_laser_runs(key, num_runs)
+    sensor, params = LaserSensor(10.0), laser_match_parameters()
+    shape = plan_laser_lattice(np.asarray(cov[0]), bearing_step=np.pi / 180, params=params)
+    rows = []
+    for n in candidates:
+
+        @jax.jit
+        def estimate(values, valid, odo, c, n=n):
+            def one(values, valid, odo, c):
+                prof = RangeProfile(values, valid, -np.pi / 2, np.pi / 180)
+                return run_egomotion(prof, odo, c, sensor=sensor, params=params,
+                                     lattice_shape=shape, method="local_map",
+                                     map_scans=n).poses  # fmt: skip
+
+            return jax.vmap(one)(values, valid, odo, c)
+
+        per_run = relation_style_errors(estimate(profiles.values, profiles.valid, odometry, cov),
+                                        truth)  # fmt: skip
+        rows.append({"k": n, "match_lags": None, "mean_error": float(np.mean(per_run)),
+                     "per_separation": per_run.mean(0).tolist(), "per_run": per_run.mean(1),
+                     "reference": False, "matches_per_scan": 1})  # fmt: skip
+    return rows
+
+
 def laser_window_study(key, *, num_runs: int = 16, candidates=None,
                        symmetric: bool = False) -> list[dict]:  # fmt: skip
     """One row per `(k, match_lags)` candidate: `mean_error` (mm, over the separations),
@@ -84,12 +123,8 @@ def laser_window_study(key, *, num_runs: int = 16, candidates=None,
     if candidates is None:
         candidates = [(c, False) for c in BUDGET_CANDIDATES]
         candidates += [(c, True) for c in REFERENCE_CANDIDATES]
-    world, sensor = study_room(), LaserSensor(10.0)
-    robot = DifferentialDrive(**STUDY_ROBOT)
-    runs = jax.jit(jax.vmap(lambda kk: _laser_run(kk, world, loop_controls(), sensor, robot)))(
-        jr.split(key, num_runs)
-    )
-    profiles, odometry, cov, truth = runs
+    sensor = LaserSensor(10.0)
+    profiles, odometry, cov, truth = simulated_laser_runs(key, num_runs)
     params = laser_match_parameters()
     shape = plan_laser_lattice(np.asarray(cov[0]), bearing_step=np.pi / 180, params=params)
     rows = []
@@ -155,11 +190,21 @@ def main():
     ap.add_argument("--symmetric", action="store_true",
                     help="only compare forward and symmetric matches (k = 5: lags (1, 6) and "
                          "all), paired over the runs")  # fmt: skip
+    ap.add_argument("--local-map", action="store_true",
+                    help="choose the 'local_map' method's map size N instead (one match a "
+                         "scan; the same rule, k = N)")  # fmt: skip
+    ap.add_argument("--map-sizes", default=None, metavar="N1,N2,...",
+                    help=f"the --local-map candidates (default {LOCAL_MAP_CANDIDATES})")
     args = ap.parse_args()
     if args.symmetric:
         compare_symmetric(jr.PRNGKey(args.seed), args.runs)
         return
-    rows = laser_window_study(jr.PRNGKey(args.seed), num_runs=args.runs)
+    if args.local_map:
+        sizes = LOCAL_MAP_CANDIDATES if args.map_sizes is None else tuple(
+            int(v) for v in args.map_sizes.split(","))  # fmt: skip
+        rows = local_map_study(jr.PRNGKey(args.seed), num_runs=args.runs, candidates=sizes)
+    else:
+        rows = laser_window_study(jr.PRNGKey(args.seed), num_runs=args.runs)
     print(f"{args.runs} simulated laser runs; relation-style translation error (mm) at "
           f"{', '.join(str(s // 10) for s in SEPARATIONS)} s")  # fmt: skip
     choice = choose_laser_window(rows)

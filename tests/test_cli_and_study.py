@@ -176,14 +176,21 @@ def test_cli_reproduce_runs_each_reproduction_and_writes_an_index(tmp_path, monk
         "second-study": (fake("second-study", []), "second"),
     })  # fmt: skip
     monkeypatch.setattr(cli, "REPRODUCTIONS", {"first-study": ["--trials", "7"],
-                                               "second-study": []})  # fmt: skip
+                                               "second-study": [],
+                                               "first-again": ["--trials", "3"]})  # fmt: skip
+    # a reproduction that runs a sub-command with fixed arguments (as laser-local-map does)
+    again_command = {"first-again": ("first-study", ["--trials", "9"])}
+    monkeypatch.setattr(cli, "REPRODUCTION_COMMANDS", again_command)
     monkeypatch.setattr(cli, "_enable_compile_cache", lambda: None)
     assert cli.main(["reproduce", "--out", str(tmp_path), "--quick"]) == 0
     assert calls == [("first-study", 7, tmp_path / "first_study"),
-                     ("second-study", 500, tmp_path / "second_study")]  # fmt: skip
+                     ("second-study", 500, tmp_path / "second_study"),
+                     ("first-study", 3, tmp_path / "first_again")]  # fmt: skip
     index = (tmp_path / "INDEX.md").read_text()
     assert index.index("## first-study") < index.index("## second-study")
     assert f"`jaxego first-study --trials 7 --out {tmp_path / 'first_study'}`" in index
+    again = f"`jaxego first-study --trials 9 --trials 3 --out {tmp_path / 'first_again'}`"
+    assert "## first-again" in index and again in index
     assert "- `figs/a.png`\n- `table.md`" in index
     assert "0 files in `second_study/`" in index and "- (no files)" in index
     assert f"jaxego {jaxego.__version__}" in index

@@ -35,7 +35,7 @@ SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 
 @functools.cache
-def _jitted(method, k=3, match_lags=None, symmetric=False):
+def _jitted(method, k=3, match_lags=None, symmetric=False, map_scans=None):
     params = recommended_parameters(0.4) if method != "without_uncertainty" else (
         jaxego.MatchParameters(n_sigma=3.0)
     )
@@ -43,15 +43,18 @@ def _jitted(method, k=3, match_lags=None, symmetric=False):
         lambda profiles, odo, cov: jaxego.run_egomotion(
             profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
             params=params, method=method, lattice_shape=SHAPE, match_lags=match_lags,
-            symmetric_matches=symmetric,
+            symmetric_matches=symmetric, map_scans=map_scans,
         )
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("method", ["proposed", "without_uncertainty", "without_kalman"])
+@pytest.mark.parametrize("method", ["proposed", "without_uncertainty", "without_kalman",
+                                    "local_map"])  # fmt: skip
 def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method):
     run = _run()
-    sol = _jitted(method)(run.profiles, run.odometry, run.odometry_cov)
+    # a map of 4 scans: the 9-scan run also exercises the history once it is full
+    kw = dict(map_scans=4) if method == "local_map" else {}
+    sol = _jitted(method, **kw)(run.profiles, run.odometry, run.odometry_cov)
     err = np.array(sol.poses - run.true_relative)
     err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
     dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
@@ -67,10 +70,13 @@ def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method)
         # the final pose lies inside its estimated uncertainty (χ²(3) 99 % quantile)
         nees = err[-1] @ np.linalg.solve(np.asarray(sol.covariances[-1]), err[-1])
         assert nees < 11.34, nees
+    if method == "proposed":
         # the filter revises earlier ego-motions: the window entries differ from the
         # estimates made at their own time
         revised = np.asarray(sol.window_ego_motions[-1, 1])
         assert not np.allclose(revised, np.asarray(sol.ego_motions[-2]))
+    if method == "local_map":  # one match a scan, against the map
+        np.testing.assert_array_equal(np.asarray(sol.match_used).sum(1), [0] + [1] * 8)
 
 
 def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():

@@ -248,6 +248,19 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     with pytest.raises(ValueError, match="symmetric matches are only supported"):
         laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
                        method="without_kalman", symmetric=True)  # fmt: skip
+    # --method local_map --map-scans N: the local-map matcher (recorded); N only with it
+    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+        assert main(args + ["--refinement", "1,2", "--method", "local_map",
+                            "--map-scans", "4"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "local_map" and summary["map_scans"] == 4
+    assert np.all(np.isfinite(np.loadtxt(out / "trajectory.txt")))
+    for bad in (["--map-scans", "4"], ["--method", "local_map", "--map-scans", "0"]):
+        with pytest.raises(SystemExit, match="--map-scans"):
+            main(args + bad)
+    with pytest.raises(ValueError, match="map_scans is only supported"):
+        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
+                       map_scans=4)  # fmt: skip
 
 
 def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):

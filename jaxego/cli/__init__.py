@@ -2,7 +2,9 @@
 
 Each sub-command lives in its own module with `add_arguments(parser)` and `run(args)`;
 `REPRODUCTIONS` lists those that `jaxego reproduce` runs, in order, with the arguments of a
-quick reproduction run. New sub-commands register themselves in `COMMANDS`. `jaxego reproduce`
+quick reproduction run; `REPRODUCTION_COMMANDS` maps a reproduction that is a sub-command
+with fixed arguments (e.g. `laser-local-map`: `laser-odometry --method local_map`) to them.
+New sub-commands register themselves in `COMMANDS`. `jaxego reproduce`
 writes `INDEX.md` into its output folder: each reproduction's command, wall time and files.
 """
 
@@ -40,7 +42,12 @@ REPRODUCTIONS = {
     "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8",
                         "--calibration-trials", "6"],
     "laser-odometry": ["--scans", "600"],
+    "laser-local-map": ["--scans", "600"],
     "stereo-lab-study": ["--steps", "10", "--frames", "8"],
+}
+#: reproductions that run a sub-command with arguments: name -> (sub-command, arguments)
+REPRODUCTION_COMMANDS = {
+    "laser-local-map": ("laser-odometry", ["--method", "local_map"]),  # beyond the paper
 }
 
 
@@ -90,7 +97,8 @@ def write_reproduction_index(out: Path, runs: list[dict]) -> Path:
 
     Args:
         out: the `jaxego reproduce` output folder.
-        runs: in order, `{"name", "argv", "seconds", "folder"}` per reproduction.
+        runs: in order, `{"name", "argv", "seconds", "folder"}` per reproduction (and its
+            `"command"` when that is not the name).
 
     Returns:
         The path of the index.
@@ -113,7 +121,8 @@ def write_reproduction_index(out: Path, runs: list[dict]) -> Path:
         lines += [
             f"## {run['name']}",
             "",
-            f"`jaxego {shlex.join([run['name'], *run['argv']])}` — {run['seconds']:.1f} s wall, "
+            f"`jaxego {shlex.join([run.get('command', run['name']), *run['argv']])}` — "
+            f"{run['seconds']:.1f} s wall, "
             f"{len(files)} files in `{shown}/`:",
             "",
         ]
@@ -145,17 +154,19 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(f"unknown reproduction {name!r}; choose from {sorted(REPRODUCTIONS)}")
         runs = []
         for name in chosen:
-            module, _ = COMMANDS[name]
-            p = argparse.ArgumentParser(prog=f"jaxego {name}")
+            command, base_argv = REPRODUCTION_COMMANDS.get(name, (name, []))
+            module, _ = COMMANDS[command]
+            p = argparse.ArgumentParser(prog=f"jaxego {command}")
             module.add_arguments(p)
             folder = args.out / name.replace("-", "_")
-            sub_argv = (REPRODUCTIONS[name] if args.quick else []) + ["--out", str(folder)]
+            sub_argv = [*base_argv, *(REPRODUCTIONS[name] if args.quick else []),
+                        "--out", str(folder)]  # fmt: skip
             sub_args = p.parse_args(sub_argv)
             print(f"== {name}")
             start = time.perf_counter()
             module.run(sub_args)
-            runs.append(dict(name=name, argv=sub_argv, seconds=time.perf_counter() - start,
-                             folder=folder))  # fmt: skip
+            runs.append(dict(name=name, command=command, argv=sub_argv,
+                             seconds=time.perf_counter() - start, folder=folder))  # fmt: skip
             write_reproduction_index(args.out, runs)  # after each run: a partial run keeps one
         print(f"index: {args.out / 'INDEX.md'}")
         return 0

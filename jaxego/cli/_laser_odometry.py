@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-METHODS = ("proposed", "without_kalman", "without_uncertainty")
+METHODS = ("proposed", "local_map", "without_kalman", "without_uncertainty")
 
 
 def _numbers(text: str, kind, expected: str, count: int | None = None) -> tuple:
@@ -65,7 +65,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the window filter's update: 'off' (default: the paper's Gaussian "
                         "filter), 'auto' (a Student-t model fitted to a Gaussian pilot run "
                         "over the first 3000 scans) or a given Student-t NU,C")  # fmt: skip
-    p.add_argument("--method", choices=METHODS, default="proposed")
+    p.add_argument("--method", choices=METHODS, default="proposed",
+                   help="proposed (paper A's window filter, default), local_map (beyond the "
+                        "paper: one match a scan against the last --map-scans scans fused; "
+                        "the most accurate on Intel), or the paper's comparison methods")  # fmt: skip
+    p.add_argument("--map-scans", type=int, default=None, metavar="N",
+                   help="scans in the local_map method's map (default 21, chosen in "
+                        "simulation)")  # fmt: skip
     p.add_argument("--symmetric", action="store_true",
                    help="symmetric matches (each pair matched both ways, the midpoint; ~1.7x "
                         "the run time; proposed method)")  # fmt: skip
@@ -119,9 +125,13 @@ def run(args: argparse.Namespace) -> dict:
         raise SystemExit(f"jaxego laser-odometry: error: --lags: {e}") from None
     if args.symmetric and args.method != "proposed":
         raise SystemExit("jaxego laser-odometry: error: --symmetric needs --method proposed")
+    if args.map_scans is not None and (args.method != "local_map" or args.map_scans < 1):
+        raise SystemExit("jaxego laser-odometry: error: --map-scans needs --method local_map "
+                         "and N >= 1")  # fmt: skip
     res = laser_odometry(log, method=args.method, k=args.k, chunk_size=args.chunk, params=params,
                          keyframes=keyframes, match_lags=lags, robust=args.robust,
-                         symmetric=args.symmetric, progress=not args.no_progress)  # fmt: skip
+                         symmetric=args.symmetric, map_scans=args.map_scans,
+                         progress=not args.no_progress)  # fmt: skip
     per_scan = 1e3 * res.seconds / log.num_scans
     print(f"{args.method}: {res.seconds:.1f} s with compilation ({per_scan:.2f} ms/scan), "
           f"lattice {res.lattice_shape}")  # fmt: skip
@@ -148,6 +158,7 @@ def run(args: argparse.Namespace) -> dict:
                "seconds": res.seconds, "k": args.k,
                "innovation_consistency": consistency._asdict(),
                "match_lags": list(lags) if lags else None, "symmetric": args.symmetric,
+               "map_scans": args.map_scans,
                "robust": None if res.robust is None else res.robust._asdict(),
                "refinement": [params.refinement_passes, refine.theta_phases if refine else 0],
                "noise": {k: float(v) for k, v in vars(res.noise).items()}}  # fmt: skip

@@ -12,6 +12,10 @@ Three methods (static `method`):
   around dead reckoning; poses are accumulated (covariance: the odometry's, propagated).
 - `"without_kalman"` (ref. [8]): the response-weighted pose and covariance of the summed Diff
   against the last k profiles; accumulated with covariance propagation.
+- `"local_map"` (beyond the paper): one match a scan, against a local map — the last
+  `map_scans` profiles fused into one reference on scan t-1's grid at their estimated poses
+  (`scan_matching.fused_reference`) — with the odometry prior; accumulated with covariance
+  propagation (a sequential scan-to-map matcher).
 
 Beyond the paper, the proposed method can keep *keyframes* (`keyframes=(distance, angle)`): a
 scan enters the window and the history only once its estimated motion from the last keyframe
@@ -39,6 +43,7 @@ from ..geometry import se2_between, se2_compose
 from ..scan_matching import (
     LatticeShape,
     MatchParameters,
+    fused_reference,
     match_without_kalman_filter,
     match_without_uncertainty,
     plan_lattice,
@@ -54,9 +59,11 @@ from ._window_filter import (
     window_step,
 )
 
-METHODS = ("proposed", "without_uncertainty", "without_kalman")
+METHODS = ("proposed", "without_uncertainty", "without_kalman", "local_map")
 #: number of previous profiles of paper A's ref. [7]
 WITHOUT_UNCERTAINTY_SCANS = 5
+#: default number of scans in the `"local_map"` method's map (README: chosen in simulation)
+LOCAL_MAP_SCANS = 21
 
 
 class EgoMotionSolution(eqx.Module):
@@ -126,14 +133,15 @@ def _compose_cov(a, ca, b, cb):
     return se2_compose(a, b), 0.5 * (c + c.T)
 
 
-def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=None):
+def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=None,
+                  map_scans: int = LOCAL_MAP_SCANS):
     """The scan carry before scan 1: an empty window (or zero poses) and a history holding
     scan 0 (private tuple; see `egomotion_steps`); with `keyframes`, also the odometry since
     the last keyframe (zero), the previous scan's global pose (the identity) and whether it
     was a keyframe (scan 0 is).
     """
     dtype = first_values.dtype
-    depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS)
+    depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS, map_scans if method == "local_map" else 1)
     m = first_values.shape[0]
     hist = (jnp.ones((depth, m), dtype).at[0].set(first_values),
             jnp.zeros((depth, m), bool).at[0].set(first_valid),
@@ -149,7 +157,8 @@ def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=N
 def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
                     observation_model="se2", fuse_odometry=False,
                     match_correlation=0.0, keyframes=None, match_lags=None,
-                    robust_dof=None, robust_scale=1.0, symmetric=False):  # fmt: skip
+                    robust_dof=None, robust_scale=1.0, symmetric=False,
+                    map_scans=LOCAL_MAP_SCANS):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
     """
@@ -263,6 +272,32 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 y = (ego, *y[1:8], is_key, nis, dof, obs_nis, obs_w)
                 return (state, hist, u_acc, uc_acc, y[3], is_key), y
 
+    elif method == "local_map":
+
+        def body(carry, x):
+            gposes, gcov, hist = carry  # global poses of scans t-1, t-2, ... (depth,)
+            cur_v, cur_ok, u, uc = x
+            cur = RangeProfile(cur_v, cur_ok, *grid)
+            hv, hok, hex_ = hist
+            n = map_scans
+            # the pose of scan t-1 in the frame of each scan of the map
+            rel = se2_between(gposes[:n], gposes[0][None])
+            ref = fused_reference(RangeProfile(hv[:n], hok[:n], *grid), rel, sensor=sensor,
+                                  params=params, history_mask=hex_[:n])  # fmt: skip
+            res = scan_match(cur, ref, u, uc, **match_kw)
+            ok = res.result == RESULTS.successful
+            ego = jnp.where(ok, res.mean, u)
+            ego_cov = jnp.where(ok, res.covariance, uc)
+            g, gc = _compose_cov(gposes[0], gcov, ego, ego_cov)
+            gposes = jnp.concatenate([g[None], gposes[:-1]])
+            codes = jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
+            codes = codes.at[0].set(res.result._value)
+            used = jnp.zeros((k + 1,), bool).at[0].set(ok)
+            y = (ego, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
+                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+                 jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
+            return (gposes, gc, push(hist, cur_v, cur_ok)), y
+
     else:
         num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
         fn = match_without_uncertainty if method == "without_uncertainty" else (
@@ -364,6 +399,7 @@ def run_egomotion(
     robust_dof: ScalarLike | None = None,
     robust_scale: ScalarLike = 1.0,
     symmetric_matches: bool = False,
+    map_scans: int | None = None,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -377,7 +413,9 @@ def run_egomotion(
         sensor: the range-profile sensor model.
         k: static window size (paper: 5).
         params: matcher parameters (see `MatchParameters`).
-        method: static, `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
+        method: static, `"proposed"`, `"without_uncertainty"`, `"without_kalman"` or
+            `"local_map"` (beyond the paper: one match a scan against the last `map_scans`
+            profiles fused into a local map, see the module docs).
         lattice_shape: static lattice; default `plan_egomotion_lattice(odometry_cov)`
             (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
         observation_model: `"se2"` or `"linear"` (proposed method).
@@ -410,6 +448,8 @@ def run_egomotion(
         symmetric_matches: static (proposed method): each match is
             `scan_matching.symmetric_scan_match` — both scans in turn as the current one,
             the midpoint of the two estimates — at twice the matching cost (beyond the paper).
+        map_scans: static, the `"local_map"` method's number of scans in the map (the
+            newest previous scan and `map_scans − 1` older ones; default `LOCAL_MAP_SCANS`).
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -451,6 +491,11 @@ def run_egomotion(
         raise ValueError(f"symmetric_matches must be a bool, got {symmetric_matches!r}")
     if symmetric_matches and method != "proposed":
         raise ValueError("symmetric_matches are only supported for method='proposed'")
+    if map_scans is not None and method != "local_map":
+        raise ValueError("map_scans is only supported for method='local_map'")
+    map_scans = LOCAL_MAP_SCANS if map_scans is None else map_scans
+    if not isinstance(map_scans, int) or isinstance(map_scans, bool) or map_scans < 1:
+        raise ValueError(f"map_scans must be a positive int, got {map_scans!r}")
     if timestamps is not None:
         ts = np.asarray(timestamps, np.float64)
         if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
@@ -498,9 +543,10 @@ def run_egomotion(
                   fuse_odometry=fuse_odometry,
                   match_correlation=match_correlation, keyframes=keyframes,
                   match_lags=match_lags, robust_dof=robust_dof,
-                  robust_scale=robust_scale, symmetric=symmetric_matches)  # fmt: skip
+                  robust_scale=robust_scale, symmetric=symmetric_matches,
+                  map_scans=map_scans)  # fmt: skip
     carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
-                           keyframes=keyframes)  # fmt: skip
+                           keyframes=keyframes, map_scans=map_scans)  # fmt: skip
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
     if chunk_size is None:  # compiled once (an eager scan would re-trace on every call)
         _, ys = _steps_jit(carry0, xs, config)

@@ -352,6 +352,7 @@ def laser_odometry(
     match_lags: tuple[int, ...] | str | None = "ends",
     robust: str | StudentTFit | tuple | None = None,
     symmetric: bool = False,
+    map_scans: int | None = None,
     chunk_size: int = 1024,
     progress: bool = False,
 ) -> LaserOdometryResult:
@@ -359,7 +360,9 @@ def laser_odometry(
 
     Args:
         log: from `jaxego.io.read_carmen`.
-        method: `"proposed"`, `"without_uncertainty"` or `"without_kalman"`.
+        method: `"proposed"`, `"local_map"` (beyond the paper: one match a scan against a
+            local map of the last `map_scans` scans, see `run_egomotion`),
+            `"without_uncertainty"` or `"without_kalman"`.
         k: window size (default 5, the paper's).
         sensor: default `LaserSensor(10 mm)`.
         params: default `laser_match_parameters()`.
@@ -376,6 +379,8 @@ def laser_odometry(
             Intel log it did not lower the relation errors (README, session 15).
         symmetric: symmetric matches (proposed method; `scan_matching.symmetric_scan_match`:
             each pair matched both ways, the midpoint), twice the matching cost.
+        map_scans: scans in the `"local_map"` method's map (default
+            `filtering.LOCAL_MAP_SCANS`).
         chunk_size: scans per compiled chunk.
         progress: tqdm bar.
     """
@@ -383,6 +388,8 @@ def laser_odometry(
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
     if symmetric and method != "proposed":  # before the noise calibration's matches
         raise ValueError("symmetric matches are only supported for method='proposed'")
+    if map_scans is not None and method != "local_map":
+        raise ValueError("map_scans is only supported for method='local_map'")
     start = time.perf_counter()
     match_lags = laser_match_lags(match_lags, k, method)
     robust = _robust_setting(robust)
@@ -411,7 +418,8 @@ def laser_odometry(
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
                         keyframes=None if keyframes is None else (keyframes[0] * MM, keyframes[1]),
                         match_lags=match_lags, progress=progress,
-                        symmetric_matches=symmetric, **robust_kw)  # fmt: skip
+                        symmetric_matches=symmetric, map_scans=map_scans,
+                        **robust_kw)  # fmt: skip
     poses_m = np.asarray(sol.poses, np.float64) * np.array([1 / MM, 1 / MM, 1.0])
     origin = jnp.asarray(log.laser_poses[0])
     poses = np.asarray(se2_compose(origin[None], jnp.asarray(poses_m)), np.float64)

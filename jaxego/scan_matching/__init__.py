@@ -11,6 +11,7 @@ from ._lattice import (
     lattice_positions as lattice_positions,
     plan_lattice as plan_lattice,
 )
+from ._local_map import LOCAL_MAP_GATE as LOCAL_MAP_GATE, fused_reference as fused_reference
 from ._match import MatchResult as MatchResult, scan_match as scan_match
 from ._parameters import MatchParameters as MatchParameters
 from ._predicted_view import PredictedView as PredictedView, predicted_view as predicted_view
