@@ -36,6 +36,27 @@ budget), paired against forward matches: k = 5, lags (1, 6) 11.30 → 8.95 mm (�
 2.10 / 3.07 / 7.08 / 9.88). On the Intel relations they did not help (README).
 
 The rule chooses k = 5 with lags (1, 6) — the paper's window — which the laser pipeline uses.
+`--local-map` (session 19): the same runs, the same rule, for the map size N of the
+`"local_map"` method (`run_egomotion(method="local_map", map_scans=N)`, one match a scan
+against the last N scans fused; beyond the paper). Measured (float32, 16 runs, mm):
+
+| N | mean error | 1 / 5 / 15 / 30 s | minus the best, paired |
+|---|---|---|---|
+| 1 | 37.92 | 5.30 / 16.53 / 46.58 / 83.29 | +27.11 ± 2.84 |
+| 6 | 22.37 | 2.93 / 8.19 / 27.40 / 50.97 | +11.56 ± 1.45 |
+| 11 | 16.19 | 2.71 / 6.19 / 20.28 / 35.59 | +5.38 ± 1.13 |
+| 16 | 12.88 | 2.69 / 5.44 / 16.74 / 26.65 | +2.07 ± 0.68 |
+| 21 | 11.97 | 2.68 / 5.08 / 15.02 / 25.10 | +1.16 ± 0.54 |
+| **26** | 10.81 | 2.71 / 4.79 / 13.62 / 22.13 | best |
+| 31 | 11.89 | 2.71 / 4.59 / 14.10 / 26.15 | +1.08 ± 1.01 |
+| 41 | 12.66 | 2.75 / 4.45 / 14.20 / 29.25 | +1.85 ± 1.06 |
+| 61 | 13.97 | 2.80 / 4.36 / 14.63 / 34.08 | +3.16 ± 0.98 |
+| 81 | 12.98 | 2.80 / 4.25 / 13.35 / 31.50 | +2.17 ± 0.99 |
+
+The rule chooses N = 26, the pipeline's `LOCAL_MAP_SCANS`. A first run over the coarser
+grid (1, 6, 11, 21, 41, 81; the same figures) chose N = 21; that grid had been formed while
+looking at Intel runs of those sizes, so the finer one decides (README, session 19).
+
 History, for honesty: k = 5 with lags (1, 6) was run on the Intel log first (0.295 m; chosen
 as the paper's window at the budget's two matches); this study was written next, first with
 "the smallest mean" as its rule, which picked k = 8; k = 8 then gave 0.339 m on Intel. The
@@ -59,7 +80,7 @@ from jaxego.sensors import LaserSensor, RangeProfile
 from jaxego.sim import DifferentialDrive
 
 #: map sizes of the `"local_map"` method (`--local-map`), one match a scan each
-LOCAL_MAP_CANDIDATES = (1, 6, 11, 21, 41, 81)
+LOCAL_MAP_CANDIDATES = (1, 6, 11, 16, 21, 26, 31, 41, 61, 81)
 
 #: (k, match_lags) at two matches a scan; `None` lags: all k + 1 matches
 BUDGET_CANDIDATES = ((1, None), (3, (1, 4)), (5, (1, 6)), (8, (1, 9)), (10, (1, 11)))

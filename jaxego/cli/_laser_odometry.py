@@ -70,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "paper: one match a scan against the last --map-scans scans fused; "
                         "the most accurate on Intel), or the paper's comparison methods")  # fmt: skip
     p.add_argument("--map-scans", type=int, default=None, metavar="N",
-                   help="scans in the local_map method's map (default 21, chosen in "
+                   help="scans in the local_map method's map (default 26, chosen in "
                         "simulation)")  # fmt: skip
     p.add_argument("--symmetric", action="store_true",
                    help="symmetric matches (each pair matched both ways, the midpoint; ~1.7x "

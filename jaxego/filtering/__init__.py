@@ -1,6 +1,7 @@
 """Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
 
 from ._egomotion import (
+    LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
     METHODS as METHODS,
     EgoMotionSolution as EgoMotionSolution,
     plan_egomotion_lattice as plan_egomotion_lattice,

@@ -62,8 +62,9 @@ from ._window_filter import (
 METHODS = ("proposed", "without_uncertainty", "without_kalman", "local_map")
 #: number of previous profiles of paper A's ref. [7]
 WITHOUT_UNCERTAINTY_SCANS = 5
-#: default number of scans in the `"local_map"` method's map (README: chosen in simulation)
-LOCAL_MAP_SCANS = 21
+#: default number of scans in the `"local_map"` method's map: chosen in simulation by the
+#: one-standard-error rule (`benchmarks/study_laser_window.py --local-map`; README)
+LOCAL_MAP_SCANS = 26
 
 
 class EgoMotionSolution(eqx.Module):
