@@ -228,6 +228,29 @@ def test_gradient_of_trajectory_loss_through_matcher_and_filter():
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
 
 
+def test_gradient_through_the_local_map_run():
+    """d loss / d (κ, χ² level, σ_D) through `method="local_map"` — the fused map's views,
+    its gate and the matches — against finite differences."""
+    run = _run(seed=3, T=5, bump=False)
+
+    def loss(theta):
+        params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
+                                        n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+        sensor = jaxego.OmniStereoSensor(150.0, 300.0, theta[2])
+        sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, sensor=sensor,
+                                   params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5),
+                                   method="local_map", map_scans=3)  # fmt: skip
+        e = sol.poses[1:] - run.true_relative[1:]
+        return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
+
+    theta = jnp.asarray([0.4, 0.99, 1.0])
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(value_and_grad(theta)[1])
+    fd = finite_difference_grad(lambda x: value_and_grad(x)[0], theta, eps=1e-6)
+    assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0)
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
 @pytest.mark.usefixtures("raising_errors")
 def test_bad_input():
     run = _run()
