@@ -1,6 +1,7 @@
 r"""Choosing the laser pipeline's window in simulation (no real-data relations).
 
-Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0] [--symmetric | --local-map]
+Usage: python benchmarks/study_laser_window.py [--runs 16] [--seed 0]
+    [--symmetric | --local-map [--map-sizes N1,...] | --covariance]
 
 Cost is per match: the paper's window of k scans makes k + 1 matches a scan, so k = 5 costs
 ~2.6× k = 1 on the Intel log. `run_egomotion(match_lags=...)` keeps a window of k scans but
@@ -52,6 +53,11 @@ against the last N scans fused; beyond the paper). Measured (float32, 16 runs, m
 | 41 | 12.66 | 2.75 / 4.45 / 14.20 / 29.25 | +1.85 ± 1.06 |
 | 61 | 13.97 | 2.80 / 4.36 / 14.63 / 34.08 | +3.16 ± 0.98 |
 | 81 | 12.98 | 2.80 / 4.25 / 13.35 / 31.50 | +2.17 ± 0.99 |
+
+`--covariance`: the global poses' NEES against the truth (ideal 3), mean / median over the
+16 runs, at scans 50 / 100 / 200 / 328: default window 0.67 / 0.49, 0.93 / 0.86, 0.84 / 0.73,
+0.50 / 0.43; local map 0.48 / 0.25, 0.44 / 0.36, 0.34 / 0.28, 0.64 / 0.60 — both
+conservative, the local map more so (its errors do not accumulate like independent steps).
 
 The rule chooses N = 26, the pipeline's `LOCAL_MAP_SCANS`. A first run over the coarser
 grid (1, 6, 11, 21, 41, 81; the same figures) chose N = 21; that grid had been formed while
@@ -106,6 +112,38 @@ def simulated_laser_runs(key, num_runs):
     return jax.jit(jax.vmap(lambda kk: _laser_run(kk, world, loop_controls(), sensor, robot)))(
         jr.split(key, num_runs)
     )
+
+
+def covariance_consistency(key, *, num_runs: int = 16, scans=(50, 100, 200, -1)) -> None:
+    """Print the mean and median NEES (ideal 3) of the global poses at `scans` against the
+    truth, over the simulated runs, for the default window and the local map."""
+    profiles, odometry, cov, truth = simulated_laser_runs(key, num_runs)
+    sensor, params = LaserSensor(10.0), laser_match_parameters()
+    shape = plan_laser_lattice(np.asarray(cov[0]), bearing_step=np.pi / 180, params=params)
+    rel_truth = np.asarray(se2_between(truth[:, :1], truth))
+    for name, kw in [("default window (k = 5, lags (1, 6))", dict(k=5, match_lags=(1, 6))),
+                     ("local map", dict(method="local_map"))]:
+
+        @jax.jit
+        def estimate(values, valid, odo, c, kw=kw):
+            def one(values, valid, odo, c):
+                prof = RangeProfile(values, valid, -np.pi / 2, np.pi / 180)
+                sol = run_egomotion(prof, odo, c, sensor=sensor, params=params,
+                                    lattice_shape=shape, **kw)  # fmt: skip
+                return sol.poses, sol.covariances
+
+            return jax.vmap(one)(values, valid, odo, c)
+
+        poses, covs = (np.asarray(a) for a in estimate(profiles.values, profiles.valid,
+                                                        odometry, cov))  # fmt: skip
+        cells = []
+        for i in scans:
+            e = poses[:, i] - rel_truth[:, i]
+            e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            nees = np.einsum("ri,rij,rj->r", e, np.linalg.inv(covs[:, i]), e)
+            cells.append(f"scan {i % poses.shape[1]}: {nees.mean():.2f} / {np.median(nees):.2f} "
+                         f"({np.hypot(e[:, 0], e[:, 1]).mean():.1f} mm)")  # fmt: skip
+        print(f"{name}: global-pose NEES mean / median (mean position error): " + "; ".join(cells))
 
 
 def local_map_study(key, *, num_runs: int = 16, candidates=LOCAL_MAP_CANDIDATES) -> list[dict]:
@@ -216,7 +254,12 @@ def main():
                          "scan; the same rule, k = N)")  # fmt: skip
     ap.add_argument("--map-sizes", default=None, metavar="N1,N2,...",
                     help=f"the --local-map candidates (default {LOCAL_MAP_CANDIDATES})")
+    ap.add_argument("--covariance", action="store_true",
+                    help="the NEES of the global poses (default window and local map)")
     args = ap.parse_args()
+    if args.covariance:
+        covariance_consistency(jr.PRNGKey(args.seed), num_runs=args.runs)
+        return
     if args.symmetric:
         compare_symmetric(jr.PRNGKey(args.seed), args.runs)
         return
