@@ -75,7 +75,7 @@ def numpy_fused_reference(values, valid, rel, gate, mask=None):
         cand = [(v[b], var[b]) for v, var, ok in views if ok[b]]
         if valid[0, b]:
             anchor = values[0, b]
-        elif cand:
+        elif cand:  # the nearest obstacle (for the laser: the smallest measurement)
             anchor = min(c[0] for c in cand)
         else:
             continue
@@ -157,6 +157,20 @@ def test_fused_reference_averages_the_noise_of_scans_from_one_pose():
     assert ok.sum() > 40
     assert 0.7 * SIGMA < single < 1.3 * SIGMA, single
     assert 0.7 * SIGMA / 3 < rms < 1.3 * SIGMA / 3, rms
+
+
+def test_fused_reference_fills_a_hole_from_the_nearest_obstacle_for_a_disparity_sensor():
+    """Omnidirectional stereo (D = bf/r): where the newest scan has no reading and two older
+    views disagree, the nearer obstacle (the larger disparity) anchors the fill and the
+    farther one is gated out."""
+    m, b = 36, 7
+    omni = jaxego.OmniStereoSensor(150.0, 300.0, 1.0)
+    values = jnp.full((3, m), 15.0).at[1, b].set(20.0).at[2, b].set(10.0)
+    valid = jnp.ones((3, m), bool).at[0, b].set(False)
+    fused = fused_reference(jaxego.RangeProfile(values, valid), jnp.zeros((3, 3)), sensor=omni)
+    assert bool(fused.valid[b])
+    np.testing.assert_allclose(float(fused.values[b]), 20.0, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(fused.values)[np.arange(m) != b], 15.0, rtol=1e-12)
 
 
 def test_fused_reference_gradient_in_the_poses_is_finite_and_matches_differences():

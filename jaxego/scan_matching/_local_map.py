@@ -13,7 +13,8 @@ expressed in the frame of each $h_j$:
    (`predicted_view`: occlusion, surface interpolation, first-order variance $v_j$), on
    $h_0$'s bearing grid.
 2. **Anchor.** At each bearing the anchor is $h_0$'s own reading $D_0$ where it has one;
-   where it has none, the nearest valid view (occlusion: the nearest obstacle wins).
+   where it has none, the valid view of the nearest obstacle (occlusion: the nearest wins;
+   compared by range, so that a disparity sensor's largest measurement wins).
 3. **Gate.** A view takes part where $(V_j - a)^2 \le g\,(\sigma_D^2 + v_j)$ — it agrees
    with the anchor $a$ (default $g = 9$, three standard deviations). A view from another
    position that sees another surface (a moved door, a passer-by, an occlusion edge) is
@@ -94,8 +95,11 @@ def fused_reference(
     ok = ok & jnp.any(older, axis=1, keepdims=True)
     dtype = values.dtype
     s2 = jnp.asarray(sensor.measurement_variance(d0), dtype)
+    # the nearest view by range (the measurement may fall with range, as a disparity does)
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
-    nearest_view = jnp.min(jnp.where(ok, v, big), axis=0)
+    view_range = jnp.where(ok, sensor.measurement_to_range(jnp.where(ok, v, 1.0)), big)
+    nearest = jnp.argmin(view_range, axis=0)
+    nearest_view = jnp.take_along_axis(v, nearest[None], axis=0)[0]
     fused_ok = ok0 | jnp.any(ok, axis=0)
     anchor = jnp.where(ok0, d0, jnp.where(fused_ok, nearest_view, 1.0))
     var = jnp.where(ok, var, 1.0)
