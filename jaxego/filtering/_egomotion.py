@@ -466,7 +466,8 @@ def run_egomotion(
             k + 1 (or given with a baseline method), a chunk_size that is not a positive int,
             a match_correlation
             outside [0, 1), keyframe thresholds that are not two non-negative numbers (or
-            keyframes with a baseline method).
+            keyframes with a baseline method), a map_scans that is not a positive int (or
+            given with another method than `"local_map"`).
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
             symmetric PSD (value checks, `eqx.error_if`).
     """

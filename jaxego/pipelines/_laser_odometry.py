@@ -33,6 +33,11 @@ sensor model ($D = r$), the log's wheel odometry becomes the matcher's prior, an
   (`calibrate_robust_update`); the run then down-weights the matches in the tail. The t
   model describes the innovations far better than the Gaussian, but on the Intel log the
   reweighted estimate is no more accurate (README), so the paper's filter stays the default.
+- *Local map* (beyond the paper; session 19; `method="local_map"`) — one match a scan
+  against the last `map_scans` scans fused into one reference (`scan_matching.
+  fused_reference`); N = 26 by the window study's one-standard-error rule in simulation
+  (`study_laser_window.py --local-map`). On the Intel log it is the most accurate setting
+  here and the fastest (README).
 """
 
 import dataclasses
