@@ -205,21 +205,22 @@ def test_vmap_over_runs_equals_loop():
                                    rtol=1e-8, atol=1e-9)  # fmt: skip
 
 
-def test_gradient_of_trajectory_loss_through_matcher_and_filter():
-    # d loss / d (κ, χ² level, the filter's match correlation ρ) against finite differences
+def _check_trajectory_gradient(theta, sensor_of, **run_kw):
+    """d loss / d θ = (κ, χ² level, a third parameter) of a trajectory loss through the whole
+    run — matcher, local map or filter — against central differences. `sensor_of(θ)` builds
+    the sensor; entries of `run_kw` that are callables are evaluated at θ."""
     run = _run(seed=3, T=5, bump=False)
-    sensor = jaxego.sensors.paper_a_omnistereo()
 
     def loss(theta):
         params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
                                         n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
-        sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, sensor=sensor,
-                                   k=2, params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5),
-                                   match_correlation=theta[2])  # fmt: skip
+        kw = {n: (v(theta) if callable(v) else v) for n, v in run_kw.items()}
+        sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
+                                   sensor=sensor_of(theta), params=params,
+                                   lattice_shape=jaxego.LatticeShape(5, 5, 5), **kw)  # fmt: skip
         e = sol.poses[1:] - run.true_relative[1:]
         return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
 
-    theta = jnp.asarray([0.4, 0.99, 0.2])
     # one compiled function for the gradient and the finite differences (compile-bound test)
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     g = np.asarray(value_and_grad(theta)[1])
@@ -228,27 +229,19 @@ def test_gradient_of_trajectory_loss_through_matcher_and_filter():
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
 
 
+def test_gradient_of_trajectory_loss_through_matcher_and_filter():
+    # d loss / d (κ, χ² level, the filter's match correlation ρ) against finite differences
+    _check_trajectory_gradient(jnp.asarray([0.4, 0.99, 0.2]),
+                               lambda theta: jaxego.sensors.paper_a_omnistereo(), k=2,
+                               match_correlation=lambda theta: theta[2])  # fmt: skip
+
+
 def test_gradient_through_the_local_map_run():
     """d loss / d (κ, χ² level, σ_D) through `method="local_map"` — the fused map's views,
     its gate and the matches — against finite differences."""
-    run = _run(seed=3, T=5, bump=False)
-
-    def loss(theta):
-        params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
-                                        n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
-        sensor = jaxego.OmniStereoSensor(150.0, 300.0, theta[2])
-        sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, sensor=sensor,
-                                   params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5),
-                                   method="local_map", map_scans=3)  # fmt: skip
-        e = sol.poses[1:] - run.true_relative[1:]
-        return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
-
-    theta = jnp.asarray([0.4, 0.99, 1.0])
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
-    g = np.asarray(value_and_grad(theta)[1])
-    fd = finite_difference_grad(lambda x: value_and_grad(x)[0], theta, eps=1e-6)
-    assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0)
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    _check_trajectory_gradient(jnp.asarray([0.4, 0.99, 1.0]),
+                               lambda theta: jaxego.OmniStereoSensor(150.0, 300.0, theta[2]),
+                               method="local_map", map_scans=3)  # fmt: skip
 
 
 @pytest.mark.usefixtures("raising_errors")
