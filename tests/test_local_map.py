@@ -201,8 +201,13 @@ def test_fused_reference_gradient_in_the_poses_is_finite_and_matches_differences
 
 def test_fused_reference_and_local_map_refuse_bad_input():
     history, poses = _history()
-    with raises_bad_input(r"poses must have shape \(4, 3\)"):
+    with raises_bad_input(r"poses must be floating with shape \(4, 3\)"):
         fused_reference(history, _rel(poses)[:3], sensor=laser_sensor())
+    with raises_bad_input(r"poses must be floating"):
+        fused_reference(history, np.zeros((4, 3), int), sensor=laser_sensor())
+    for mask in (np.ones(3, bool), np.ones(4)):
+        with raises_bad_input(r"history_mask must be bool with shape \(4,\)"):
+            fused_reference(history, _rel(poses), sensor=laser_sensor(), history_mask=mask)
     with raises_bad_input("stacked RangeProfile"):
         fused_reference(jaxego.RangeProfile(history.values[0], history.valid[0], LASER_MIN,
                                             LASER_STEP), _rel(poses)[:1], sensor=laser_sensor())  # fmt: skip
@@ -239,6 +244,6 @@ def test_local_map_first_match_is_a_plain_scan_match():
     assert np.asarray(sol.match_used)[1:, 0].all()
     err = np.asarray(sol.ego_motions[1:] - truth)
     # the prior is 36 mm and 0.02 rad off; the paper's response-weighted mean on 3° bins
-    # keeps part of that, every match removes most of the rest
+    # (no refinement) keeps part of that, but every estimate is closer to the truth
     assert np.all(np.hypot(err[:, 0], err[:, 1]) < 0.8 * math.hypot(30.0, 20.0)), err
     assert np.all(np.abs(err[:, 2]) < 0.6 * 0.02), err

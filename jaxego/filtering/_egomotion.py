@@ -173,6 +173,18 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 jnp.concatenate([cur_ok[None], hok[:-1]]),
                 jnp.concatenate([jnp.ones((1,), bool), hex_[:-1]]))  # fmt: skip
 
+    def accumulate(carry, x, ego, res, ok, codes, used):
+        """The sequential methods' step: compose the ego-motion (its covariance, or the
+        odometry's where the match failed) onto the previous pose; no window."""
+        gposes, gcov, hist = carry
+        cur_v, cur_ok, _, uc = x
+        ego_cov = jnp.where(ok, res.covariance, uc)
+        g, gc = _compose_cov(gposes[0], gcov, ego, ego_cov)
+        y = (ego, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
+             jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+             jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
+        return (jnp.concatenate([g[None], gposes[:-1]]), gc, push(hist, cur_v, cur_ok)), y
+
     if method == "proposed":
 
         def priors(state, u, uc):
@@ -287,17 +299,10 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                                   params=params, history_mask=hex_[:n])  # fmt: skip
             res = scan_match(cur, ref, u, uc, **match_kw)
             ok = res.result == RESULTS.successful
-            ego = jnp.where(ok, res.mean, u)
-            ego_cov = jnp.where(ok, res.covariance, uc)
-            g, gc = _compose_cov(gposes[0], gcov, ego, ego_cov)
-            gposes = jnp.concatenate([g[None], gposes[:-1]])
             codes = jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
-            codes = codes.at[0].set(res.result._value)
             used = jnp.zeros((k + 1,), bool).at[0].set(ok)
-            y = (ego, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
-                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
-                 jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
-            return (gposes, gc, push(hist, cur_v, cur_ok)), y
+            return accumulate(carry, x, jnp.where(ok, res.mean, u), res, ok,
+                              codes.at[0].set(res.result._value), used)  # fmt: skip
 
     else:
         num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
@@ -314,17 +319,11 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             rel = se2_between(gposes[0][None], gposes[:num_prev])
             res = fn(cur, prev, rel, u, uc, previous_mask=hex_[:num_prev], **match_kw)
             ok = res.result == RESULTS.successful
-            ego_cov = jnp.where(ok, res.covariance, uc)
-            g, gc = _compose_cov(gposes[0], gcov, res.mean, ego_cov)
-            gposes = jnp.concatenate([g[None], gposes[:-1]])
             codes = jnp.zeros((k + 1,), jnp.int32).at[0].set(res.result._value)
             used = jnp.zeros((k + 1,), bool).at[: min(num_prev, k + 1)].set(
                 hex_[: min(num_prev, k + 1)] & ok
             )
-            y = (res.mean, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
-                 jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
-                 jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
-            return (gposes, gc, push(hist, cur_v, cur_ok)), y
+            return accumulate(carry, x, res.mean, res, ok, codes, used)
 
     return jax.lax.scan(body, carry, xs)
 

@@ -76,8 +76,15 @@ def fused_reference(
     if values.ndim != 2:
         raise ValueError(f"history must be a stacked RangeProfile (N, M), got {values.shape}")
     n = values.shape[0]
-    if poses.shape != (n, 3):
-        raise ValueError(f"poses must have shape ({n}, 3), got {poses.shape}")
+    poses = jnp.asarray(poses)
+    if poses.shape != (n, 3) or not jnp.issubdtype(poses.dtype, jnp.floating):
+        raise ValueError(f"poses must be floating with shape ({n}, 3), got {poses.dtype} "
+                         f"{poses.shape}")  # fmt: skip
+    if history_mask is not None:
+        history_mask = jnp.asarray(history_mask)
+        if history_mask.shape != (n,) or history_mask.dtype != jnp.bool_:
+            raise ValueError(f"history_mask must be bool with shape ({n},), got "
+                             f"{history_mask.dtype} {history_mask.shape}")  # fmt: skip
     d0, ok0 = values[0], valid[0]
     if n == 1:
         return RangeProfile(d0, ok0, history.bearing_min, history.bearing_step)
@@ -91,8 +98,7 @@ def fused_reference(
                             gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
         return pv.values, pv.variance, pv.valid
 
-    v, var, ok = jax.vmap(view)(values[1:], older, poses[1:])
-    ok = ok & jnp.any(older, axis=1, keepdims=True)
+    v, var, ok = jax.vmap(view)(values[1:], older, poses[1:])  # a masked scan has no view
     dtype = values.dtype
     s2 = jnp.asarray(sensor.measurement_variance(d0), dtype)
     # the nearest view by range (the measurement may fall with range, as a disparity does)
