@@ -48,3 +48,10 @@ from ._stereo_lab import (
     lab_table_markdown as lab_table_markdown,
     lab_table_rows as lab_table_rows,
 )
+from ._tuning import (
+    TUNABLE_FIELDS as TUNABLE_FIELDS,
+    MatcherTuning as MatcherTuning,
+    gaussian_nll as gaussian_nll,
+    matcher_nll as matcher_nll,
+    tune_matcher as tune_matcher,
+)

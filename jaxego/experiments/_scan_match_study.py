@@ -30,6 +30,7 @@ from .._custom_types import PRNGKeys
 from .._numerics import wrap_angle
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
 from ..sim import ScanScene, simulate_scan_pair
+from ._tuning import gaussian_nll
 
 #: χ²(3) 95 % quantile (coverage of the 3D error ellipsoid)
 CHI2_3_95 = 7.814727903251178
@@ -93,12 +94,12 @@ def match_nll(
     r"""Mean negative log-likelihood of the true motions under the matcher's Gaussians,
     $\frac1N\sum \tfrac12 e^T\Sigma_p^{-1}e + \tfrac12\log\det\Sigma_p$ (differentiable
     in every traced field of `params` and `scene.sensor`: the loss for tuning κ, the χ²
-    level or σ_D by gradient descent). Flagged trials are left out."""
+    level or σ_D by gradient descent; `tune_matcher` minimises the same loss on given
+    pairs). Flagged trials are left out."""
 
     def one(key):
         r, e = _match_pair(key, scene, shape, params)
-        nll = 0.5 * e @ _solve3(r.covariance, e) + 0.5 * jnp.linalg.slogdet(r.covariance)[1]
-        return nll, r.result._value == 0
+        return gaussian_nll(r.covariance, e), r.result._value == 0
 
     nll, ok = jax.vmap(one)(keys)
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(jnp.sum(ok), 1)

@@ -1,0 +1,265 @@
+r"""Tuning the scan matcher's parameters by gradient-based minimisation of a real loss.
+
+The loss is the negative log-likelihood of the true motions under the matcher's own Gaussian
+(mean and covariance), over scan pairs whose relative pose is known — simulated pairs, or a
+user's pairs with ground truth:
+
+$$\mathcal L = \frac1N \sum_i \tfrac12 e_i^T \Sigma_{p,i}^{-1} e_i + \tfrac12 \log\det\Sigma_{p,i},
+\qquad e_i = p_i - x_i \ (\theta \text{ wrapped}).$$
+
+It rewards accurate matches *and* covariances that describe their errors: too confident a
+response is punished by the first term, too timid by the second. Every traced parameter of
+the matcher enters it differentiably (κ, the χ² level, the clip softness, the lattice spacing
+and extent, and the sensor's σ), so `tune_matcher` minimises it with optimistix's BFGS over
+unconstrained coordinates: log for the positive parameters, logit for the χ² level.
+Flagged matches (`result != successful`) are left out of the mean.
+
+This generalises `calibrate_kappa` (one parameter, bisection on the NEES) to several
+parameters at once. κ and σ are nearly redundant on the χ²-clipped Diff (σ rescales the
+differences that κ weighs; only the clip tells them apart), so tune one of them unless the
+data decide both.
+"""
+
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from .._compiled import compiled
+from .._numerics import wrap_angle
+from .._results import RESULTS
+from ..scan_matching import LatticeShape, MatchParameters, scan_match
+from ..sensors import AbstractSensorModel, RangeProfile
+
+#: tunable names → their constraint ("positive" or "unit" interval); "sigma" is the sensor's
+TUNABLE_FIELDS = {
+    "kappa": "positive",
+    "chi2_level": "unit",
+    "clip_softness": "positive",
+    "spacing": "positive",
+    "n_sigma": "positive",
+    "sigma": "positive",
+}
+
+
+class MatcherTuning(eqx.Module):
+    """Result of `tune_matcher`.
+
+    Attributes:
+        params: the tuned `MatchParameters` (untuned fields as given).
+        sensor: the sensor model, with the tuned σ if `"sigma"` was tuned.
+        values: `(F,)` tuned values of `fields`, in their order.
+        initial_loss, final_loss: the mean NLL at the start and at the tuned parameters.
+        num_matched: pairs whose match succeeded at the tuned parameters (the loss's N).
+        num_steps: BFGS steps taken.
+        result: optimistix's result code (`successful`, or e.g. the step cap).
+    """
+
+    params: MatchParameters
+    sensor: AbstractSensorModel
+    values: Float[Array, " F"]
+    initial_loss: Float[Array, ""]
+    final_loss: Float[Array, ""]
+    num_matched: Int[Array, ""]
+    num_steps: Int[Array, ""]
+    result: optx.RESULTS
+    fields: tuple[str, ...] = eqx.field(static=True)
+
+
+def gaussian_nll(covariance: Float[Array, "3 3"], error: Float[Array, "3"]) -> Float[Array, ""]:
+    r"""$\tfrac12 e^T\Sigma^{-1}e + \tfrac12\log\det\Sigma$ (no $2\pi$ constant)."""
+    return (
+        0.5 * error @ jnp.linalg.solve(covariance, error) + 0.5 * jnp.linalg.slogdet(covariance)[1]
+    )
+
+
+@compiled
+def matcher_nll(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean: Float[Array, "N 3"],
+    prior_cov: Float[Array, "N 3 3"],
+    truth: Float[Array, "N 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters,
+) -> tuple[Float[Array, ""], Bool[Array, " N"]]:
+    """Mean NLL of `truth` under `scan_match`'s Gaussians over N pairs, and which matched.
+
+    Args:
+        current, previous: `RangeProfile`s with values `(N, M)` on one bearing grid.
+        prior_mean, prior_cov: `(N, 3)`, `(N, 3, 3)` priors (pose of the current frame in the
+            previous one, as for `scan_match`).
+        truth: `(N, 3)` true relative poses.
+        sensor, lattice_shape, params: as for `scan_match` (traced fields differentiable).
+
+    Returns:
+        `(loss, matched)`: the mean over successful matches (0 if none) and `(N,)` bool.
+    """
+
+    def one(cur, prev, mean, cov, x):
+        r = scan_match(cur, prev, mean, cov, sensor=sensor, lattice_shape=lattice_shape,
+                       params=params, throw=False)  # fmt: skip
+        e = r.mean - x
+        ok = r.result == RESULTS.successful
+        # a flagged match carries the prior (finite): its NLL is computed and masked
+        return gaussian_nll(r.covariance, e.at[2].set(wrap_angle(e[2]))), ok
+
+    nll, ok = jax.vmap(one)(current, previous, prior_mean, prior_cov, truth)
+    count = jnp.sum(ok)
+    return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(count, 1).astype(nll.dtype), ok
+
+
+def _check_pairs(current, previous, prior_mean, prior_cov, truth) -> int:
+    for name, p in (("current", current), ("previous", previous)):
+        if not isinstance(p, RangeProfile) or p.values.ndim != 2:
+            raise ValueError(f"{name} must be a RangeProfile of shape (num_pairs, num_bearings)")
+    n = current.values.shape[0]
+    if n == 0:
+        raise ValueError("tune_matcher needs at least one scan pair, got 0")
+    want = {"previous": (previous.values.shape[0],), "prior_mean": np.shape(prior_mean),
+            "prior_cov": np.shape(prior_cov), "truth": np.shape(truth)}  # fmt: skip
+    shapes = {"previous": (n,), "prior_mean": (n, 3), "prior_cov": (n, 3, 3), "truth": (n, 3)}
+    for name, shape in shapes.items():
+        got = want[name]
+        if tuple(got[: len(shape)]) != shape or len(got) != len(shape):
+            raise ValueError(f"{name} must have shape {shape} for {n} pairs, got {got}")
+    return n
+
+
+def _initial_values(fields, params, sensor) -> list[float]:
+    values = []
+    for name in fields:
+        if name not in TUNABLE_FIELDS:
+            raise ValueError(f"cannot tune {name!r}: tunable fields are {sorted(TUNABLE_FIELDS)}")
+        if name == "sigma" and not hasattr(sensor, "sigma"):
+            raise ValueError(f"{type(sensor).__name__} has no sigma to tune")
+        raw = getattr(sensor if name == "sigma" else params, name)
+        if isinstance(raw, jax.core.Tracer):
+            raise ValueError(f"{name} must be concrete to start the tuning (it is traced)")
+        v = float(np.asarray(raw))
+        if TUNABLE_FIELDS[name] == "positive" and not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"{name} must start positive and finite to be tuned, got {v}")
+        if TUNABLE_FIELDS[name] == "unit" and not 0 < v < 1:
+            raise ValueError(f"{name} must start inside (0, 1) to be tuned, got {v}")
+        values.append(v)
+    return values
+
+
+def _to_unconstrained(name, v):
+    return math.log(v) if TUNABLE_FIELDS[name] == "positive" else math.log(v / (1.0 - v))
+
+
+def _from_unconstrained(names, z):
+    return [jnp.exp(z[i]) if TUNABLE_FIELDS[n] == "positive" else jax.nn.sigmoid(z[i])
+            for i, n in enumerate(names)]  # fmt: skip
+
+
+def _with_values(names, values, params, sensor):
+    for name, v in zip(names, values):
+        if name == "sigma":
+            sensor = eqx.tree_at(lambda s: s.sigma, sensor, v)
+        else:
+            params = eqx.tree_at(lambda p, n=name: getattr(p, n), params, v)
+    return params, sensor
+
+
+def tune_matcher(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean: Float[Array, "N 3"],
+    prior_cov: Float[Array, "N 3 3"],
+    truth: Float[Array, "N 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+    fields: Sequence[str] = ("kappa", "chi2_level"),
+    grid_points: int = 3,
+    grid_spread: float = 1.5,
+    max_steps: int = 40,
+    rtol: float = 1e-5,
+    atol: float = 1e-5,
+) -> MatcherTuning:
+    """Tune `fields` of the matcher by minimising `matcher_nll` over N pairs with the truth.
+
+    One compiled program. The loss is not convex: the lattice quantises the response, and κ
+    trades off against the clip, so a local search from a poor start can stop in a poor
+    basin (measured: from κ = 4, ℓ = 0.9 on 12 pairs BFGS stopped at 4.35 while a grid had
+    4.07). So the loss is first evaluated on a grid of `grid_points` per field around the
+    start (± `grid_spread` in the unconstrained coordinates: κ × or ÷ e^1.5 ≈ 4.5, the logit
+    of ℓ ± 1.5), and optimistix BFGS (`rtol`, `atol` on those coordinates) runs from the
+    best grid point, with gradients through `scan_match` — the predicted views, the clipped
+    Diff, the response and its moments. Start from `params` (default `MatchParameters()`)
+    and `sensor`.
+
+    Args:
+        current, previous, prior_mean, prior_cov, truth: the pairs, as for `matcher_nll`.
+        sensor, lattice_shape: as for `scan_match` (the lattice shape stays fixed).
+        params: the starting parameters; static fields (rules, refinement) are kept.
+        fields: names from `TUNABLE_FIELDS` (`"sigma"` is the sensor's σ).
+        grid_points: odd number of grid points per field (1: BFGS from the start itself);
+            the grid has `grid_points ** len(fields)` points.
+        grid_spread: half-width of the grid in the unconstrained coordinates.
+        max_steps: BFGS step cap (the last iterate is returned, flagged in `result`).
+        rtol, atol: BFGS tolerances on the unconstrained coordinates.
+
+    Returns:
+        `MatcherTuning`.
+
+    Raises:
+        ValueError: unknown or repeated fields, a starting value outside its domain, no
+            pairs, or shapes that do not match.
+    """
+    params = MatchParameters() if params is None else params
+    fields = tuple(fields)
+    if not fields or len(set(fields)) != len(fields):
+        raise ValueError(f"fields must name distinct tunable parameters, got {fields}")
+    if not isinstance(grid_points, int) or grid_points < 1 or grid_points % 2 == 0:
+        raise ValueError(f"grid_points must be an odd positive int, got {grid_points!r}")
+    if not grid_spread > 0:
+        raise ValueError(f"grid_spread must be positive, got {grid_spread}")
+    _check_pairs(current, previous, prior_mean, prior_cov, truth)
+    start = _initial_values(fields, params, sensor)
+    dtype = jnp.result_type(current.values.dtype, jnp.asarray(prior_mean).dtype)
+    z0 = np.asarray([_to_unconstrained(n, v) for n, v in zip(fields, start)])
+    axis = np.linspace(-grid_spread, grid_spread, grid_points) if grid_points > 1 else [0.0]
+    mesh = np.meshgrid(*[axis] * len(fields), indexing="ij")
+    offsets = np.stack(mesh, axis=-1).reshape(-1, len(fields))
+    grid = jnp.asarray(z0 + offsets, dtype)  # the start itself is the grid's centre
+    data = (current, previous, jnp.asarray(prior_mean), jnp.asarray(prior_cov),
+            jnp.asarray(truth))  # fmt: skip
+    settings = dict(max_steps=max_steps, rtol=rtol, atol=atol)
+    return _tune(jnp.asarray(z0, dtype), grid, data, params, sensor, fields=fields,
+                 lattice_shape=lattice_shape, **settings)  # fmt: skip
+
+
+@compiled
+def _tune(z0, grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol):
+    def loss(z, data):
+        p, s = _with_values(fields, _from_unconstrained(fields, z), params, sensor)
+        return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p)[0]
+
+    seed = grid[jnp.argmin(jax.lax.map(lambda z: loss(z, data), grid))]
+    sol = optx.minimise(loss, optx.BFGS(rtol=rtol, atol=atol), seed, args=data,
+                        max_steps=max_steps, throw=False)  # fmt: skip
+    values = _from_unconstrained(fields, sol.value)
+    p, s = _with_values(fields, values, params, sensor)
+    final, matched = matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p)
+    return MatcherTuning(
+        params=p,
+        sensor=s,
+        values=jnp.stack(values),
+        initial_loss=loss(z0, data),
+        final_loss=final,
+        num_matched=jnp.sum(matched),
+        num_steps=sol.stats["num_steps"],
+        result=sol.result,
+        fields=fields,
+    )

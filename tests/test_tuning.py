@@ -1,0 +1,110 @@
+"""`tune_matcher`: the matcher's parameters by BFGS on the NLL of the truth (float64)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import optimistix as optx
+
+import jaxego
+from jaxego import sim
+from jaxego.experiments import TUNABLE_FIELDS, matcher_nll, tune_matcher
+
+from .helpers import raises_bad_input
+
+SHAPE = jaxego.LatticeShape(5, 5, 5)
+START = dict(kappa=4.0, chi2_level=0.9, n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+
+
+@functools.cache
+def _pairs(seed: int, n: int = 12):
+    jax.config.update("jax_enable_x64", True)
+    sensor = jaxego.OmniStereoSensor(150.0, 300.0, 1.0)
+    scene = sim.cluttered_room_scene(jr.PRNGKey(7), num_bearings=72, sensor=sensor)
+    p = jax.vmap(lambda k: sim.simulate_scan_pair(k, scene))(jr.split(jr.PRNGKey(seed), n))
+    return (p.current, p.previous, p.prior_mean, p.prior_cov, p.truth), sensor
+
+
+def _loss(data, sensor, **fields):
+    params = jaxego.MatchParameters(**{**START, **fields})
+    return float(matcher_nll(*data, sensor=sensor, lattice_shape=SHAPE, params=params)[0])
+
+
+def test_tuned_parameters_minimise_the_nll_and_generalise():
+    data, sensor = _pairs(1)
+    res = tune_matcher(*data, sensor=sensor, lattice_shape=SHAPE,
+                       params=jaxego.MatchParameters(**START), max_steps=100)  # fmt: skip
+    assert res.result == optx.RESULTS.successful and 1 < int(res.num_steps) < 100
+    kappa, level = (float(v) for v in res.values)
+    assert res.fields == ("kappa", "chi2_level") and int(res.num_matched) == 12
+    assert float(res.params.kappa) == kappa and float(res.params.chi2_level) == level
+    # the reported losses are the NLL at the start and at the tuned values
+    np.testing.assert_allclose(float(res.initial_loss), _loss(data, sensor), rtol=1e-10)
+    tuned = _loss(data, sensor, kappa=kappa, chi2_level=level)
+    np.testing.assert_allclose(float(res.final_loss), tuned, rtol=1e-10)
+    assert tuned < float(res.initial_loss) - 0.25  # measured: 4.36 → 3.96
+    # a minimum: no better point on a grid around it nor a step away along each coordinate
+    # (log κ, logit ℓ) — the reference is the loss itself, evaluated without the optimiser
+    logit = np.log(level / (1 - level))
+    for dk, dl in [(d, 0.0) for d in (-0.1, 0.1)] + [(0.0, d) for d in (-0.2, 0.2)]:
+        moved = _loss(data, sensor, kappa=kappa * np.exp(dk),
+                      chi2_level=1 / (1 + np.exp(-(logit + dl))))  # fmt: skip
+        assert moved >= tuned - 1e-6, (dk, dl)
+    grid = [_loss(data, sensor, kappa=k, chi2_level=lv)
+            for k in (0.25, 0.5, 1.0, 2.0, 4.0) for lv in (0.9, 0.95, 0.99)]  # fmt: skip
+    assert tuned <= min(grid) + 1e-9
+    # held-out pairs: the tuned matcher describes their errors better than the start did
+    held, _ = _pairs(2)
+    # measured: 4.81 → 3.93
+    assert _loss(held, sensor, kappa=kappa, chi2_level=level) < _loss(held, sensor) - 0.5
+
+
+def test_tuning_the_sensor_sigma():
+    """σ_D alone, from half the simulation's value: the loss falls and σ grows (the
+    matcher's σ also absorbs its prediction errors, so it need not end at the truth)."""
+    data, sensor = _pairs(1, n=8)
+    small = jaxego.OmniStereoSensor(150.0, 300.0, 0.5)
+    res = tune_matcher(*data, sensor=small, lattice_shape=SHAPE,
+                       params=jaxego.MatchParameters(**START), fields=("sigma",))  # fmt: skip
+    sigma = float(res.values[0])
+    assert float(res.sensor.sigma) == sigma and float(res.params.kappa) == 4.0
+    assert sigma > 0.75 and float(res.final_loss) < float(res.initial_loss) - 0.5
+    with_tuned = jaxego.OmniStereoSensor(150.0, 300.0, sigma)
+    np.testing.assert_allclose(float(res.final_loss), _loss(data, with_tuned), rtol=1e-10)
+
+
+def test_bad_input():
+    data, sensor = _pairs(1, n=8)
+    params = jaxego.MatchParameters(**START)
+    kw = dict(sensor=sensor, lattice_shape=SHAPE, params=params)
+    assert set(TUNABLE_FIELDS) >= {"kappa", "chi2_level", "sigma"}
+    with raises_bad_input("cannot tune 'max_hole_bins'"):
+        tune_matcher(*data, fields=("max_hole_bins",), **kw)
+    with raises_bad_input("distinct"):
+        tune_matcher(*data, fields=("kappa", "kappa"), **kw)
+    with raises_bad_input("distinct"):
+        tune_matcher(*data, fields=(), **kw)
+    with raises_bad_input("clip_softness must start positive"):
+        tune_matcher(*data, fields=("clip_softness",), **kw)  # 0: the hard clip
+    with raises_bad_input(r"chi2_level must start inside \(0, 1\)"):
+        tune_matcher(*data, sensor=sensor, lattice_shape=SHAPE,
+                     params=jaxego.MatchParameters(**{**START, "chi2_level": 1.0}))  # fmt: skip
+    with raises_bad_input(r"truth must have shape \(8, 3\)"):
+        tune_matcher(*data[:4], data[4][:, :2], **kw)
+    with raises_bad_input(r"prior_cov must have shape \(8, 3, 3\)"):
+        tune_matcher(*data[:3], data[3][:-1], data[4], **kw)
+    cur, prev = data[:2]
+    one = jaxego.RangeProfile(cur.values[0], cur.valid[0], cur.bearing_min, cur.bearing_step)
+    with raises_bad_input("current must be a RangeProfile of shape"):
+        tune_matcher(one, *data[1:], **kw)
+    empty = jax.tree.map(lambda a: a[:0], data)
+    with raises_bad_input("at least one scan pair"):
+        tune_matcher(*empty, **kw)
+    # a loss that cannot match anything is 0 with no pair counted, not NaN
+    blind = type(prev)(prev.values, jnp.zeros_like(prev.valid), prev.bearing_min,
+                       prev.bearing_step)  # fmt: skip
+    loss, ok = matcher_nll(cur, blind, *data[2:], sensor=sensor, lattice_shape=SHAPE,
+                           params=params)  # fmt: skip
+    assert float(loss) == 0.0 and not np.any(np.asarray(ok))
