@@ -86,6 +86,11 @@ def test_bad_input():
         tune_matcher(*data, fields=("kappa", "kappa"), **kw)
     with raises_bad_input("distinct"):
         tune_matcher(*data, fields=(), **kw)
+    for bad in (2, 0, 1.0):
+        with raises_bad_input("grid_points must be an odd positive int"):
+            tune_matcher(*data, grid_points=bad, **kw)
+    with raises_bad_input("grid_spread must be positive"):
+        tune_matcher(*data, grid_spread=0.0, **kw)
     with raises_bad_input("clip_softness must start positive"):
         tune_matcher(*data, fields=("clip_softness",), **kw)  # 0: the hard clip
     with raises_bad_input(r"chi2_level must start inside \(0, 1\)"):
