@@ -16,28 +16,28 @@ from jaxego.experiments._registration_study import map_trials
 
 
 def test_registration_study_aggregates_and_claims():
-    methods = (
-        ("euclidean", "euclidean", "closed_form"),
-        ("ml (paper GN)", "ml", "paper"),
-        ("ml (joint)", "ml", "joint"),
-    )
+    # the kernel of notebook 01's study and of the CLI test below (30 trials padded to 300
+    # points, every method): compiled once for all three through the suite's persistent cache
     st = registration_study(
         jr.PRNGKey(1),
-        num_trials=40,
-        point_counts=(10, 40),
+        num_trials=30,
+        point_counts=(10, 300),
         pixel_variances=(0.5,),
-        methods=methods,
         progress=False,
     )
-    assert st.mean_translation_error.shape == (1, 2, 3)
-    assert np.all(st.failure_rate == 0)
+    eu, ml_paper, ml_joint = (st.methods.index(m) for m in
+                              ("euclidean", "ml (paper GN)", "ml (joint)"))  # fmt: skip
+    assert st.mean_translation_error.shape == (1, 2, 6)
+    assert np.all(st.failure_rate[..., [eu, ml_paper, ml_joint]] == 0)
     # more points → smaller errors, for every method
     assert np.all(st.mean_translation_error[0, 1] < st.mean_translation_error[0, 0])
     # ML beats Euclidean (paper B), joint ML beats the paper's centroid GN
-    assert np.all(st.mean_translation_error[0, :, 1] < st.mean_translation_error[0, :, 0])
-    assert np.all(st.mean_translation_error[0, :, 2] < st.mean_translation_error[0, :, 1])
-    # CRLB is a lower bound for the (near-)efficient joint ML up to sampling noise of 40 trials
-    assert np.all(st.mse_over_crlb_translation[0, :, 2] > 0.6)
+    assert np.all(st.mean_translation_error[0, :, ml_paper] < st.mean_translation_error[0, :, eu])
+    assert np.all(
+        st.mean_translation_error[0, :, ml_joint] < st.mean_translation_error[0, :, ml_paper]
+    )
+    # CRLB is a lower bound for the (near-)efficient joint ML up to sampling noise of 30 trials
+    assert np.all(st.mse_over_crlb_translation[0, :, ml_joint] > 0.6)
     claims = check_paper_claims(st)
     assert any("beats Euclidean in translation in 100 %" in c for c in claims)
 
