@@ -7,6 +7,8 @@ well-posed *stand-in* problem before solving, so every solver runs on finite, we
 data and the final `jnp.where` fallback has finite values and gradients on both branches.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -157,8 +159,14 @@ def _is_spd(cov: Float[Array, "n 3 3"]) -> Bool[Array, "n"]:
     hopeless (min/max diagonal of $L^2$ > 100 eps). The closed-form factor per component
     (`cholesky_lower`), not one LAPACK call per 3×3 matrix."""
     cov = jax.lax.stop_gradient(jnp.where(jnp.isfinite(cov), cov, 0.0))
-    scale = jnp.max(jnp.abs(cov), axis=(-1, -2))
-    asym = jnp.max(jnp.abs(cov - jnp.swapaxes(cov, -1, -2)), axis=(-1, -2))
+    # the largest entry and asymmetry as element-wise maxima of `(n,)` components, not
+    # reductions over each point's 3×3 block, which XLA's CPU backend runs element by element
+    # (paired, n = 100, batch 500: joint ML 1.02×, Mahalanobis 1.03×, results identical)
+    c = {(i, j): cov[..., i, j] for i in range(3) for j in range(3)}
+    scale = functools.reduce(jnp.maximum, [jnp.abs(x) for x in c.values()])
+    asym = functools.reduce(
+        jnp.maximum, [jnp.abs(c[i, j] - c[j, i]) for i, j in ((0, 1), (0, 2), (1, 2))]
+    )
     symmetric = asym <= jnp.sqrt(get_epsilon(cov.dtype)) * scale
     chol = cholesky_lower(lower_entries(cov))
     d = jnp.stack([chol[i, i] for i in range(3)], axis=-1)
