@@ -104,6 +104,18 @@ def test_bad_input():
     one = jaxego.RangeProfile(cur.values[0], cur.valid[0], cur.bearing_min, cur.bearing_step)
     with raises_bad_input("current must be a RangeProfile of shape"):
         tune_matcher(one, *data[1:], **kw)
+    with raises_bad_input("truth must be finite"):
+        tune_matcher(*data[:4], data[4].at[3, 0].set(jnp.nan), **kw)
+    with raises_bad_input("prior_cov is not symmetric positive semi-definite"):
+        tune_matcher(*data[:3], data[3].at[2, 0, 1].add(5.0), data[4], **kw)
+    with raises_bad_input(r"truth must have shape \(8, 3\)"):  # the loss checks too
+        matcher_nll(*data[:4], data[4][:-1], sensor=sensor, lattice_shape=SHAPE, params=params)
+    # inside the loss, a pair with a non-finite truth is left out, not a NaN
+    loss, ok = matcher_nll(*data[:4], data[4].at[3, 0].set(jnp.nan), sensor=sensor,
+                           lattice_shape=SHAPE, params=params)  # fmt: skip
+    full, ok_all = matcher_nll(*data, sensor=sensor, lattice_shape=SHAPE, params=params)
+    assert np.isfinite(float(loss)) and not bool(ok[3]) and bool(ok_all[3])
+    assert int(np.sum(ok)) == int(np.sum(ok_all)) - 1
     empty = jax.tree.map(lambda a: a[:0], data)
     with raises_bad_input("at least one scan pair"):
         tune_matcher(*empty, **kw)

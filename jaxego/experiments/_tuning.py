@@ -34,6 +34,7 @@ from .._compiled import compiled
 from .._numerics import wrap_angle
 from .._results import RESULTS
 from ..scan_matching import LatticeShape, MatchParameters, scan_match
+from ..scan_matching._lattice import _check_psd
 from ..sensors import AbstractSensorModel, RangeProfile
 
 #: tunable names → their constraint ("positive" or "unit" interval); "sigma" is the sensor's
@@ -100,14 +101,21 @@ def matcher_nll(
         sensor, lattice_shape, params: as for `scan_match` (traced fields differentiable).
 
     Returns:
-        `(loss, matched)`: the mean over successful matches (0 if none) and `(N,)` bool.
+        `(loss, matched)`: the mean over successful matches with a finite truth (0 if none)
+        and `(N,)` bool.
+
+    Raises:
+        ValueError: shapes that do not match, or no pairs.
     """
+
+    _check_pairs(current, previous, prior_mean, prior_cov, truth)
 
     def one(cur, prev, mean, cov, x):
         r = scan_match(cur, prev, mean, cov, sensor=sensor, lattice_shape=lattice_shape,
                        params=params, throw=False)  # fmt: skip
-        e = r.mean - x
-        ok = r.result == RESULTS.successful
+        finite = jnp.all(jnp.isfinite(x))
+        e = r.mean - jnp.where(finite, x, r.mean)
+        ok = (r.result == RESULTS.successful) & finite
         # a flagged match carries the prior (finite): its NLL is computed and masked
         return gaussian_nll(r.covariance, e.at[2].set(wrap_angle(e[2]))), ok
 
@@ -117,20 +125,31 @@ def matcher_nll(
 
 
 def _check_pairs(current, previous, prior_mean, prior_cov, truth) -> int:
+    """Static checks: N pairs of `(N, M)` profiles, `(N, 3)` priors and truths; returns N."""
     for name, p in (("current", current), ("previous", previous)):
         if not isinstance(p, RangeProfile) or p.values.ndim != 2:
             raise ValueError(f"{name} must be a RangeProfile of shape (num_pairs, num_bearings)")
     n = current.values.shape[0]
     if n == 0:
-        raise ValueError("tune_matcher needs at least one scan pair, got 0")
-    want = {"previous": (previous.values.shape[0],), "prior_mean": np.shape(prior_mean),
-            "prior_cov": np.shape(prior_cov), "truth": np.shape(truth)}  # fmt: skip
-    shapes = {"previous": (n,), "prior_mean": (n, 3), "prior_cov": (n, 3, 3), "truth": (n, 3)}
-    for name, shape in shapes.items():
-        got = want[name]
-        if tuple(got[: len(shape)]) != shape or len(got) != len(shape):
-            raise ValueError(f"{name} must have shape {shape} for {n} pairs, got {got}")
+        raise ValueError("matcher tuning needs at least one scan pair, got 0")
+    given = {"previous": previous.values.shape[:1], "prior_mean": np.shape(prior_mean),
+             "prior_cov": np.shape(prior_cov), "truth": np.shape(truth)}  # fmt: skip
+    wanted = {"previous": (n,), "prior_mean": (n, 3), "prior_cov": (n, 3, 3), "truth": (n, 3)}
+    for name, shape in wanted.items():
+        if tuple(given[name]) != shape:
+            raise ValueError(f"{name} must have shape {shape} for {n} pairs, got {given[name]}")
     return n
+
+
+def _check_pair_values(prior_mean, prior_cov, truth) -> None:
+    """Value checks of concrete inputs (the host boundary of `tune_matcher`)."""
+    arrays = {"prior_mean": prior_mean, "prior_cov": prior_cov, "truth": truth}
+    if any(isinstance(x, jax.core.Tracer) for x in arrays.values()):
+        return  # traced: flagged inside (a match with a bad prior or truth is left out)
+    for name, x in arrays.items():
+        if not np.all(np.isfinite(np.asarray(x))):
+            raise ValueError(f"{name} must be finite")
+    _check_psd(np.asarray(prior_cov, np.float64))
 
 
 def _initial_values(fields, params, sensor) -> list[float]:
@@ -215,7 +234,8 @@ def tune_matcher(
 
     Raises:
         ValueError: unknown or repeated fields, a starting value outside its domain, no
-            pairs, or shapes that do not match.
+            pairs, shapes that do not match, non-finite priors or truths, or a prior
+            covariance that is not symmetric PSD.
     """
     params = MatchParameters() if params is None else params
     fields = tuple(fields)
@@ -226,27 +246,30 @@ def tune_matcher(
     if not grid_spread > 0:
         raise ValueError(f"grid_spread must be positive, got {grid_spread}")
     _check_pairs(current, previous, prior_mean, prior_cov, truth)
+    _check_pair_values(prior_mean, prior_cov, truth)
     start = _initial_values(fields, params, sensor)
     dtype = jnp.result_type(current.values.dtype, jnp.asarray(prior_mean).dtype)
     z0 = np.asarray([_to_unconstrained(n, v) for n, v in zip(fields, start)])
     axis = np.linspace(-grid_spread, grid_spread, grid_points) if grid_points > 1 else [0.0]
     mesh = np.meshgrid(*[axis] * len(fields), indexing="ij")
     offsets = np.stack(mesh, axis=-1).reshape(-1, len(fields))
-    grid = jnp.asarray(z0 + offsets, dtype)  # the start itself is the grid's centre
+    # the grid's centre (flat index (G - 1) / 2 of an odd, symmetric grid) is the start itself
+    grid = jnp.asarray(z0 + offsets, dtype)
     data = (current, previous, jnp.asarray(prior_mean), jnp.asarray(prior_cov),
             jnp.asarray(truth))  # fmt: skip
     settings = dict(max_steps=max_steps, rtol=rtol, atol=atol)
-    return _tune(jnp.asarray(z0, dtype), grid, data, params, sensor, fields=fields,
-                 lattice_shape=lattice_shape, **settings)  # fmt: skip
+    return _tune(grid, data, params, sensor, fields=fields, lattice_shape=lattice_shape,
+                 **settings)  # fmt: skip
 
 
 @compiled
-def _tune(z0, grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol):
+def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol):
     def loss(z, data):
         p, s = _with_values(fields, _from_unconstrained(fields, z), params, sensor)
         return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p)[0]
 
-    seed = grid[jnp.argmin(jax.lax.map(lambda z: loss(z, data), grid))]
+    grid_loss = jax.lax.map(lambda z: loss(z, data), grid)
+    seed = grid[jnp.argmin(grid_loss)]
     sol = optx.minimise(loss, optx.BFGS(rtol=rtol, atol=atol), seed, args=data,
                         max_steps=max_steps, throw=False)  # fmt: skip
     values = _from_unconstrained(fields, sol.value)
@@ -256,7 +279,7 @@ def _tune(z0, grid, data, params, sensor, *, fields, lattice_shape, max_steps, r
         params=p,
         sensor=s,
         values=jnp.stack(values),
-        initial_loss=loss(z0, data),
+        initial_loss=grid_loss[(grid.shape[0] - 1) // 2],
         final_loss=final,
         num_matched=jnp.sum(matched),
         num_steps=sol.stats["num_steps"],
