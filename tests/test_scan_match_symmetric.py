@@ -78,18 +78,27 @@ def test_symmetric_match_is_the_midpoint_of_both_directions_and_inversion_symmet
     assert np.hypot(err[0], err[1]) < 15.0 and abs(err[2]) < 0.01, err
 
 
-def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
-    """Forward-mode derivative of the symmetric mean and covariance in κ (through both
-    directions' lattice passes and the midpoint) against central differences."""
-    cur, prev, _, _, mean, cov, params, _, sym = _problem()
+@functools.cache
+def _kappa_jacobian():
+    """Reverse-mode derivative of the symmetric mean and covariance in κ, one compiled
+    program for the two tests below (the profiles are arguments)."""
+    *_, mean, cov, params, _, sym = _problem()
 
-    def f(kappa):
-        r = sym(cur, prev, mean, cov, eqx_replace(params, kappa))
+    def f(kappa, current, previous):
+        r = sym(current, previous, mean, cov, eqx_replace(params, kappa))
         return r.mean, r.covariance
 
+    return f, jax.jit(jax.jacrev(f))
+
+
+def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
+    """Reverse-mode derivative of the symmetric mean and covariance in κ (through both
+    directions' lattice passes and the midpoint) against central differences."""
+    cur, prev, *_ = _problem()
+    f, jac = _kappa_jacobian()
     kappa, h = 1.0, 1e-5
-    _, (dm, dc) = jax.jvp(f, (jnp.asarray(kappa),), (jnp.asarray(1.0),))
-    (mp, cp), (mm, cm) = f(kappa + h), f(kappa - h)
+    dm, dc = jac(jnp.asarray(kappa), cur, prev)
+    (mp, cp), (mm, cm) = f(kappa + h, cur, prev), f(kappa - h, cur, prev)
     fd_m = (np.asarray(mp) - np.asarray(mm)) / (2 * h)
     fd_c = (np.asarray(cp) - np.asarray(cm)) / (2 * h)
     assert np.abs(np.asarray(dm)).max() > 1e-3  # κ moves the estimate: the check is not vacuous
@@ -108,9 +117,8 @@ def test_symmetric_match_flags_a_pair_no_direction_can_match_and_rejects_bad_gri
     assert res.result == jaxego.RESULTS.too_few_bearings
     np.testing.assert_allclose(np.asarray(res.mean), np.asarray(mean), atol=1e-9)
     assert np.all(np.isfinite(np.asarray(res.covariance)))
-    grad = jax.grad(lambda kappa: jnp.sum(sym(empty, prev, mean, cov,
-                                              eqx_replace(params, kappa)).mean))(1.0)  # fmt: skip
-    assert np.isfinite(float(grad))
+    dm, dc = _kappa_jacobian()[1](jnp.asarray(1.0), empty, prev)  # reverse mode, as above
+    assert np.all(np.isfinite(np.asarray(dm))) and np.all(np.isfinite(np.asarray(dc)))
     other = jaxego.RangeProfile(prev.values, prev.valid, prev.bearing_min, prev.bearing_step * 2)
     kw = dict(sensor=sensor, lattice_shape=shape, params=params)
     with raises_bad_input("bearing grid"):

@@ -270,14 +270,16 @@ def test_match_correlation_equals_reference_with_inflated_match_covariances():
     assert tr(sol) > 1.3 * tr(base)
 
 
-@pytest.mark.parametrize("rho", [-0.1, 1.0, float("nan")])
 @pytest.mark.usefixtures("raising_errors")
-def test_match_correlation_outside_its_range_is_refused(rho):
+def test_match_correlation_outside_its_range_is_refused():
+    """A `ValueError` for a number, the runtime error when traced (one test: the fixture
+    clears the compile caches, so one compiled filter serves every value)."""
     poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
-    with pytest.raises(ValueError, match=r"match_correlation must lie in \[0, 1\)"):
-        window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, match_correlation=rho)
-    with pytest.raises(Exception, match=r"match_correlation must lie in \[0, 1\)"):
-        _filter_rho(2)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
+    for rho in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"match_correlation must lie in \[0, 1\)"):
+            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, match_correlation=rho)
+        with pytest.raises(Exception, match=r"match_correlation must lie in \[0, 1\)"):
+            _filter_rho(2)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
 
 
 @functools.cache
