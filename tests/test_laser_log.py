@@ -152,8 +152,19 @@ def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
     kw = dict(sensor=LaserSensor(10.0), lattice_shape=LatticeShape(7, 7, 11, 2))
     mu = jnp.asarray(inc[t])
     plain = scan_match(cur, prev, mu, cov, params=MatchParameters(**base), **kw)
-    fine = scan_match(cur, prev, mu, cov, params=MatchParameters(
-        **base, refinement_passes=3, refinement_shape=LatticeShape(3, 3, 1, 3)), **kw)  # fmt: skip
+
+    # passes after the first are one traced loop: the refined θ is differentiable in κ through
+    # it (checked below against central differences); one compiled program gives the refined
+    # match, its θ's derivative and, for the differences, its θ
+    def refined_theta(kappa):
+        params = MatchParameters(**{**base, "kappa": kappa}, refinement_passes=3,
+                                 refinement_shape=LatticeShape(3, 3, 1, 3))  # fmt: skip
+        res = scan_match(cur, prev, mu, cov, params=params, **kw)
+        return res.mean[2], res
+
+    refined = jax.jit(jax.value_and_grad(refined_theta, has_aux=True))
+    k0, h = 1.0, 1e-5
+    (_, fine), grad = refined(jnp.asarray(k0))  # κ = 1, the default
     assert plain.result._value == 0 and fine.result._value == 0
     assert fine.diff.shape == (3, 3, 3)
     # the refined covariance is far tighter than the first lattice's cell floor
@@ -165,16 +176,8 @@ def test_refinement_resolves_below_the_lattice_cell(intel_lines, tmp_path):
     m = (float(fine.mean[2]) - float(mu[2])) / prev.bearing_step
     assert abs(m - round(m)) > 1e-3
 
-    # passes after the first are one traced loop: the refined θ is differentiable in κ
-    # through it (against central differences)
-    def refined_theta(kappa):
-        params = MatchParameters(**{**base, "kappa": kappa}, refinement_passes=3,
-                                 refinement_shape=LatticeShape(3, 3, 1, 3))  # fmt: skip
-        return scan_match(cur, prev, mu, cov, params=params, **kw).mean[2]
-
-    k0, h = 1.0, 1e-5
-    grad = float(jax.grad(refined_theta)(jnp.asarray(k0)))
-    shifted = [float(refined_theta(jnp.asarray(k0 + dk))) for dk in (h, -h)]
+    grad = float(grad)
+    shifted = [float(refined(jnp.asarray(k0 + dk))[0][0]) for dk in (h, -h)]
     fd = (shifted[0] - shifted[1]) / (2 * h)
     assert np.isfinite(grad) and abs(fd) > 1e-9
     np.testing.assert_allclose(grad, fd, rtol=1e-4)

@@ -32,10 +32,11 @@ def test_nees_inside_its_band_after_calibrating_kappa(world):
     shape = plan_for_scene(scene, n_sigma=3.0)
     params = recommended_parameters()
     k_cal, k_test = jr.split(jr.PRNGKey(11))
+    # as many calibration pairs as test pairs: one compiled kernel serves both (and notebook 02)
     kappa = calibrate_kappa(
-        jr.split(k_cal, 100), scene, shape, params, statistic="median", bounds=(0.01, 3.0),
-        num_iterations=7,
-    )
+        jr.split(k_cal, NUM_TRIALS), scene, shape, params, statistic="median",
+        bounds=(0.01, 3.0), num_iterations=7,
+    )  # fmt: skip
     tuned = eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa))
     test_keys = jr.split(k_test, NUM_TRIALS)  # independent of the calibration keys
     summary = summarize_trials(match_trials(test_keys, scene, shape, tuned))
