@@ -54,3 +54,11 @@ def raising_errors(monkeypatch):
     monkeypatch.setattr(equinox._errors, "EQX_ON_ERROR", "raise")
     yield
     jax.clear_caches()
+
+
+def pytest_collection_modifyitems(config, items):
+    """The notebooks run last: their kernels (separate processes) then read the programs they
+    share with the tests (notebook 01's registrations and study, notebook 02's NEES kernels)
+    from the persistent cache instead of compiling them again. Under xdist the scheduler hands
+    out tests in this order."""
+    items.sort(key=lambda item: item.path.name == "test_notebooks.py")
