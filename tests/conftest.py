@@ -57,13 +57,8 @@ def raising_errors(monkeypatch):
 
 
 def pytest_collection_modifyitems(config, items):
-    """The tests of runtime error messages run after the others, and the notebooks last.
-
-    `raising_errors` clears JAX's in-memory caches, so that every program a later test of the
-    same worker had already traced is traced again; after the others, it costs nothing. The
-    notebooks' kernels (separate processes) then read the programs they share with the tests
-    (notebook 01's registrations and study, notebook 02's NEES kernels) from the persistent
-    cache instead of compiling them again. Under xdist the scheduler hands out tests in this
-    order."""
-    items.sort(key=lambda item: (item.path.name == "test_notebooks.py",
-                                 "raising_errors" in getattr(item, "fixturenames", ())))  # fmt: skip
+    """The notebooks run last: their kernels (separate processes) then read the programs they
+    share with the tests (notebook 01's registrations and study, notebook 02's NEES kernels)
+    from the persistent cache instead of compiling them again. Under xdist the scheduler hands
+    out tests in this order."""
+    items.sort(key=lambda item: item.path.name == "test_notebooks.py")
