@@ -34,7 +34,7 @@ _current_test = ["-"]
 class _CompileLog(logging.Handler):
     def __init__(self, path: Path):
         super().__init__(logging.DEBUG)
-        self._file = open(path, "a", encoding="utf-8")  # noqa: SIM115 (open for the session)
+        self._file = open(path, "a", encoding="utf-8")  # kept open for the session
 
     def emit(self, record):
         msg = record.getMessage()
@@ -67,10 +67,13 @@ def summarize(folder: str, top: int = 25) -> None:
     """Print the totals per stage, the tests and programs with the most compile time."""
     stage = collections.Counter()
     per_test = collections.defaultdict(collections.Counter)
-    compiles, misses = [], collections.Counter()
+    compiles, misses, hits = [], collections.Counter(), 0
     for path in sorted(Path(folder).glob("worker_*.txt")):
         for line in path.read_text(encoding="utf-8").splitlines():
             _, test, msg = line.split("\t", 2)
+            if "cache hit" in msg.lower():
+                hits += 1
+                continue
             if m := re.search(r"CACHE MISS for '([^']+)'", msg):
                 misses[re.sub(r"-[0-9a-f]{20,}$", "", m.group(1))] += 1
                 continue
@@ -92,7 +95,7 @@ def summarize(folder: str, top: int = 25) -> None:
     print("\nlargest single XLA compiles (s):")
     for seconds, name, test in sorted(compiles, reverse=True)[:top]:
         print(f"  {seconds:6.1f}  {name:24s} {test}")
-    print(f"\npersistent-cache misses: {sum(misses.values())}; most frequent programs:")
+    print(f"\npersistent-cache hits: {hits}, misses: {sum(misses.values())}; most frequent:")
     print("  " + ", ".join(f"{n} {c}" for n, c in misses.most_common(12)))
 
 
