@@ -1,3 +1,4 @@
+import contextlib
 import os
 from pathlib import Path
 
@@ -43,17 +44,34 @@ def getkey():
     return _getkey
 
 
-@pytest.fixture
-def raising_errors(monkeypatch):
-    """`eqx.error_if` raises in this test (as it does for users). JAX's in-memory caches are
-    cleared before and after, so that no kernel compiled in the suite's NaN mode is reused
-    here, and none compiled here leaks into the other tests."""
+# Part of JAX's tracing, lowering and compilation cache keys: a kernel traced while
+# `raising_errors` is active is cached apart from the same kernel traced in the suite's NaN mode
+# (equinox reads EQX_ON_ERROR when it traces), so neither mode ever reuses the other's program.
+_ERROR_MODE = jax.make_user_context(default_value="nan")
+
+
+@contextlib.contextmanager
+def raising_mode():
+    """`eqx.error_if` raises inside (as it does for users). The mode is part of JAX's cache
+    keys (`_ERROR_MODE`), so no kernel compiled in the suite's NaN mode is reused inside, and
+    none compiled inside leaks out — without clearing JAX's caches, which cost up to 12 s a
+    time and made every later test on the worker trace its kernels again."""
     import equinox._errors
 
-    jax.clear_caches()
-    monkeypatch.setattr(equinox._errors, "EQX_ON_ERROR", "raise")
-    yield
-    jax.clear_caches()
+    before = equinox._errors.EQX_ON_ERROR
+    equinox._errors.EQX_ON_ERROR = "raise"
+    try:
+        with _ERROR_MODE("raise"):
+            yield
+    finally:
+        equinox._errors.EQX_ON_ERROR = before
+
+
+@pytest.fixture
+def raising_errors():
+    """`eqx.error_if` raises in this test (`raising_mode`)."""
+    with raising_mode():
+        yield
 
 
 def pytest_collection_modifyitems(config, items):

@@ -178,3 +178,23 @@ def test_horn_rotation_matches_svd_reference(num_points, spread, noise, dtype):
     # measured worst cases: 2e-11° (float64), 0.03° (float32, minimal sets), 1e-4° otherwise
     bound = {np.float64: 1e-8, np.float32: 0.1 if num_points == 3 else 1e-3}[dtype]
     assert np.all(np.isfinite(angle_deg)) and angle_deg.max() < bound
+
+
+def test_raising_mode_keeps_its_programs_apart():
+    """The suite's runtime-error modes (tests/conftest.py): one jitted kernel gives NaN in
+    the suite's mode, raises inside `raising_mode`, and gives NaN again after it — neither
+    mode reuses the other's compiled program."""
+    import equinox as eqx
+
+    from .conftest import raising_mode
+
+    @jax.jit
+    def checked(x):
+        return eqx.error_if(x, x < 0, "negative input")
+
+    assert np.isnan(float(checked(jnp.asarray(-1.0))))
+    with raising_mode():
+        assert float(checked(jnp.asarray(2.0))) == 2.0
+        with pytest.raises(Exception, match="negative input"):
+            checked(jnp.asarray(-1.0))
+    assert np.isnan(float(checked(jnp.asarray(-1.0))))

@@ -86,11 +86,15 @@ def test_joint_matches_brute_force_minimum(objective):
     )
     aux = obj.precompute(jnp.asarray(sc), jnp.asarray(dc))
 
-    def cost(p):
-        r = jnp.asarray(ScipyRotation.from_rotvec(p[:3]).as_matrix())
-        v = jnp.asarray(dst) - jnp.asarray(src) @ r.T - jnp.asarray(p[3:])
+    @jax.jit
+    def compiled_cost(r, t):  # one program for Nelder-Mead's thousands of evaluations
+        v = jnp.asarray(dst) - jnp.asarray(src) @ r.T - t
         ss = jax.vmap(obj.innovation_covariance, in_axes=(None, 0))(r, aux)
-        return float(jnp.sum(v * jnp.linalg.solve(ss, v[..., None])[..., 0]))
+        return jnp.sum(v * jnp.linalg.solve(ss, v[..., None])[..., 0])
+
+    def cost(p):
+        r = ScipyRotation.from_rotvec(p[:3]).as_matrix()
+        return float(compiled_cost(jnp.asarray(r), jnp.asarray(p[3:])))
 
     start = np.concatenate(
         [
@@ -293,12 +297,17 @@ def test_register_pixels_matches_scipy_bundle_adjustment():
     r0 = np.asarray(s.rotation)
     ps, pd = np.asarray(s.pixels_src), np.asarray(s.pixels_dst)
 
+    f, cx, cy, b = (float(v) for v in (CAMERA.focal_px, CAMERA.cx, CAMERA.cy, CAMERA.baseline))
+
+    def project(p):  # the stereo pinhole (u_l, v, u_r), in NumPy
+        x, y, z = p.T
+        return np.stack([cx + f * x / z, cy + f * y / z, cx + f * (x - b) / z], -1)
+
     def residual(theta):
         rr = ScipyRotation.from_rotvec(theta[:3]).as_matrix() @ r0
         pts = theta[6:].reshape(-1, 3)
-        a = np.asarray(CAMERA.project(jnp.asarray(pts))) - ps
-        b = np.asarray(CAMERA.project(jnp.asarray(pts @ rr.T + theta[3:6]))) - pd
-        return np.concatenate([a.ravel(), b.ravel()]) / np.sqrt(var)
+        in_src, in_dst = project(pts) - ps, project(pts @ rr.T + theta[3:6]) - pd
+        return np.concatenate([in_src.ravel(), in_dst.ravel()]) / np.sqrt(var)
 
     x0 = np.concatenate([np.zeros(3), np.asarray(s.translation), np.asarray(s.points_src).ravel()])
     ref = scipy.optimize.least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15)

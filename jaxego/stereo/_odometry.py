@@ -337,6 +337,10 @@ def stereo_odometry(
         raise ValueError(f"a frame has more than capacity={capacity} features")
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = jnp.asarray(camera.focal_px).dtype
+    # the settings enter the compiled step as arrays: one program for every threshold, depth
+    # range and `min_matches` (Python numbers would be static in `filter_jit`, one program
+    # each); the static sizes stay static
+    step_params = jax.tree.map(jnp.asarray, step_params)
 
     def as_j(a):
         return jnp.asarray(a, dtype)
