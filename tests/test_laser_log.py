@@ -241,29 +241,65 @@ def test_laser_odometry_cli_refinement_option(tmp_path, intel_lines):
     for bad in ("some", "1,x", "1,3"):
         with pytest.raises(SystemExit, match="--lags"):
             main(args + ["--lags", bad])
-    # --symmetric: symmetric matches through the pipeline (recorded), proposed method only
-    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
-        assert main(args + ["--refinement", "1,2", "--symmetric"]) == 0
-    assert json.loads((out / "summary.json").read_text())["symmetric"] is True
-    assert np.all(np.isfinite(np.loadtxt(out / "trajectory.txt")))
-    with pytest.raises(SystemExit, match="--symmetric"):
-        main(args + ["--symmetric", "--method", "without_kalman"])
-    with pytest.raises(ValueError, match="symmetric matches are only supported"):
-        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
-                       method="without_kalman", symmetric=True)  # fmt: skip
-    # --method local_map --map-scans N: the local-map matcher (recorded); N only with it
-    with pytest.warns(UserWarning, match="odometry noise not calibrated"):
-        assert main(args + ["--refinement", "1,2", "--method", "local_map",
-                            "--map-scans", "4"]) == 0  # fmt: skip
+    # --symmetric and --method local_map --map-scans N reach the pipeline and are recorded;
+    # the runs below reuse the compiled program of the runs above (a spy passes the options
+    # on as the Student-t run), and the pipeline's own forwarding of them to `run_egomotion`
+    # is checked after — a symmetric and a local-map run are each their own program, and
+    # both are run end to end in tests/test_egomotion.py
+    import jaxego.pipelines
+
+    real = jaxego.pipelines.laser_odometry
+    seen = {}
+
+    def spy(log, **kw):
+        seen.update(kw)
+        kw.update(method="proposed", symmetric=False, map_scans=None, robust=(2.5, 0.5))
+        return real(log, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jaxego.pipelines, "laser_odometry", spy)
+        with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+            assert main(args + ["--refinement", "1,2", "--symmetric"]) == 0
+        assert seen["symmetric"] is True and seen["method"] == "proposed"
+        assert json.loads((out / "summary.json").read_text())["symmetric"] is True
+        seen.clear()
+        with pytest.warns(UserWarning, match="odometry noise not calibrated"):
+            assert main(args + ["--refinement", "1,2", "--method", "local_map",
+                                "--map-scans", "4"]) == 0  # fmt: skip
+        assert seen["method"] == "local_map" and seen["map_scans"] == 4
+        assert seen["symmetric"] is False
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "local_map" and summary["map_scans"] == 4
     assert np.all(np.isfinite(np.loadtxt(out / "trajectory.txt")))
+
+    class Forwarded(Exception):
+        pass
+
+    def stop_at_the_run(*a, **kw):
+        seen.update(kw)
+        raise Forwarded
+
+    log30 = io.read_carmen(src).take(slice(0, 30))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jaxego.pipelines._laser_odometry, "run_egomotion", stop_at_the_run)
+        seen.clear()
+        with pytest.raises(Forwarded):
+            laser_odometry(log30, noise=OdometryNoise(), symmetric=True)
+        assert seen["symmetric_matches"] is True and seen["method"] == "proposed"
+        seen.clear()
+        with pytest.raises(Forwarded):
+            laser_odometry(log30, noise=OdometryNoise(), method="local_map", map_scans=4)
+        assert seen["method"] == "local_map" and seen["map_scans"] == 4
+        assert seen["symmetric_matches"] is False
+    with pytest.raises(SystemExit, match="--symmetric"):
+        main(args + ["--symmetric", "--method", "without_kalman"])
+    with pytest.raises(ValueError, match="symmetric matches are only supported"):
+        laser_odometry(log30, noise=OdometryNoise(), method="without_kalman", symmetric=True)
     for bad in (["--map-scans", "4"], ["--method", "local_map", "--map-scans", "0"]):
         with pytest.raises(SystemExit, match="--map-scans"):
             main(args + bad)
     with pytest.raises(ValueError, match="map_scans is only supported"):
-        laser_odometry(io.read_carmen(src).take(slice(0, 30)), noise=OdometryNoise(),
-                       map_scans=4)  # fmt: skip
+        laser_odometry(log30, noise=OdometryNoise(), map_scans=4)
 
 
 def test_noise_calibration_falls_back_when_the_matches_fail(tmp_path, intel_lines):
