@@ -1,10 +1,8 @@
-"""The notebooks: in the default run, a static check of each stored notebook (executed top to
-bottom without errors, and every `jaxego` name and keyword it uses exists in the current API);
-opt-in (`python -m pytest -m notebooks -n 2`, ~5 min), each executed top to bottom.
-
-Why executing them is opt-in: the suite is compile-bound and must stay well under CI's
-20 minutes on two cores; the five notebooks' kernels compile their own programs (~270 s of
-worker time measured in session 22, a quarter of the wall time at the end of the run)."""
+"""The notebooks: each executed top to bottom by the suite (they use small sizes, and run last
+so that they read the programs they share with the tests from the persistent cache), and each
+stored notebook checked statically — executed top to bottom without errors, and every `jaxego`
+name and keyword it uses exists in the current API (a fast, clear failure when an API change
+leaves a notebook behind)."""
 
 import ast
 import inspect
@@ -121,7 +119,6 @@ def test_notebook_is_stored_executed_and_uses_the_current_api(path):
     assert _api_problems("\n".join(c.source for c in cells)) == []
 
 
-@pytest.mark.notebooks
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
 def test_notebook_executes(path):
     nb = nbformat.read(path, as_version=4)
