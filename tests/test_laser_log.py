@@ -334,9 +334,11 @@ def test_laser_odometry_cli_beats_odometry_on_intel_relations(tmp_path, intel_li
     lines = [ln for ln in _lines_until(data.intel_log(), 1700)]
     src = _write(tmp_path / "intel_head.clf", lines)
     out = tmp_path / "out"
+    # chunks of 400 scans: the compiled chunk of notebook 04 (its 800 scans plan the same
+    # lattice), so that the notebook reads it from the suite's persistent cache
     summary_args = ["laser-odometry", str(src), "--output", str(tmp_path / "traj.txt"),
                     "--relations", str(data.intel_relations()), "--out", str(out),
-                    "--no-progress"]  # fmt: skip
+                    "--chunk", "400", "--no-progress"]  # fmt: skip
     assert main(summary_args) == 0
     log = io.read_carmen(src)
     # the default window (k = 5, lags 1 and 6) and its filter's innovation summary: one
