@@ -44,28 +44,22 @@ def getkey():
     return _getkey
 
 
-# Part of JAX's tracing, lowering and compilation cache keys: a kernel traced while
-# `raising_mode` is active is cached apart from the same kernel traced in the suite's NaN mode
-# (equinox reads EQX_ON_ERROR when it traces), so neither mode reuses the other's program.
-_ERROR_MODE = jax.make_user_context(default_value="nan")
-
-
 @contextlib.contextmanager
 def raising_mode():
-    """`eqx.error_if` raises inside (as it does for users). The mode is part of JAX's cache
-    keys (`_ERROR_MODE`), so no kernel compiled in the suite's NaN mode is reused inside, and
-    none compiled inside leaks out. JAX's in-memory caches are cleared on entry and exit all
-    the same: without the clearing (session 22) four test files took 479 s against 416 s (one
-    pair of runs), and in session 21 a run with these tests last (fewer clearings early) took
-    1139 s against 1060 s — presumably as the workers' live executables accumulate."""
+    """`eqx.error_if` raises inside (as it does for users). Equinox reads the mode when it
+    traces, so JAX's in-memory caches are cleared on entry and exit: no kernel compiled in the
+    suite's NaN mode is reused inside, and none compiled inside leaks out (the persistent cache
+    holds neither: the raising kernels carry a host callback, which JAX does not cache). Keying
+    the caches by the mode instead (`jax.make_user_context`) and not clearing was slower in
+    session 22: four test files took 479 s against 416 s (one pair of runs); in session 21 a
+    run with these tests last (fewer clearings early) took 1139 s against 1060 s."""
     import equinox._errors
 
     before = equinox._errors.EQX_ON_ERROR
     jax.clear_caches()
     equinox._errors.EQX_ON_ERROR = "raise"
     try:
-        with _ERROR_MODE("raise"):
-            yield
+        yield
     finally:
         equinox._errors.EQX_ON_ERROR = before
         jax.clear_caches()

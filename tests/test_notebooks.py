@@ -5,6 +5,7 @@ name and keyword it uses exists in the current API (a fast, clear failure when a
 leaves a notebook behind)."""
 
 import ast
+import importlib
 import inspect
 import re
 from pathlib import Path
@@ -35,21 +36,14 @@ def _api_problems(source: str) -> list[str]:
     bound: dict[str, object] = {}
     problems: list[str] = []
 
-    def module(name):
-        obj = jaxego
-        for part in name.split(".")[1:]:
-            obj = getattr(obj, part)
-        return obj
-
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name.split(".")[0] == "jaxego":
-                    __import__(alias.name)
-                    bound[alias.asname or "jaxego"] = jaxego if not alias.asname else \
-                        module(alias.name)  # fmt: skip
+                    mod = importlib.import_module(alias.name)
+                    bound[alias.asname or "jaxego"] = mod if alias.asname else jaxego
         elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "jaxego":
-            mod = __import__(node.module, fromlist=["_"])
+            mod = importlib.import_module(node.module)
             for alias in node.names:
                 if not hasattr(mod, alias.name):
                     problems.append(f"{node.module} has no {alias.name}")
