@@ -19,6 +19,7 @@ from ._report import (
 from ._scan_match_study import (
     CHI2_3_95 as CHI2_3_95,
     MatchTrials as MatchTrials,
+    TrialDiffs as TrialDiffs,
     calibrate_kappa as calibrate_kappa,
     recommended_parameters as recommended_parameters,
     match_nll as match_nll,
@@ -28,6 +29,8 @@ from ._scan_match_study import (
     scan_match_markdown as scan_match_markdown,
     scan_match_study as scan_match_study,
     summarize_trials as summarize_trials,
+    trial_diffs as trial_diffs,
+    trials_from_diffs as trials_from_diffs,
 )
 from ._egomotion_study import (
     PAPER_A_TABLE_I as PAPER_A_TABLE_I,

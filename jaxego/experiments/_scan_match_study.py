@@ -28,7 +28,15 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .._custom_types import PRNGKeys
 from .._numerics import wrap_angle
-from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
+from ..scan_matching import (
+    LatticeDiff,
+    LatticeShape,
+    MatchParameters,
+    match_response,
+    plan_lattice,
+    scan_match,
+    scan_match_diff,
+)
 from ..sim import ScanScene, simulate_scan_pair
 from ._tuning import gaussian_nll
 
@@ -62,11 +70,14 @@ def _match_pair(key, scene: ScanScene, shape: LatticeShape, params: MatchParamet
     return r, e.at[2].set(wrap_angle(e[2]))
 
 
-@functools.partial(jax.jit, static_argnames=("shape",))
 def match_trials(
     keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
 ) -> MatchTrials:
-    """Run `scan_match` on one simulated pair per key (one vmapped, compiled call).
+    """Run `scan_match` on one simulated pair per key (vmapped, compiled calls).
+
+    Without refinement passes the trials are two compiled calls: the κ-independent lattice
+    evaluation (`trial_diffs`) and the response under `params` (`trials_from_diffs`), which
+    `calibrate_kappa` reuses for every κ it tries. With them, one call of `scan_match`.
 
     Args:
         keys: `(N,)` PRNG keys.
@@ -78,11 +89,64 @@ def match_trials(
     Returns:
         `MatchTrials`.
     """
+    if params.refinement_passes:
+        return _refined_match_trials(keys, scene, shape, params)
+    return trials_from_diffs(trial_diffs(keys, scene, shape, params), params)
+
+
+class TrialDiffs(eqx.Module):
+    """Per-trial evaluated lattices and truths (leading axis: trial), from `trial_diffs`."""
+
+    diffs: LatticeDiff
+    truth: Float[Array, "*num_trials 3"]
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def trial_diffs(
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
+) -> TrialDiffs:
+    """Simulate one pair per key and evaluate its lattice (`scan_match_diff`; no refinement
+    passes): everything of `match_trials` that does not depend on κ."""
 
     def one(key):
-        r, e = _match_pair(key, scene, shape, params)
-        nees = e @ _solve3(r.covariance, e)
-        return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
+        pair = simulate_scan_pair(key, scene)
+        d = scan_match_diff(
+            pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
+            lattice_shape=shape, params=params,
+        )  # fmt: skip
+        return TrialDiffs(d, pair.truth)
+
+    return jax.vmap(one)(keys)
+
+
+@jax.jit
+def trials_from_diffs(evaluated: TrialDiffs, params: MatchParameters) -> MatchTrials:
+    """`MatchTrials` of evaluated lattices under `params` (κ, χ² level; one vmapped call)."""
+
+    def one(d, truth):
+        return _trial_metrics(match_response(d, params, throw=False), truth)
+
+    return jax.vmap(one)(evaluated.diffs, evaluated.truth)
+
+
+def _trial_metrics(r, truth) -> MatchTrials:
+    e = r.mean - truth
+    e = e.at[2].set(wrap_angle(e[2]))
+    nees = e @ _solve3(r.covariance, e)
+    return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _refined_match_trials(
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
+) -> MatchTrials:
+    def one(key):
+        pair = simulate_scan_pair(key, scene)
+        r = scan_match(
+            pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
+            lattice_shape=shape, params=params, throw=False,
+        )  # fmt: skip
+        return _trial_metrics(r, pair.truth)
 
     return jax.vmap(one)(keys)
 
@@ -130,7 +194,8 @@ def calibrate_kappa(
     log κ).
 
     The NEES decreases as κ decreases (a softer response, a larger covariance), so bisection
-    is safe; the result is clipped to `bounds`. One compiled kernel is reused for every κ.
+    is safe; the result is clipped to `bounds`. The trials' lattices are evaluated once
+    (`trial_diffs`); each κ then costs only the response (`trials_from_diffs`).
     `statistic="mean"` (target 3) is the definition the NEES test uses, but a few trials
     whose truth falls off the lattice (prior errors beyond `n_sigma`) dominate it and make
     the calibrated κ vary between calibration sets; `"median"` (target 2.366, the χ²(3)
@@ -143,9 +208,14 @@ def calibrate_kappa(
     lo, hi = math.log(bounds[0]), math.log(bounds[1])
     reduce = jnp.mean if statistic == "mean" else jnp.median
 
+    # the lattices do not depend on κ: evaluated once, then only the response per κ
+    evaluated = None if params.refinement_passes else trial_diffs(keys, scene, shape, params)
+
     def mean_nees(log_kappa):
         p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(math.exp(log_kappa)))
-        return float(reduce(match_trials(keys, scene, shape, p).nees))
+        if evaluated is None:
+            return float(reduce(match_trials(keys, scene, shape, p).nees))
+        return float(reduce(trials_from_diffs(evaluated, p).nees))
 
     for _ in range(num_iterations):
         mid = 0.5 * (lo + hi)

@@ -12,7 +12,13 @@ from ._lattice import (
     plan_lattice as plan_lattice,
 )
 from ._local_map import LOCAL_MAP_GATE as LOCAL_MAP_GATE, fused_reference as fused_reference
-from ._match import MatchResult as MatchResult, scan_match as scan_match
+from ._match import (
+    LatticeDiff as LatticeDiff,
+    MatchResult as MatchResult,
+    match_response as match_response,
+    scan_match as scan_match,
+    scan_match_diff as scan_match_diff,
+)
 from ._parameters import MatchParameters as MatchParameters
 from ._predicted_view import PredictedView as PredictedView, predicted_view as predicted_view
 from ._response import (

@@ -59,6 +59,35 @@ class MatchResult(eqx.Module):
     result: RESULTS
 
 
+class LatticeDiff(eqx.Module):
+    r"""Everything of one lattice pass that does not depend on κ (`scan_match_diff`).
+
+    The response $\exp(-\kappa_{eff}\mathrm{Diff})$ is the only place κ enters a match
+    without refinement passes, so the lattice is evaluated once and `match_response` turns it
+    into a `MatchResult` for any κ (a calibration sweep over κ costs one lattice evaluation).
+
+    Attributes:
+        diff: `(n_u, n_v, num_thetas)` mean clipped difference per candidate.
+        sums: `(n_u, n_v, num_thetas)` clipped-difference sums.
+        counts: `(n_u, n_v, num_thetas)` common bearings.
+        valid: `(n_u, n_v, num_thetas)` enough common bearings.
+        num_reference: valid bearings of the current profile.
+        lattice: the traced `Lattice`.
+        prior_mean, prior_cov: the sanitised prior (the fallback of a flagged match).
+        code: the input checks' result code.
+    """
+
+    diff: Float[Array, "n_u n_v num_thetas"]
+    sums: Float[Array, "n_u n_v num_thetas"]
+    counts: Int[Array, "n_u n_v num_thetas"]
+    valid: Bool[Array, "n_u n_v num_thetas"]
+    num_reference: Int[Array, ""]
+    lattice: Lattice
+    prior_mean: Float[Array, "3"]
+    prior_cov: Float[Array, "3 3"]
+    code: RESULTS
+
+
 # ---------------------------------------------------------------------------------------------
 # boundary checks (static) and input hygiene (traced, flagged)
 
@@ -451,8 +480,54 @@ def scan_match(
     return sol
 
 
-def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
-              params, chunk, throw) -> MatchResult:  # fmt: skip
+@compiled
+def match_response(
+    evaluated: LatticeDiff, params: MatchParameters, *, throw: bool = True
+) -> MatchResult:
+    """The match of an evaluated lattice under `params` (κ, χ² level and κ rule are read
+    here): `scan_match` without refinement passes equals
+    `match_response(scan_match_diff(...), params)`."""
+    e = evaluated
+    sol = finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
+                       e.prior_mean, e.prior_cov, e.code, params.astype(e.diff.dtype),
+                       throw=False)  # fmt: skip
+    if throw:
+        sol = sol.result.error_if(sol, sol.result != RESULTS.successful)
+    return sol
+
+
+@compiled
+def scan_match_diff(
+    current: RangeProfile,
+    previous: RangeProfile,
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor: AbstractSensorModel,
+    lattice_shape: LatticeShape,
+    params: MatchParameters | None = None,
+) -> LatticeDiff:
+    """The κ-independent part of `scan_match` (same arguments): the Diff lattice, for
+    `match_response`. The matcher's refinement passes re-centre the lattice on a
+    κ-dependent estimate, so `params.refinement_passes` must be 0.
+
+    Raises:
+        ValueError: as `scan_match`, or `params.refinement_passes > 0`.
+    """
+    current, previous, mean, cov, params, chunk, code = prepare(
+        current, previous, prior_mean, prior_cov, lattice_shape, params
+    )
+    if params.refinement_passes:
+        raise ValueError(
+            "scan_match_diff: refinement passes depend on κ; use scan_match "
+            f"(params.refinement_passes={params.refinement_passes})"
+        )
+    return _evaluate(current, previous, mean, cov, code, lattice_shape, theta_scaled=False,
+                     sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+
+
+def _evaluate(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
+              params, chunk) -> LatticeDiff:  # fmt: skip
     lattice = lattice_positions(
         mean,
         cov,
@@ -480,6 +555,13 @@ def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled
     sums, counts = sums.reshape(shape), counts.reshape(shape)
     valid = counts >= params.min_common_bearings
     num_reference = jnp.sum(current.valid, dtype=jnp.int32)
-    return finish_match(
-        diff, sums, counts, valid, num_reference, lattice, mean, cov, code, params, throw=throw
-    )
+    return LatticeDiff(diff, sums, counts, valid, num_reference, lattice, mean, cov, code)
+
+
+def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
+              params, chunk, throw) -> MatchResult:  # fmt: skip
+    e = _evaluate(current, previous, mean, cov, code, lattice_shape, theta_scaled=theta_scaled,
+                  sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+    return finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
+                        e.prior_mean, e.prior_cov, e.code, params, throw=throw)  # fmt: skip
+
