@@ -61,28 +61,28 @@ def test_nees_inside_its_band_after_calibrating_kappa(world):
 def test_trials_from_evaluated_lattices_equal_full_matches_for_every_kappa():
     """`match_trials` (and `calibrate_kappa`) evaluate each trial's lattice once
     (`trial_diffs`) and take only the response per κ (`trials_from_diffs`): the same as one
-    `scan_match` of the simulated pair at that κ, for two κ and both κ rules."""
+    `scan_match` of the simulated pair at that κ. The calibration set of the corridor NEES
+    test above, so that both compiled calls are that test's."""
     from jaxego.experiments import trial_diffs, trials_from_diffs
 
     scene = sim.corridor_scene()
-    shape = jaxego.LatticeShape(5, 5, 7)
-    keys = jr.split(jr.PRNGKey(3), 3)
-    for params in (recommended_parameters(), jaxego.MatchParameters(n_sigma=3.0)):
-        evaluated = trial_diffs(keys, scene, shape, params)
-        for kappa in (0.2, 1.5):
-            p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
-            fast = trials_from_diffs(evaluated, p)
-            for i, key in enumerate(keys):
-                pair = sim.simulate_scan_pair(key, scene)
-                r = jaxego.scan_match(pair.current, pair.previous, pair.prior_mean,
-                                      pair.prior_cov, sensor=scene.sensor, lattice_shape=shape,
-                                      params=p)  # fmt: skip
-                e = np.array(r.mean - pair.truth)
-                e[2] = (e[2] + np.pi) % (2 * np.pi) - np.pi
-                np.testing.assert_allclose(np.asarray(fast.error[i]), e, rtol=0, atol=1e-9)
-                np.testing.assert_allclose(np.asarray(fast.std[i]) ** 2,
-                                           np.diag(np.asarray(r.covariance)), rtol=1e-9)  # fmt: skip
-                assert int(fast.result[i]) == 0
+    shape = plan_for_scene(scene, n_sigma=3.0)
+    params = recommended_parameters()
+    keys = jr.split(jr.split(jr.PRNGKey(11))[0], NUM_TRIALS)
+    evaluated = trial_diffs(keys, scene, shape, params)
+    for kappa in (0.2, 1.5):
+        p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
+        fast = trials_from_diffs(evaluated, p)
+        for i in range(3):
+            pair = sim.simulate_scan_pair(keys[i], scene)
+            r = jaxego.scan_match(pair.current, pair.previous, pair.prior_mean, pair.prior_cov,
+                                  sensor=scene.sensor, lattice_shape=shape, params=p)  # fmt: skip
+            e = np.array(r.mean - pair.truth)
+            e[2] = (e[2] + np.pi) % (2 * np.pi) - np.pi
+            np.testing.assert_allclose(np.asarray(fast.error[i]), e, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(np.asarray(fast.std[i]) ** 2,
+                                       np.diag(np.asarray(r.covariance)), rtol=1e-9)  # fmt: skip
+            assert int(fast.result[i]) == 0
     # the refinement passes re-centre on a κ-dependent estimate: no κ-free lattice there
     refined = jaxego.MatchParameters(refinement_passes=1,
                                      refinement_shape=jaxego.LatticeShape(3, 3, 1))
