@@ -4,7 +4,9 @@ worlds, with κ chosen by the documented rule (and the paper's κ = 1 reported a
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import jaxtyping
 import jax.random as jr
 import numpy as np
 import pytest
@@ -72,7 +74,7 @@ def test_trials_from_evaluated_lattices_equal_full_matches_for_every_kappa():
     evaluated = trial_diffs(keys, scene, shape, params)
     for kappa in (0.2, 1.5):
         p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
-        fast = trials_from_diffs(evaluated, p)
+        fast = trials_from_diffs(evaluated, jnp.asarray(kappa))
         for i in range(3):
             pair = sim.simulate_scan_pair(keys[i], scene)
             r = jaxego.scan_match(pair.current, pair.previous, pair.prior_mean, pair.prior_cov,
@@ -87,6 +89,10 @@ def test_trials_from_evaluated_lattices_equal_full_matches_for_every_kappa():
     refined = jaxego.MatchParameters(refinement_passes=1,
                                      refinement_shape=jaxego.LatticeShape(3, 3, 1))
     pair = sim.simulate_scan_pair(keys[0], scene)
+    # κ must be a scalar (a ValueError for users; the suite's jaxtyping hook catches it first)
+    one_lattice = jax.tree.map(lambda x: x[0], evaluated.diffs)
+    with pytest.raises((ValueError, jaxtyping.TypeCheckError), match="kappa"):
+        jaxego.scan_matching.match_response(one_lattice, jnp.ones(2))
     with pytest.raises(ValueError, match="refinement passes depend on κ"):
         jaxego.scan_matching.scan_match_diff(pair.current, pair.previous, pair.prior_mean,
                                              pair.prior_cov, sensor=scene.sensor,

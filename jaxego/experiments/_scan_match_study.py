@@ -66,8 +66,12 @@ def _match_pair(key, scene: ScanScene, shape: LatticeShape, params: MatchParamet
         pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
         lattice_shape=shape, params=params, throw=False,
     )  # fmt: skip
-    e = r.mean - pair.truth
-    return r, e.at[2].set(wrap_angle(e[2]))
+    return r, _pose_error(r.mean, pair.truth)
+
+
+def _pose_error(mean, truth):
+    e = mean - truth
+    return e.at[2].set(wrap_angle(e[2]))
 
 
 def match_trials(
@@ -91,7 +95,7 @@ def match_trials(
     """
     if params.refinement_passes:
         return _refined_match_trials(keys, scene, shape, params)
-    return trials_from_diffs(trial_diffs(keys, scene, shape, params), params)
+    return trials_from_diffs(trial_diffs(keys, scene, shape, params), params.kappa)
 
 
 class TrialDiffs(eqx.Module):
@@ -120,18 +124,18 @@ def trial_diffs(
 
 
 @jax.jit
-def trials_from_diffs(evaluated: TrialDiffs, params: MatchParameters) -> MatchTrials:
-    """`MatchTrials` of evaluated lattices under `params` (κ, χ² level; one vmapped call)."""
+def trials_from_diffs(evaluated: TrialDiffs, kappa: Float[Array, ""] | float) -> MatchTrials:
+    """`MatchTrials` of evaluated lattices under κ = `kappa` (one vmapped call; every other
+    setting is that of `trial_diffs`)."""
 
     def one(d, truth):
-        return _trial_metrics(match_response(d, params, throw=False), truth)
+        r = match_response(d, kappa, throw=False)
+        return _trial_metrics(r, _pose_error(r.mean, truth))
 
     return jax.vmap(one)(evaluated.diffs, evaluated.truth)
 
 
-def _trial_metrics(r, truth) -> MatchTrials:
-    e = r.mean - truth
-    e = e.at[2].set(wrap_angle(e[2]))
+def _trial_metrics(r, e) -> MatchTrials:
     nees = e @ _solve3(r.covariance, e)
     return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
 
@@ -140,15 +144,7 @@ def _trial_metrics(r, truth) -> MatchTrials:
 def _refined_match_trials(
     keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
 ) -> MatchTrials:
-    def one(key):
-        pair = simulate_scan_pair(key, scene)
-        r = scan_match(
-            pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
-            lattice_shape=shape, params=params, throw=False,
-        )  # fmt: skip
-        return _trial_metrics(r, pair.truth)
-
-    return jax.vmap(one)(keys)
+    return jax.vmap(lambda key: _trial_metrics(*_match_pair(key, scene, shape, params)))(keys)
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
@@ -212,10 +208,11 @@ def calibrate_kappa(
     evaluated = None if params.refinement_passes else trial_diffs(keys, scene, shape, params)
 
     def mean_nees(log_kappa):
-        p = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(math.exp(log_kappa)))
+        kappa = jnp.asarray(math.exp(log_kappa))
         if evaluated is None:
+            p = eqx.tree_at(lambda q: q.kappa, params, kappa)
             return float(reduce(match_trials(keys, scene, shape, p).nees))
-        return float(reduce(trials_from_diffs(evaluated, p).nees))
+        return float(reduce(trials_from_diffs(evaluated, kappa).nees))
 
     for _ in range(num_iterations):
         mid = 0.5 * (lo + hi)

@@ -65,6 +65,8 @@ class LatticeDiff(eqx.Module):
     The response $\exp(-\kappa_{eff}\mathrm{Diff})$ is the only place κ enters a match
     without refinement passes, so the lattice is evaluated once and `match_response` turns it
     into a `MatchResult` for any κ (a calibration sweep over κ costs one lattice evaluation).
+    Every other setting (the χ² level that clipped the sums, the minimum bearings, the κ rule)
+    is the evaluation's, kept in `params`.
 
     Attributes:
         diff: `(n_u, n_v, num_thetas)` mean clipped difference per candidate.
@@ -75,6 +77,7 @@ class LatticeDiff(eqx.Module):
         lattice: the traced `Lattice`.
         prior_mean, prior_cov: the sanitised prior (the fallback of a flagged match).
         code: the input checks' result code.
+        params: the `MatchParameters` of the evaluation (cast to its dtype).
     """
 
     diff: Float[Array, "n_u n_v num_thetas"]
@@ -86,6 +89,7 @@ class LatticeDiff(eqx.Module):
     prior_mean: Float[Array, "3"]
     prior_cov: Float[Array, "3 3"]
     code: RESULTS
+    params: MatchParameters
 
 
 # ---------------------------------------------------------------------------------------------
@@ -482,18 +486,29 @@ def scan_match(
 
 @compiled
 def match_response(
-    evaluated: LatticeDiff, params: MatchParameters, *, throw: bool = True
+    evaluated: LatticeDiff, kappa: Float[Array, ""] | float | None = None, *, throw: bool = True
 ) -> MatchResult:
-    """The match of an evaluated lattice under `params` (κ, χ² level and κ rule are read
-    here): `scan_match` without refinement passes equals
-    `match_response(scan_match_diff(...), params)`."""
-    e = evaluated
-    sol = finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
-                       e.prior_mean, e.prior_cov, e.code, params.astype(e.diff.dtype),
-                       throw=False)  # fmt: skip
-    if throw:
-        sol = sol.result.error_if(sol, sol.result != RESULTS.successful)
-    return sol
+    """The match of an evaluated lattice under κ = `kappa` (default: the evaluation's); every
+    other setting is the evaluation's. `scan_match` without refinement passes equals
+    `match_response(scan_match_diff(...))`.
+
+    Raises:
+        ValueError: `evaluated` is not a `LatticeDiff`, or `kappa` is not a real scalar.
+    """
+    if not isinstance(evaluated, LatticeDiff):
+        raise ValueError(f"match_response needs a LatticeDiff (scan_match_diff), got {evaluated!r}")
+    params = evaluated.params
+    if kappa is not None:
+        kappa = jnp.asarray(kappa)
+        if kappa.ndim != 0 or not jnp.issubdtype(kappa.dtype, jnp.floating):
+            raise ValueError(f"kappa must be a real scalar, got shape {kappa.shape} {kappa.dtype}")
+        params = eqx.tree_at(lambda p: p.kappa, params, kappa.astype(params.kappa.dtype))
+    return _finish(evaluated, params, throw=throw)
+
+
+def _finish(e: LatticeDiff, params: MatchParameters, *, throw: bool) -> MatchResult:
+    return finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
+                        e.prior_mean, e.prior_cov, e.code, params, throw=throw)  # fmt: skip
 
 
 @compiled
@@ -555,13 +570,12 @@ def _evaluate(current, previous, mean, cov, code, lattice_shape, *, theta_scaled
     sums, counts = sums.reshape(shape), counts.reshape(shape)
     valid = counts >= params.min_common_bearings
     num_reference = jnp.sum(current.valid, dtype=jnp.int32)
-    return LatticeDiff(diff, sums, counts, valid, num_reference, lattice, mean, cov, code)
+    return LatticeDiff(diff, sums, counts, valid, num_reference, lattice, mean, cov, code,
+                       params)
 
 
 def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
               params, chunk, throw) -> MatchResult:  # fmt: skip
     e = _evaluate(current, previous, mean, cov, code, lattice_shape, theta_scaled=theta_scaled,
                   sensor=sensor, params=params, chunk=chunk)  # fmt: skip
-    return finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
-                        e.prior_mean, e.prior_cov, e.code, params, throw=throw)  # fmt: skip
-
+    return _finish(e, params, throw=throw)
