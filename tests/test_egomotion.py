@@ -36,6 +36,9 @@ SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 @functools.cache
 def _jitted(method, k=3, match_lags=None, symmetric=False, map_scans=None):
+    # notebook 03 builds the "proposed" and "without_uncertainty" runs of `_run()` exactly so
+    # (the sensor made inside the lambda, the same argument names): the suite compiles each
+    # program once for both. Keep the two alike.
     params = recommended_parameters(0.4) if method != "without_uncertainty" else (
         jaxego.MatchParameters(n_sigma=3.0)
     )
