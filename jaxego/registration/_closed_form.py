@@ -108,19 +108,60 @@ def horn_quaternion(
     _, c0 = _adjugate_det4(n)
     lam = jnp.minimum(jax.lax.stop_gradient(upper_bound) / safe_scale, jnp.sqrt(-1.5 * c2))
 
+    def quartic(lam):
+        return ((lam * lam + c2) * lam + c1) * lam + c0
+
     def newton(lam, _):
-        p = ((lam * lam + c2) * lam + c1) * lam + c0
+        # a step is taken only if it stays where the quartic is positive — above λ₁ in exact
+        # arithmetic, where Newton never oversteps; rounding can overstep (by more than the
+        # eigen-gap when the top two roots are close) and the iterate then stalls below λ₂
         dp = (4 * lam * lam + 2 * c2) * lam + c1
         ok = dp > 0
-        return lam - jnp.where(ok, p / jnp.where(ok, dp, 1.0), 0.0), None
+        new = lam - jnp.where(ok, quartic(lam) / jnp.where(ok, dp, 1.0), 0.0)
+        return jnp.where(ok & (quartic(new) > 0), new, lam), None
 
     lam, _ = jax.lax.scan(newton, lam, None, length=HORN_NEWTON_STEPS, unroll=5)
-    adj, _ = _adjugate_det4(n - lam[..., None, None] * jnp.eye(4, dtype=m.dtype))  # symmetric
-    norms = jnp.sum(adj * adj, axis=-1)
-    q = jnp.take_along_axis(adj, jnp.argmax(norms, -1)[..., None, None], axis=-2)[..., 0, :]
+    # The eigenvector: rounding leaves the root uncertain by ~sqrt(eps) where the top two
+    # eigenvalues are close (near-collinear points), enough to land nearer λ₂ than λ₁ (the
+    # adjugate is then Horn's *second* eigenvector, a 180° error no polish on SO(3) undoes).
+    # So the adjugate is taken at σ = λ + 4√eps, safely above λ₁: it is det·(N − σI)⁻¹,
+    # whose two dominant directions span the top two eigenvectors; the top Ritz vector of N
+    # in that plane is the eigenvector, to within eps over the eigen-gap (backward stable).
+    shift = 4.0 * jnp.sqrt(jnp.finfo(m.dtype).eps)
+    adj, _ = _adjugate_det4(n - (lam + shift)[..., None, None] * jnp.eye(4, dtype=m.dtype))
+    u = _largest_row(adj)
+    v = _largest_row(adj - jnp.sum(adj * u[..., None, :], -1)[..., :, None] * u[..., None, :])
+    q = _top_ritz_vector(n, u, v)
     size = jnp.sqrt(jnp.sum(q * q, -1, keepdims=True))
     identity = jnp.zeros_like(q).at[..., 0].set(1.0)
     return jnp.where(size > 0, q / jnp.where(size > 0, size, 1.0), identity)
+
+
+def _largest_row(a: Float[Array, "... 4 4"]) -> Float[Array, "... 4"]:
+    """The row of largest norm, normalised (zero if all rows are)."""
+    norms = jnp.sum(a * a, axis=-1)
+    row = jnp.take_along_axis(a, jnp.argmax(norms, -1)[..., None, None], axis=-2)[..., 0, :]
+    size = jnp.sqrt(jnp.max(norms, -1))[..., None]
+    return jnp.where(size > 0, row / jnp.where(size > 0, size, 1.0), 0.0)
+
+
+def _top_ritz_vector(
+    n: Float[Array, "... 4 4"], u: Float[Array, "... 4"], v: Float[Array, "... 4"]
+) -> Float[Array, "... 4"]:
+    r"""Top eigenvector of $N$ restricted to the plane of the orthonormal $u$, $v$ (a zero `v`:
+    `u`). The 2×2 eigenvector $(d + r, b)$ or $(b, r - d)$, $d = (a - c)/2$, $r = |(d, b)|$,
+    whichever has no cancellation."""
+    nu = jnp.sum(n * u[..., None, :], -1)
+    a = jnp.sum(u * nu, -1)
+    b = jnp.sum(v * nu, -1)
+    c = jnp.sum(v * jnp.sum(n * v[..., None, :], -1), -1)
+    d = 0.5 * (a - c)
+    r = jnp.sqrt(d * d + b * b)
+    x = jnp.where(d >= 0, d + r, b)
+    y = jnp.where(d >= 0, b, r - d)
+    plane = jnp.any(v != 0, -1) & (r > 0)
+    x, y = jnp.where(plane, x, 1.0), jnp.where(plane, y, 0.0)
+    return x[..., None] * u + y[..., None] * v
 
 
 def horn_rotation(src_c: Float[Array, "n 3"], dst_c: Float[Array, "n 3"]) -> Float[Array, "3 3"]:
