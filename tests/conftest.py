@@ -8,6 +8,29 @@ from pathlib import Path
 # The tests that check a runtime error message take the `raising_errors` fixture below.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
+
+def _legacy_cpu_emitters() -> str:
+    """`XLA_FLAGS` for XLA's legacy CPU fusion emitters where this jaxlib accepts the flag
+    (probed in a subprocess: XLA aborts on an unknown flag), else ''.
+
+    The suite is compile-bound, and these emitters compile its programs ~30 % faster: the
+    whole suite took 715 s against 1051 s with XLA's default emitters in session 24 (clean
+    clone, cold cache, 2 workers; all tests pass with both). The run times of the kernels are
+    alike (scan-match step, paired bench: within this machine's noise). Set `XLA_FLAGS`
+    yourself (`XLA_FLAGS= pytest` for XLA's defaults) and the suite keeps yours."""
+    import subprocess
+    import sys
+
+    flag = "--xla_cpu_use_fusion_emitters=false"
+    probe = [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"]
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    ok = subprocess.run(probe, env=env, capture_output=True).returncode == 0
+    return flag if ok else ""
+
+
+if "XLA_FLAGS" not in os.environ:  # before JAX starts its CPU backend (workers inherit it)
+    os.environ["XLA_FLAGS"] = _legacy_cpu_emitters()
+
 import jax  # noqa: E402
 import jax.random as jr  # noqa: E402
 import pytest  # noqa: E402
