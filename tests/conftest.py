@@ -15,8 +15,8 @@ def _legacy_cpu_emitters() -> str:
 
     The suite is compile-bound, and these emitters compile its programs ~30 % faster: the
     whole suite took 715 s against 1051 s with XLA's default emitters in session 24 (clean
-    clone, cold cache, 2 workers; all tests pass with both). The run times of the kernels are
-    alike (scan-match step, paired bench: within this machine's noise). Set `XLA_FLAGS`
+    clone, cold cache, 2 workers; all tests pass with both). The scan-match kernel runs
+    alike (two alternating bench runs: within this machine's noise). Set `XLA_FLAGS`
     yourself (`XLA_FLAGS= pytest` for XLA's defaults) and the suite keeps yours."""
     import subprocess
     import sys

@@ -178,10 +178,10 @@ def test_horn_rotation_matches_svd_reference(num_points, spread, noise, dtype):
     ref = _svd_rotation(src_c, dst_c)
     delta = np.einsum("bji,bjk->bik", ref, np.asarray(got, np.float64))
     angle_deg = np.degrees(ScipyRotation.from_matrix(delta).magnitude())
-    # measured worst cases over 4 × 1000 sets (both XLA CPU emitters): 1.2e-10° (float64),
-    # 0.02° (float32, minimal sets; LAPACK's float32 SVD 0.012°), 1.4e-3° (float32, pure
-    # noise; SVD 3e-4°), 1.4e-5° otherwise
-    bound = {np.float64: 1e-8, np.float32: 0.05 if num_points == 3 else 2e-3}[dtype]
+    # measured worst cases (both XLA CPU emitters): 1.2e-10° (float64, 4 × 1000 minimal
+    # sets), 0.02° (float32, minimal sets; LAPACK's float32 SVD 0.012°), 1.5e-4° (float32,
+    # these pure-noise sets; 1.4e-3° over 4 × 1000 of them, SVD 3e-4°), 1.3e-5° otherwise
+    bound = {np.float64: 1e-8, np.float32: 0.05 if num_points == 3 else 1e-3}[dtype]
     assert np.all(np.isfinite(angle_deg)) and angle_deg.max() < bound
 
 

@@ -6,8 +6,8 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jaxtyping
 import jax.random as jr
+import jaxtyping
 import numpy as np
 import pytest
 

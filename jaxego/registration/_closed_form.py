@@ -111,16 +111,21 @@ def horn_quaternion(
     def quartic(lam):
         return ((lam * lam + c2) * lam + c1) * lam + c0
 
-    def newton(lam, _):
+    def newton(carry, _):
         # a step is taken only if it stays where the quartic is positive — above λ₁ in exact
         # arithmetic, where Newton never oversteps; rounding can overstep (by more than the
-        # eigen-gap when the top two roots are close) and the iterate then stalls below λ₂
+        # eigen-gap when the top two roots are close) and the iterate then stalls below λ₂.
+        # The quartic's value at the iterate is carried: one evaluation a step.
+        lam, p = carry
         dp = (4 * lam * lam + 2 * c2) * lam + c1
         ok = dp > 0
-        new = lam - jnp.where(ok, quartic(lam) / jnp.where(ok, dp, 1.0), 0.0)
-        return jnp.where(ok & (quartic(new) > 0), new, lam), None
+        new = lam - jnp.where(ok, p / jnp.where(ok, dp, 1.0), 0.0)
+        p_new = quartic(new)
+        take = ok & (p_new > 0)
+        return (jnp.where(take, new, lam), jnp.where(take, p_new, p)), None
 
-    lam, _ = jax.lax.scan(newton, lam, None, length=HORN_NEWTON_STEPS, unroll=5)
+    (lam, _), _ = jax.lax.scan(newton, (lam, quartic(lam)), None, length=HORN_NEWTON_STEPS,
+                               unroll=5)  # fmt: skip
     # The eigenvector: rounding leaves the root uncertain by ~sqrt(eps) where the top two
     # eigenvalues are close (near-collinear points), enough to land nearer λ₂ than λ₁ (the
     # adjugate is then Horn's *second* eigenvector, a 180° error no polish on SO(3) undoes).

@@ -493,14 +493,16 @@ def match_response(
     `match_response(scan_match_diff(...))`.
 
     Raises:
-        ValueError: `evaluated` is not a `LatticeDiff`, or `kappa` is not a real scalar.
+        ValueError: `evaluated` is not a `LatticeDiff`, or `kappa` is not a real scalar
+            (a float or an int, as `MatchParameters.kappa`).
     """
     if not isinstance(evaluated, LatticeDiff):
         raise ValueError(f"match_response needs a LatticeDiff (scan_match_diff), got {evaluated!r}")
     params = evaluated.params
     if kappa is not None:
         kappa = jnp.asarray(kappa)
-        if kappa.ndim != 0 or not jnp.issubdtype(kappa.dtype, jnp.floating):
+        real = any(jnp.issubdtype(kappa.dtype, t) for t in (jnp.floating, jnp.integer))
+        if kappa.ndim != 0 or not real:
             raise ValueError(f"kappa must be a real scalar, got shape {kappa.shape} {kappa.dtype}")
         params = eqx.tree_at(lambda p: p.kappa, params, kappa.astype(params.kappa.dtype))
     return _finish(evaluated, params, throw=throw)
