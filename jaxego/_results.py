@@ -36,3 +36,8 @@ class RESULTS(optx.RESULTS):
     not_matched = (
         "The match was not computed: the run's `match_lags` leave this scan of the window out."
     )
+    invalid_parameters = (
+        "A matcher parameter is outside its domain (κ and the spacing finite and > 0, the χ² "
+        "level in (0, 1), n_sigma finite and > 0, the clip softness finite and >= 0, max_gap "
+        "and gap_ratio >= 0; see `scan_matching.TRACED_DOMAINS`)."
+    )

@@ -2,6 +2,7 @@
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,6 +66,40 @@ def test_result_codes_and_finite_fallbacks(name):
         finite_mean = jnp.where(jnp.isfinite(mean), mean, 0.0)
         np.testing.assert_allclose(np.asarray(res.mean), np.asarray(finite_mean))
         assert int(res.num_valid_bearings) == 0
+
+
+#: a value outside each traced parameter's domain (`scan_matching.TRACED_DOMAINS`)
+OUT_OF_DOMAIN = {"kappa": (0.0, -1.0, np.nan, np.inf), "chi2_level": (0.0, 1.0, 1.5, np.nan),
+                 "clip_softness": (-0.1, np.inf), "spacing": (0.0, -50.0, np.inf),
+                 "n_sigma": (0.0, np.nan), "max_gap": (-1.0, np.nan), "gap_ratio": (-0.1, np.nan)}  # fmt: skip
+
+
+def test_parameters_outside_their_domain():
+    """Concrete: a clear error when the parameters are built. Traced (a value reached inside
+    jit, e.g. by a gradient step): the match is flagged `invalid_parameters` and returns the
+    prior, finite everywhere — before, κ = NaN or inf and χ² levels ≥ 1 gave NaN means
+    flagged `successful`. The suite's compiled kernel: every parameter is traced there."""
+    assert set(OUT_OF_DOMAIN) == set(jaxego.scan_matching.TRACED_DOMAINS)
+    cur, prev, mean, cov, _ = _cases()["successful"]
+    good = jaxego.MatchParameters(**PARAMS)
+    for name, values in OUT_OF_DOMAIN.items():
+        for bad in values:
+            with raises_bad_input(f"MatchParameters.{name} must be"):
+                jaxego.MatchParameters(**{**PARAMS, name: bad})
+            params = eqx.tree_at(lambda p: getattr(p, name), good,
+                                 jnp.full_like(getattr(good, name), bad))  # fmt: skip
+            res = jitted_scan_match(SHAPE)(cur, prev, mean, cov, omni_sensor(), params)
+            assert res.result == RESULTS.invalid_parameters, (name, bad)
+            for leaf in jax.tree_util.tree_leaves(res):
+                if jnp.issubdtype(leaf.dtype, jnp.floating):
+                    assert np.all(np.isfinite(np.asarray(leaf))), (name, bad)
+            np.testing.assert_allclose(np.asarray(res.mean), np.asarray(mean))
+    # the domains' edges inside are accepted
+    for name, value in [("clip_softness", 0.0), ("max_gap", 0.0), ("gap_ratio", 0.0),
+                        ("chi2_level", 1e-6), ("kappa", 1e-6)]:  # fmt: skip
+        params = jaxego.MatchParameters(**{**PARAMS, name: value})
+        res = jitted_scan_match(SHAPE)(cur, prev, mean, cov, omni_sensor(), params)
+        assert res.result == RESULTS.successful, name
 
 
 def test_one_bad_trial_does_not_break_a_batch():

@@ -190,3 +190,7 @@ def test_gradients_finite_at_degenerate_inputs():
     for name, (c, p, S) in cases.items():
         grad, result = g(jnp.asarray(1.0), c, p, S)
         assert np.isfinite(float(grad)), name
+    # a gradient step that leaves κ's domain: flagged, the prior returned, a zero gradient
+    for kappa in (0.0, -1.0, np.nan, np.inf):
+        grad, result = g(jnp.asarray(kappa), cur, prev, cov)
+        assert result == jaxego.RESULTS.invalid_parameters and float(grad) == 0.0, kappa

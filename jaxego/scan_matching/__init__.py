@@ -19,7 +19,11 @@ from ._match import (
     scan_match as scan_match,
     scan_match_diff as scan_match_diff,
 )
-from ._parameters import MatchParameters as MatchParameters
+from ._parameters import (
+    TRACED_DOMAINS as TRACED_DOMAINS,
+    MatchParameters as MatchParameters,
+    sanitize_parameters as sanitize_parameters,
+)
 from ._predicted_view import PredictedView as PredictedView, predicted_view as predicted_view
 from ._response import (
     chi2_threshold as chi2_threshold,

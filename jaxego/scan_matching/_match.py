@@ -11,6 +11,7 @@ the current profile under every θ shift (O(n_θ M)); positions are processed in
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
@@ -18,7 +19,7 @@ from .._numerics import is_psd3, materialize, materialize_differentiable
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
-from ._parameters import MatchParameters
+from ._parameters import MatchParameters, sanitize_parameters
 from ._predicted_view import predicted_view
 from ._response import (
     chi2_threshold,
@@ -381,6 +382,8 @@ def prepare(
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"range profiles must be floating point, got {dtype}")
     params = (MatchParameters() if params is None else params).astype(dtype)
+    params, params_ok = sanitize_parameters(params)  # traced values outside their domain
+    code_params = RESULTS.where(params_ok, RESULTS.successful, RESULTS.invalid_parameters)
     chunk = check_lattice(
         lattice_shape, current.num_bearings, params, jnp.dtype(dtype).itemsize, num_scans
     )
@@ -393,7 +396,7 @@ def prepare(
         spacing=params.spacing,
         bearing_step=current.bearing_step,
     )
-    code = _first_failure(code_prior, code_c, code_p)
+    code = _first_failure(code_params, code_prior, code_c, code_p)
     return current, previous, mean, cov, params, chunk, code
 
 
@@ -431,8 +434,8 @@ def scan_match(
 
     Returns:
         `MatchResult`. Flagged results (`too_few_bearings`, `no_valid_candidate`,
-        `invalid_prior`, `invalid_measurement`) carry the prior (sanitised) as mean and
-        prior + floor as covariance: finite values and gradients.
+        `invalid_prior`, `invalid_measurement`, `invalid_parameters`) carry the prior
+        (sanitised) as mean and prior + floor as covariance: finite values and gradients.
 
     Raises:
         ValueError: wrong shapes or dtypes, different bearing grids, `n_theta > M`, or a
@@ -484,7 +487,6 @@ def scan_match(
     return sol
 
 
-@compiled
 def match_response(
     evaluated: LatticeDiff, kappa: Float[Array, ""] | float | None = None, *, throw: bool = True
 ) -> MatchResult:
@@ -494,17 +496,31 @@ def match_response(
 
     Raises:
         ValueError: `evaluated` is not a `LatticeDiff`, or `kappa` is not a real scalar
-            (a float or an int, as `MatchParameters.kappa`).
+            (a float or an int, as `MatchParameters.kappa`) or, when concrete, not finite
+            and > 0 (a traced one outside that domain flags the result
+            `invalid_parameters`).
     """
     if not isinstance(evaluated, LatticeDiff):
         raise ValueError(f"match_response needs a LatticeDiff (scan_match_diff), got {evaluated!r}")
+    if kappa is not None:
+        dtype = jnp.result_type(kappa)
+        real = any(jnp.issubdtype(dtype, t) for t in (jnp.floating, jnp.integer))
+        if jnp.ndim(kappa) != 0 or not real:
+            raise ValueError(f"kappa must be a real scalar, got shape {jnp.shape(kappa)} {dtype}")
+        if not isinstance(kappa, jax.core.Tracer) and not (np.isfinite(kappa) and kappa > 0):
+            raise ValueError(f"kappa must be finite and > 0, got {kappa}")
+        kappa = jnp.asarray(kappa)  # traced in the program: one compile serves every κ
+    return _match_response(evaluated, kappa, throw=throw)
+
+
+@compiled
+def _match_response(evaluated: LatticeDiff, kappa, *, throw: bool) -> MatchResult:
     params = evaluated.params
     if kappa is not None:
-        kappa = jnp.asarray(kappa)
-        real = any(jnp.issubdtype(kappa.dtype, t) for t in (jnp.floating, jnp.integer))
-        if kappa.ndim != 0 or not real:
-            raise ValueError(f"kappa must be a real scalar, got shape {kappa.shape} {kappa.dtype}")
-        params = eqx.tree_at(lambda p: p.kappa, params, kappa.astype(params.kappa.dtype))
+        kappa = jnp.asarray(kappa, params.kappa.dtype)
+        params, ok = sanitize_parameters(eqx.tree_at(lambda p: p.kappa, params, kappa))
+        code = RESULTS.where(ok, RESULTS.successful, RESULTS.invalid_parameters)
+        evaluated = eqx.tree_at(lambda e: e.code, evaluated, _first_failure(evaluated.code, code))
     return _finish(evaluated, params, throw=throw)
 
 

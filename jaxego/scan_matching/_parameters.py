@@ -3,17 +3,32 @@ they fix shapes or branches).
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from ..sensors._models import _as_float
 from ._lattice import LatticeShape
 
 
+#: the domain of every traced field: (description, test on an array, value that replaces an
+#: out-of-domain one inside `jit`, the field's default)
+TRACED_DOMAINS: dict[str, tuple[str, object, float]] = {
+    "kappa": ("finite and > 0", lambda x: jnp.isfinite(x) & (x > 0), 1.0),
+    "chi2_level": ("in (0, 1)", lambda x: (x > 0) & (x < 1), 0.99),
+    "clip_softness": ("finite and >= 0", lambda x: jnp.isfinite(x) & (x >= 0), 0.0),
+    "spacing": ("finite and > 0", lambda x: jnp.isfinite(x) & (x > 0), 50.0),
+    "n_sigma": ("finite and > 0", lambda x: jnp.isfinite(x) & (x > 0), 1.0),
+    "max_gap": (">= 0", lambda x: x >= 0, 200.0),
+    "gap_ratio": (">= 0", lambda x: x >= 0, 0.1),
+}
+
+
 class MatchParameters(eqx.Module):
     r"""Parameters of `scan_match` and its baselines.
 
-    Traced (differentiable) fields:
+    Traced (differentiable) fields (domains in `TRACED_DOMAINS`; a concrete value outside its
+    domain is refused here, a traced one is flagged `invalid_parameters` by the matcher):
         kappa: response sharpness $\kappa$ in $r = \exp(-\kappa_{eff}\,\mathrm{Diff})$
             (paper: 1).
         chi2_level: level $\ell$ of the $\chi^2(1)$ clip $\tau$ (default 0.99 → 6.63).
@@ -110,9 +125,31 @@ class MatchParameters(eqx.Module):
         ):
             if jnp.ndim(getattr(self, name)) != 0:
                 raise ValueError(f"MatchParameters.{name} must be a scalar")
+        for name, (domain, inside, _) in TRACED_DOMAINS.items():
+            value = getattr(self, name)
+            if not isinstance(value, jax.core.Tracer) and not bool(inside(value)):
+                raise ValueError(f"MatchParameters.{name} must be {domain}, got {float(value)}")
 
     def astype(self, dtype) -> "MatchParameters":
         """The same parameters with every traced field cast to `dtype`."""
         import jax.tree_util as jtu
 
         return jtu.tree_map(lambda x: jnp.asarray(x, dtype=dtype), self)
+
+
+def sanitize_parameters(params: MatchParameters) -> tuple[MatchParameters, Bool[Array, ""]]:
+    """Inside `jit`: every traced field outside its domain (`TRACED_DOMAINS`) replaced by its
+    default, and whether all were inside. The caller flags the match `invalid_parameters`
+    (its result is then the prior): values and gradients stay finite, the gradient of a
+    replaced field is zero.
+    """
+    ok = jnp.ones((), bool)
+    fields, values = [], []
+    for name, (_, inside, default) in TRACED_DOMAINS.items():
+        value = getattr(params, name)
+        good = inside(value)
+        ok = ok & good
+        fields.append(name)
+        values.append(jnp.where(good, value, jnp.asarray(default, value.dtype)))
+    clean = eqx.tree_at(lambda p: tuple(getattr(p, n) for n in fields), params, tuple(values))
+    return clean, ok
