@@ -162,8 +162,11 @@ class RegistrationStudy(eqx.Module):
 def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int):
     """`trial(key, *args)` for every key, stacked along a leading trial axis.
 
-    `lax.map` over chunks of `batch_size` vmapped trials (a remainder runs as one more vmap).
+    `lax.map` over chunks of `batch_size` vmapped trials (a remainder runs as one more vmap);
+    `batch_size=1` is a plain `lax.map`, one trial at a time, with no `vmap` at all.
     """
+    if batch_size == 1:
+        return jax.lax.map(lambda key: trial(key, *args), keys)
     return jax.lax.map(lambda key: trial(key, *args), keys, batch_size=batch_size)
 
 
@@ -176,22 +179,28 @@ def registration_study(
     camera: StereoCamera | None = None,
     depth_range: tuple[float, float] = (600.0, 6000.0),
     methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
-    batch_size: int = 10,
+    batch_size: int = 1,
     workers: int | None = None,
     progress: bool = True,
 ) -> RegistrationStudy:
-    """Run paper B's Monte Carlo study: `num_trials` vmapped trials per (σ², n) cell.
+    """Run paper B's Monte Carlo study: `num_trials` trials per (σ², n) cell.
 
     One kernel is compiled (point count and pixel variance are traced, the point set is padded
-    to `max(point_counts)`), then each grid cell is one call: `lax.map` over chunks of
-    `batch_size` trials, each chunk vmapped. The chunks matter for speed: a vmapped
-    iterative solve runs every lane until the slowest converges, so one slow trial costs its
-    chunk, not the whole cell (500 trials in chunks of 10 ran ~2× faster than one vmap of
-    500). The cells run on `workers` host threads at once (default: one per CPU core, at
-    most 4): XLA's CPU runtime keeps a single call's small kernels on about one core, and the
-    cells are independent, so two threads ran the study's cells ~1.5× faster on a 2-core CPU
-    (results identical: each cell is the same compiled call). All trials use `throw=False`;
-    failures are counted in `failure_rate`.
+    to `max(point_counts)`), then each grid cell is one call: by default (`batch_size=1`) a
+    `lax.map` over the trials, one at a time, each trial's solvers running their own number
+    of steps; `batch_size > 1` maps over chunks of that many vmapped trials (a vmapped
+    iterative solve runs every lane until the slowest converges). The registration kernels
+    work over `(n,)` arrays of point components, so a trial alone keeps the CPU's vector
+    units busy: measured in session 25 (the default study, 2-core CPU, five runs of each,
+    alternating), the plain map compiles in 30–38 s against 41–60 s for chunks of 10
+    (under `vmap` the tracing takes ~12 s instead of 4–6 s, and XLA's compile grows by
+    a quarter) and runs
+    as fast (22–29 s against 23–30 s), the tables equal to 2e-14. The cells run on
+    `workers` host threads at once (default: one per CPU core, at most 4): XLA's CPU runtime
+    keeps a single call's small kernels on about one core, and the cells are independent, so
+    two threads ran the study's cells ~1.5× faster on a 2-core CPU (results identical: each
+    cell is the same compiled call). All trials use `throw=False`; failures are counted in
+    `failure_rate`.
     """
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()
