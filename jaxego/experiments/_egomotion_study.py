@@ -115,7 +115,13 @@ def room_trials(
     params: MatchParameters | None = None, match_correlation=0.0,
     lattice_shape: LatticeShape = STUDY_LATTICE,
 ) -> dict:  # fmt: skip
-    """Per-step ego-motion errors in robot-local coordinates over vmapped room runs.
+    """Per-step ego-motion errors in robot-local coordinates over room runs.
+
+    The runs are mapped one at a time (`lax.map`), not vmapped: each run is a `lax.scan` of
+    vectorised window-filter steps already. Measured in session 25 (20 runs of 12 steps,
+    two alternating runs of each, 2-core CPU): tracing 2.8–3.4 s against 5.0–6.2 s under
+    `vmap`, lowering 0.9–1.4 against 1.7–2.3 s, XLA's compile 8.8–11.3 against 9.7–15.6 s
+    and the run 0.86–1.02 against 1.27–1.38 s; the same NEES to the sixth digit.
 
     `match_correlation` (traced) is the filter's ρ (proposed method only).
     Returns a dict of arrays `(N, T-1, ...)`: `error` (estimated − true ego-motion, θ
@@ -140,7 +146,7 @@ def room_trials(
         return {"error": e, "nees": nees, "pose_nees": pose_nees,
                 "used": jnp.sum(sol.match_used[1:], -1)}  # fmt: skip
 
-    return jax.vmap(one)(keys)
+    return jax.lax.map(one, keys)
 
 
 def study_room():
