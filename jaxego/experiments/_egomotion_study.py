@@ -119,9 +119,10 @@ def room_trials(
 
     The runs are mapped one at a time (`lax.map`), not vmapped: each run is a `lax.scan` of
     vectorised window-filter steps already. Measured in session 25 (20 runs of 12 steps,
-    two alternating runs of each, 2-core CPU): tracing 2.8–3.4 s against 5.0–6.2 s under
-    `vmap`, lowering 0.9–1.4 against 1.7–2.3 s, XLA's compile 8.8–11.3 against 9.7–15.6 s
-    and the run 0.86–1.02 against 1.27–1.38 s; the same NEES to the sixth digit.
+    2-core CPU, three runs of each, two with XLA's legacy CPU emitters): tracing 2.8–3.4 s
+    against 5.0–6.2 s under `vmap`, lowering 0.9–1.4 against 1.7–2.3 s, XLA's compile
+    8.8–11.3 against 9.7–15.6 s and the run 0.86–1.02 against 1.27–1.38 s; the same NEES
+    to the sixth digit.
 
     `match_correlation` (traced) is the filter's ρ (proposed method only).
     Returns a dict of arrays `(N, T-1, ...)`: `error` (estimated − true ego-motion, θ
