@@ -350,9 +350,11 @@ def test_register_pixels_from_an_initial_motion():
 
 @functools.cache
 def _monte_carlo_trials():
-    """One compiled, vmapped study trial for both Monte Carlo tests below (the point count
-    and the pixel variance are traced): Euclidean, paper GN ML, joint ML, image-space ML, at
-    depths where linearisation holds."""
+    """One compiled study trial mapped over the keys, for both Monte Carlo tests below (the
+    point count and the pixel variance are traced): Euclidean, paper GN ML, joint ML,
+    image-space ML, at depths where linearisation holds. A plain `lax.map`, as the study
+    does: this kernel took 22 s to trace and compile against 34 s vmapped (vmap == loop is
+    tested in `test_registration_transforms`)."""
     from jaxego.experiments import paper_b_motion, registration_trial
 
     rotation, translation = paper_b_motion()
@@ -373,7 +375,7 @@ def _monte_carlo_trials():
         depth_range=(600.0, 2500.0),
         methods=methods,
     )
-    return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    return jax.jit(lambda keys, n, var: jax.lax.map(lambda k: one(k, n, var), keys))
 
 
 def test_covariances_are_consistent_monte_carlo():
