@@ -2,6 +2,7 @@
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -93,9 +94,12 @@ def test_bad_input():
         tune_matcher(*data, grid_spread=0.0, **kw)
     with raises_bad_input("clip_softness must start positive"):
         tune_matcher(*data, fields=("clip_softness",), **kw)  # 0: the hard clip
+    # MatchParameters refuses a level of 1 itself; one set by `tree_at` meets the tuner's check
+    with raises_bad_input(r"MatchParameters.chi2_level must be in \(0, 1\)"):
+        jaxego.MatchParameters(**{**START, "chi2_level": 1.0})
+    at_one = eqx.tree_at(lambda p: p.chi2_level, params, jnp.asarray(1.0))
     with raises_bad_input(r"chi2_level must start inside \(0, 1\)"):
-        tune_matcher(*data, sensor=sensor, lattice_shape=SHAPE,
-                     params=jaxego.MatchParameters(**{**START, "chi2_level": 1.0}))  # fmt: skip
+        tune_matcher(*data, sensor=sensor, lattice_shape=SHAPE, params=at_one)
     with raises_bad_input(r"truth must have shape \(8, 3\)"):
         tune_matcher(*data[:4], data[4][:, :2], **kw)
     with raises_bad_input(r"prior_cov must have shape \(8, 3, 3\)"):
