@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> dict:
     from .. import io, trajectory
     from ..pipelines import end_to_end_drift, run_stereo_sequence, sequence_features
     from ..plot import plot_stereo_trajectories
+    from ..experiments._concurrency import run_concurrently
     from ..stereo import StepParameters
 
     sequence = io.read_stereo_sequence(args.directory)
@@ -55,14 +56,20 @@ def run(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary, written = {}, {}
-    for obj in objectives:
-        run_ = run_stereo_sequence(
+
+    def run_objective(obj):
+        return run_stereo_sequence(
             sequence,
             objective=obj,
             pixel_variance=args.pixel_variance,
             features=features,
             step_params=params,
         )
+
+    # the objectives on host threads at once: each compiles its own step kernel (the
+    # objective is static), and XLA's compiles and runs release the GIL
+    runs = run_concurrently(run_objective, objectives)
+    for obj, run_ in zip(objectives, runs):
         steps = run_.odometry.steps
         inl = np.asarray(steps.num_inliers)
         info = {
