@@ -69,9 +69,15 @@ def test_result_codes_and_finite_fallbacks(name):
 
 
 #: a value outside each traced parameter's domain (`scan_matching.TRACED_DOMAINS`)
-OUT_OF_DOMAIN = {"kappa": (0.0, -1.0, np.nan, np.inf), "chi2_level": (0.0, 1.0, 1.5, np.nan),
-                 "clip_softness": (-0.1, np.inf), "spacing": (0.0, -50.0, np.inf),
-                 "n_sigma": (0.0, np.nan), "max_gap": (-1.0, np.nan), "gap_ratio": (-0.1, np.nan)}  # fmt: skip
+OUT_OF_DOMAIN = {
+    "kappa": (0.0, -1.0, np.nan, np.inf),
+    "chi2_level": (0.0, 1.0, 1.5, np.nan),
+    "clip_softness": (-0.1, np.inf),
+    "spacing": (0.0, -50.0, np.inf),
+    "n_sigma": (0.0, np.nan),
+    "max_gap": (-1.0, np.nan),
+    "gap_ratio": (-0.1, np.nan),
+}
 
 
 def test_parameters_outside_their_domain():
