@@ -11,7 +11,6 @@ the current profile under every θ shift (O(n_θ M)); positions are processed in
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
@@ -19,7 +18,7 @@ from .._numerics import is_psd3, materialize, materialize_differentiable
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
-from ._parameters import MatchParameters, sanitize_parameters
+from ._parameters import TRACED_DOMAINS, MatchParameters, sanitize_parameters
 from ._predicted_view import predicted_view
 from ._response import (
     chi2_threshold,
@@ -507,8 +506,9 @@ def match_response(
         real = any(jnp.issubdtype(dtype, t) for t in (jnp.floating, jnp.integer))
         if jnp.ndim(kappa) != 0 or not real:
             raise ValueError(f"kappa must be a real scalar, got shape {jnp.shape(kappa)} {dtype}")
-        if not isinstance(kappa, jax.core.Tracer) and not (np.isfinite(kappa) and kappa > 0):
-            raise ValueError(f"kappa must be finite and > 0, got {kappa}")
+        domain, inside, _ = TRACED_DOMAINS["kappa"]  # the same domain as MatchParameters'
+        if not isinstance(kappa, jax.core.Tracer) and not bool(inside(jnp.asarray(kappa))):
+            raise ValueError(f"kappa must be {domain}, got {kappa}")
         kappa = jnp.asarray(kappa)  # traced in the program: one compile serves every κ
     return _match_response(evaluated, kappa, throw=throw)
 
