@@ -80,18 +80,23 @@ def shifted_differences(
     pv = _extend(predicted_values, h, circular, 1.0)
     pvar = _extend(predicted_variance, h, circular, 1.0)
     pok = _extend(predicted_valid, h, circular, False)
-    sums = []
-    for s in range(n_theta):
-        both = pok[s : s + m] & current_valid
-        d = (current_values - pv[s : s + m]) ** 2 / (current_variance + pvar[s : s + m])
-        d = clip_difference(d, tau, softness)
-        sums.append(jnp.sum(jnp.where(both, d, 0.0)))
+
+    def clipped_sums(soft_clip: bool):
+        sums = []
+        for s in range(n_theta):
+            both = pok[s : s + m] & current_valid
+            d = (current_values - pv[s : s + m]) ** 2 / (current_variance + pvar[s : s + m])
+            d = clip_difference(d, tau, softness) if soft_clip else jnp.minimum(d, tau)
+            sums.append(jnp.sum(jnp.where(both, d, 0.0)))
+        return jnp.stack(sums)
+
+    sums = jax.lax.cond(softness > 0, lambda: clipped_sums(True), lambda: clipped_sums(False))
     # the common-bearing counts are a correlation of two 0/1 sequences: one convolution
     # (exact in float32 below 2^24 bearings) instead of n_θ separate reductions
     lhs = pok.astype(jnp.float32)[None, None, :]
     rhs = current_valid.astype(jnp.float32)[None, None, :]
     counts = jax.lax.conv_general_dilated(lhs, rhs, (1,), "VALID")[0, 0]
-    return jnp.stack(sums), jnp.round(counts).astype(jnp.int32)
+    return sums, jnp.round(counts).astype(jnp.int32)
 
 
 def response_weights(
