@@ -406,3 +406,83 @@ def test_ml_beats_euclidean_and_paper_gn_rotation_error_is_unbiased_in_sign():
     r_err = np.asarray(m.rotation_error).mean(0)
     assert t_err[2] < t_err[1] < t_err[0], t_err  # joint ML < paper ML < Euclidean
     assert r_err[2] < r_err[1] < r_err[0], r_err
+
+
+def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
+    """`solver="newton"` (ML): the closed-form gradient and Hessian of `_ml_newton` equal
+    JAX's derivatives of the cost; the solve reaches the Gauss–Newton optimum (padded and
+    unpadded problems), its implicit derivative matches central differences, and where
+    Newton cannot converge (a cap below its steps) the Gauss–Newton fallback runs."""
+    from jaxego.registration import _ml_newton
+    from jaxego.registration._components import component_weights
+    from jaxego.registration._objectives import MaximumLikelihood
+    from jaxego.registration._problem import make_problem
+
+    s = stereo_pair(4, 16, 0.5, 20)
+    args = (s.src, s.dst, s.src_cov, s.dst_cov)
+    # closed-form derivatives against jax.grad / jax.hessian of the cost in the tangent y
+    problem, _ = make_problem(*args, s.mask)
+    weights = component_weights(MaximumLikelihood(), MaximumLikelihood().precompute(
+        problem.src_cov, problem.dst_cov))  # fmt: skip
+    start = jaxego.register(s.src, s.dst, mask=s.mask)
+    r0, t0, scale = start.rotation, start.translation, jnp.asarray(700.0)
+    data = (tuple(problem.src[:, i] for i in range(3)), tuple(problem.dst[:, i] for i in range(3)),
+            weights[0], weights[1])  # fmt: skip
+    fixed = (problem.mask, r0, t0, scale)
+    m = np.asarray(s.mask)
+
+    def cost(y):
+        rot = jaxego.geometry.so3_exp(y[:3]) @ r0
+        v = (s.dst - s.src @ rot.T - (t0 + scale * y[3:]))[m]
+        cov = jnp.einsum("ij,njk,lk->nil", rot, s.src_cov[m], rot) + s.dst_cov[m]
+        return jnp.sum(v * jnp.linalg.solve(cov, v[..., None])[..., 0])
+
+    # at the optimum (there Newton's own Hessian is taken, and exact); far from it the
+    # fixed-weight one
+    opt = jitted_register("ml", "joint")(*args, s.mask)
+    y_opt = jnp.concatenate([jaxego.geometry.so3_log(opt.rotation @ r0.T),
+                             (opt.translation - t0) / scale])  # fmt: skip
+    grad, hess = _ml_newton._terms(y_opt, data, fixed, hessian=True)
+    np.testing.assert_allclose(grad, jax.grad(cost)(y_opt), atol=1e-5)
+    h_ref = jax.hessian(cost)(y_opt)
+    np.testing.assert_allclose(hess, h_ref, rtol=1e-7, atol=1e-7 * float(jnp.abs(h_ref).max()))
+    zero = jnp.zeros(6)
+    grad, hess = _ml_newton._terms(zero, data, fixed, hessian=True)
+    np.testing.assert_allclose(grad, jax.grad(cost)(zero), rtol=1e-10, atol=1e-6)
+    assert np.all(np.linalg.eigvalsh(np.asarray(hess)) > 0)  # positive definite either way
+    y = jnp.asarray([0.01, -0.02, 0.015, 0.003, -0.002, 0.004])
+    np.testing.assert_allclose(_ml_newton._terms(y, data, fixed, hessian=False)[0],
+                               jax.grad(cost)(y), rtol=1e-10, atol=1e-6)  # fmt: skip
+
+    newton = jitted_register("ml", "newton")
+    joint = jitted_register("ml", "joint")
+    for pair in (s, stereo_pair(5, 20, 0.1, 20)):  # padded (16 of 20) and full
+        a = (pair.src, pair.dst, pair.src_cov, pair.dst_cov, pair.mask)
+        got, ref = newton(*a), joint(*a)
+        assert got.result == jaxego.RESULTS.successful and ref.result == jaxego.RESULTS.successful
+        np.testing.assert_allclose(got.translation, ref.translation, atol=1e-8)
+        np.testing.assert_allclose(got.rotation, ref.rotation, atol=1e-12)
+        np.testing.assert_allclose(got.covariance, ref.covariance, rtol=1e-8, atol=1e-14)
+        assert int(got.num_steps) < int(ref.num_steps)
+
+    # implicit derivative (optimistix through the custom JVP) against central differences
+    def tx(dst):
+        return newton(s.src, dst, s.src_cov, s.dst_cov, s.mask).translation[0]
+
+    g = jax.grad(tx)(s.dst)
+    h = 1e-3
+    for i, k in [(0, 0), (3, 2), (7, 1)]:
+        e = jnp.zeros_like(s.dst).at[i, k].set(h)
+        fd = (tx(s.dst + e) - tx(s.dst - e)) / (2 * h)
+        np.testing.assert_allclose(g[i, k], fd, rtol=1e-5, atol=1e-9)
+    assert float(jnp.abs(g[~s.mask]).max()) == 0.0
+
+    # Newton capped below its steps: the fallback is Gauss–Newton from the closed form
+    capped = jaxego.register(*args, objective="ml", solver="newton", mask=s.mask, max_steps=2,
+                             throw=False)  # fmt: skip
+    gn = jaxego.register(*args, objective="ml", mask=s.mask, max_steps=2, throw=False)
+    assert capped.result == gn.result == jaxego.RESULTS.nonlinear_max_steps_reached
+    np.testing.assert_allclose(capped.translation, gn.translation, atol=1e-12)
+    assert int(capped.num_steps) == 4
+    with raises_bad_input("solver='newton' solves only the ml objective"):
+        jaxego.register(*args, objective="mahalanobis", solver="newton")

@@ -28,6 +28,7 @@ from ._so3 import (
     hat as hat,
     rotation_angle as rotation_angle,
     so3_exp as so3_exp,
+    so3_left_jacobian as so3_left_jacobian,
     so3_log as so3_log,
     to_euler as to_euler,
 )

@@ -24,6 +24,24 @@ def so3_exp(omega: Float[Array, "3"]) -> Float[Array, "3 3"]:
     return jaxlie.SO3.exp(omega).as_matrix()
 
 
+def so3_left_jacobian(omega: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    r"""Left Jacobian $J_l(\omega)$ of SO(3): $\exp([\omega + \delta]_\times) \approx
+    \exp([J_l(\omega)\delta]_\times)\exp([\omega]_\times)$ to first order in $\delta$.
+
+    $J_l = I + \frac{1 - \cos\theta}{\theta^2}[\omega]_\times
+    + \frac{\theta - \sin\theta}{\theta^3}[\omega]_\times^2$, $\theta = |\omega|$, with
+    Taylor series below $\theta^2 = 10^{-4}$ (values and gradients finite at 0).
+    """
+    t2 = jnp.sum(omega * omega)
+    small = t2 < 1e-4
+    t2_safe = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2_safe)
+    a = jnp.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - jnp.cos(t)) / t2_safe)
+    b = jnp.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (t - jnp.sin(t)) / (t2_safe * t))
+    w = hat(omega)
+    return jnp.eye(3, dtype=omega.dtype) + a * w + b * (w @ w)
+
+
 def so3_log(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
     r"""Axis-angle vector of a rotation matrix, angle in $[0, \pi]$ (jaxlie)."""
     return jaxlie.SO3.from_matrix(rotation).log()

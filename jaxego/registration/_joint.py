@@ -29,6 +29,10 @@ from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred
 from ._components import component_weights, whiten
+from ._ml_newton import solve_ml_newton
+from ._objectives import MaximumLikelihood
+
+NEWTON_STEPS = 10
 from ._problem import RegistrationProblem
 
 
@@ -85,8 +89,9 @@ def solve_joint(
     rtol: float,
     atol: float,
     least_squares_solver=None,
+    newton: bool = False,
 ):
-    """Returns `(rotation, translation, num_steps, result)`."""
+    """Returns `(rotation, translation, num_steps, result)`; `newton`: ML by `_ml_newton`."""
     r0 = jax.lax.stop_gradient(r0)
     t0 = jax.lax.stop_gradient(t0)
     scale = jax.lax.stop_gradient(_point_scale(problem))
@@ -94,33 +99,59 @@ def solve_joint(
     dst = tuple(problem.dst[:, i] for i in range(3))
     weights = component_weights(objective, aux)
 
-    def residuals(y, args):
-        src, dst, weights, mask = args
-        rotation = so3_exp(y[:3]) @ r0
-        translation = t0 + scale * y[3:]
-        v = [dst[i] - sum(rotation[i, j] * src[j] for j in range(3)) - translation[i]
-             for i in range(3)]  # fmt: skip
-        w = whiten(objective, rotation, v, weights)
-        return jnp.where(mask[None, :], jnp.stack(w), 0.0)
-
+    wide = jnp.dtype(problem.src.dtype) == jnp.float64
     if least_squares_solver is None:
         # float32: QR, since the Gram matrix squares the condition number (with it, ~1 % of
         # float32 ML problems cycled to the step cap on rounding noise; measured)
-        wide = jnp.dtype(problem.src.dtype) == jnp.float64
         least_squares_solver = optx.GaussNewton(
             rtol=rtol, atol=atol, linear_solver=NormalCholesky() if wide else lx.QR()
         )
-    sol = optx.least_squares(
-        residuals,
-        least_squares_solver,
-        jnp.zeros(6, dtype=problem.src.dtype),
-        args=(src, dst, weights, problem.mask),
-        max_steps=max_steps,
-        throw=False,
+    newton = newton and isinstance(objective, MaximumLikelihood)
+
+    def least_squares_from(r_start, t_start):
+        def residuals(y, args):
+            src, dst, weights, mask = args
+            rotation = so3_exp(y[:3]) @ r_start
+            translation = t_start + scale * y[3:]
+            v = [dst[i] - sum(rotation[i, j] * src[j] for j in range(3)) - translation[i]
+                 for i in range(3)]  # fmt: skip
+            w = whiten(objective, rotation, v, weights)
+            return jnp.where(mask[None, :], jnp.stack(w), 0.0)
+
+        sol = optx.least_squares(
+            residuals,
+            least_squares_solver,
+            jnp.zeros(6, dtype=problem.src.dtype),
+            args=(src, dst, weights, problem.mask),
+            max_steps=max_steps,
+            throw=False,
+        )
+        y = sol.value
+        rotation = so3_exp(y[:3]) @ r_start
+        return (rotation, t_start + scale * y[3:], sol.stats["num_steps"],
+                RESULTS.promote(sol.result))  # fmt: skip
+
+    if not newton:
+        return least_squares_from(r0, t0)
+    # ML: Newton on the exact gradient (`_ml_newton`); where it does not converge
+    # within `NEWTON_STEPS`, Gauss–Newton from the closed form. Under `vmap` both branches
+    # run; Gauss–Newton then starts from Newton's optimum where that converged, so that it
+    # stops there after two steps.
+    r_n, t_n, newton_steps, newton_result = solve_ml_newton(
+        problem, weights, r0, t0, scale, max_steps=min(NEWTON_STEPS, max_steps), rtol=rtol,
+        atol=atol,
+    )  # fmt: skip
+    converged = newton_result == RESULTS.successful
+
+    def fallback():
+        r_start = jax.lax.stop_gradient(jnp.where(converged, r_n, r0))
+        t_start = jax.lax.stop_gradient(jnp.where(converged, t_n, t0))
+        rotation, translation, steps, result = least_squares_from(r_start, t_start)
+        return rotation, translation, steps + newton_steps, result
+
+    return jax.lax.cond(
+        converged, lambda: (r_n, t_n, newton_steps, newton_result), fallback
     )
-    y = sol.value
-    rotation = so3_exp(y[:3]) @ r0
-    return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
 
 
 def whitened_innovations(

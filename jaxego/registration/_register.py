@@ -12,7 +12,12 @@ from ..geometry import matrix_to_quaternion
 from ._closed_form import solve_closed_form
 from ._joint import solve_joint
 from ._moments import register_euclidean_moments
-from ._objectives import AbstractRegistrationObjective, Euclidean, get_objective
+from ._objectives import (
+    AbstractRegistrationObjective,
+    Euclidean,
+    MaximumLikelihood,
+    get_objective,
+)
 from ._paper_gn import solve_paper
 from ._problem import (
     FALLBACK_VARIANCE,
@@ -25,7 +30,7 @@ from ._problem import (
 )
 from ._solution import RegistrationSolution
 
-Solver = Literal["auto", "closed_form", "paper", "joint"]
+Solver = Literal["auto", "closed_form", "paper", "joint", "newton"]
 
 
 def default_tolerances(dtype) -> tuple[float, float]:
@@ -64,6 +69,11 @@ def register(
         - `"paper"`: paper B's centroid + linearised-quaternion Gauss–Newton (Table 1), started
           from the closed form.
         - `"joint"`: exact joint minimisation over $(R, T)$ with optimistix (Gauss–Newton).
+        - `"newton"` (ML only, beyond the paper): the same optimum by optimistix's Newton root
+          find on the closed-form gradient and Hessian (`registration._ml_newton`), with
+          Gauss–Newton from the closed form where Newton does not converge within
+          `NEWTON_STEPS`. ~1.3–1.5× faster than `"joint"` in `vmap`ped batches at n ≥ 100;
+          at n ≤ 20 (poor closed-form starts, some fallbacks) ~0.8× in batches.
         - `"auto"` (default): closed form for Euclidean, joint otherwise.
 
     Works under `jit` and `vmap` (one problem; batch with `vmap`); padded point sets take a
@@ -101,10 +111,14 @@ def register(
         Paper B (`shared/seeds/001_…`), §III (objectives) and §IV, Table 1 (solver).
     """
     obj = get_objective(objective)
-    if solver not in ("auto", "closed_form", "paper", "joint"):
+    if solver not in ("auto", "closed_form", "paper", "joint", "newton"):
         raise ValueError(
-            f"solver must be 'auto', 'closed_form', 'paper' or 'joint', got {solver!r}"
+            f"solver must be 'auto', 'closed_form', 'paper', 'joint' or 'newton', got {solver!r}"
         )
+    if solver == "newton" and not isinstance(obj, MaximumLikelihood):
+        raise ValueError(f"solver='newton' solves only the ml objective, got {obj.name!r}")
+    if solver == "newton" and least_squares_solver is not None:
+        raise ValueError("solver='newton' takes no least_squares_solver")
     if obj.needs_covariances and (src_cov is None or dst_cov is None):
         raise ValueError(f"objective {obj.name!r} needs src_cov and dst_cov")
     if solver == "auto":
@@ -130,7 +144,7 @@ def register(
         rotation, translation, num_steps, solve_result = solve_paper(
             obj, problem, aux, max_steps=max_steps, rtol=rtol, atol=atol
         )
-    elif solver == "joint":
+    elif solver in ("joint", "newton"):
         rotation, translation, num_steps, solve_result = solve_joint(
             obj,
             problem,
@@ -141,6 +155,7 @@ def register(
             rtol=rtol,
             atol=atol,
             least_squares_solver=least_squares_solver,
+            newton=solver == "newton",
         )
     result = RESULTS.where(result == RESULTS.successful, solve_result, result)
     covariance = None
