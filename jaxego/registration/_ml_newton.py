@@ -24,8 +24,11 @@ derivative is the closed-form Hessian (in $y$, through SO(3)'s left Jacobian); a
 (points, covariances) it is differentiated by JAX. The Hessian omits one term proportional to
 the gradient (the change of the left-trivialised frame), so it is exact at the optimum: the
 root is the exact ML optimum, Newton stays quadratic, and optimistix's implicit derivatives
-(which read the derivative at the root) are exact. Where the Hessian is not positive definite
-(far from the optimum) the step takes $2\sum J_u^T S^{-1} J_u$ alone, a Gram matrix.
+(which read the derivative at the root) are exact. Newton's own Hessian is taken where it is
+positive definite and its decrement $g^TH^{-1}g$ is below `NEWTON_DECREMENT`; farther from the
+optimum the fixed-weight Hessian $2\sum J_v^T S^{-1} J_v$, $J_v = [[Rs]_\times, -I]$
+(positive definite; a robust, linearly converging step). From a poor start (few points, high
+noise) this can still stall; `_joint.solve_joint` then falls back to Gauss–Newton.
 """
 
 import jax
