@@ -114,9 +114,25 @@ def main():
             )
         )
     )
+    newton = jax.jit(
+        jax.vmap(
+            lambda a, c, s_, d_, m: jaxego.register(
+                a, c, s_, d_, objective="ml", solver="newton", mask=m, throw=False
+            )
+        )
+    )
     c_ml = _timing.compile_time(ml, src, dst, sc, dc, mask)
+    c_newton = _timing.compile_time(newton, src, dst, sc, dc, mask)
     out = ml(src, dst, sc, dc, mask)
-    t_ml = _timing.median_time(lambda: jax.block_until_ready(ml(src, dst, sc, dc, mask))) / b
+    out_newton = newton(src, dst, sc, dc, mask)
+    med = _timing.interleaved_medians(
+        {
+            "joint": lambda: jax.block_until_ready(ml(src, dst, sc, dc, mask)),
+            "newton": lambda: jax.block_until_ready(newton(src, dst, sc, dc, mask)),
+        },
+        repeats=9,
+    )
+    t_ml, t_newton = med["joint"] / b, med["newton"] / b
     loop_ml = min(20, b)
     inits = [numpy_svd(np_src[i], np_dst[i]) for i in range(loop_ml)]
     t_scipy = (
@@ -137,6 +153,13 @@ def main():
             "jaxego joint ML (vmap)",
             t_ml,
             f"compile {c_ml:.2f} s, median {np.median(out.num_steps):.0f} GN steps",
+        ),
+        (
+            "jaxego ML, solver='newton' (vmap)",
+            t_newton,
+            f"compile {c_newton:.2f} s, median {np.median(out_newton.num_steps):.0f} Newton steps, "
+            f"max {np.max(out_newton.num_steps)}; same optimum to "
+            f"{np.abs(np.asarray(out_newton.translation - out.translation)).max():.1e} mm",
         ),
         ("scipy least_squares loop", t_scipy, f"same optimum to {agree:.1e} mm"),
     ]

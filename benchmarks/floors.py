@@ -17,7 +17,8 @@ target's budget, no arrangement of the rest of the kernel meets that target on t
    when it imports, Open3D in a Python loop, interleaved in the same run.
 3. Joint ML (target ≥ 100× `scipy.optimize.least_squares`). Not a floor: the cost of one
    Gauss–Newton step of `register(objective="ml")` (a batch's time over its median steps)
-   against the per-step budget that 100× scipy leaves, scipy timed in the same run.
+   against the per-step budget that 100× scipy leaves, scipy timed in the same run; and
+   `solver="newton"`, interleaved with it.
 
 Usage: python benchmarks/floors.py [--repeats 21]
 """
@@ -150,8 +151,21 @@ def ml_step_budget(n: int = 100, batch: int = 500) -> dict:
             )
         )
     )
+    newton = jax.jit(
+        jax.vmap(
+            lambda a, b, sa, sb, m: jaxego.register(
+                a, b, sa, sb, objective="ml", solver="newton", mask=m, throw=False
+            )
+        )
+    )
     out = jax.block_until_ready(ml(*args))
-    t_ml = _timing.median_time(lambda: jax.block_until_ready(ml(*args))) / batch
+    jax.block_until_ready(newton(*args))
+    med = _timing.interleaved_medians(
+        {"ml": lambda: jax.block_until_ready(ml(*args)),
+         "newton": lambda: jax.block_until_ready(newton(*args))},
+        repeats=9,
+    )  # fmt: skip
+    t_ml, t_newton = med["ml"] / batch, med["newton"] / batch
     host = [np.asarray(x) for x in args[:4]]
     loop = 20
     inits = [br.numpy_svd(host[0][i], host[1][i]) for i in range(loop)]
@@ -160,7 +174,7 @@ def ml_step_budget(n: int = 100, batch: int = 500) -> dict:
         repeats=3,
     ) / loop
     steps = float(np.median(np.asarray(out.num_steps)))
-    return {"ml": t_ml, "scipy": t_scipy, "steps": steps}
+    return {"ml": t_ml, "newton": t_newton, "scipy": t_scipy, "steps": steps}
 
 
 def main():
@@ -196,6 +210,8 @@ def main():
           f"scipy {ml['scipy'] * 1e3:.2f} ms ({ml['scipy'] / ml['ml']:.0f}×)")  # fmt: skip
     print(f"   100× scipy leaves {budget * 1e6:.1f} µs a step for 100 points; ours takes "
           f"{per_step / budget:.1f}× that")
+    print(f"   solver='newton' (the same optimum, ~5 cheaper steps): {ml['newton'] * 1e6:.0f} µs "
+          f"({ml['scipy'] / ml['newton']:.0f}× scipy)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -75,7 +75,9 @@ def _case(name):
     return next(args for n, args in _cases() if n == name)
 
 
-@pytest.mark.parametrize("solver", [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint")])
+@pytest.mark.parametrize(
+    "solver", [("euclidean", "closed_form"), ("ml", "paper"), ("ml", "joint"), ("ml", "newton")]
+)
 def test_result_codes_are_finite_and_one_bad_trial_never_breaks_a_batch(solver):
     cases = _cases()
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[args for _, args in cases])
@@ -120,8 +122,13 @@ def _nan_free_grad():
     constants of the program)."""
 
     def loss(dst, src, cov, mask):
-        sol = jaxego.register(src, dst, cov, cov, objective="ml", mask=mask, throw=False)
-        return jnp.sum(sol.translation) + jnp.sum(sol.rotation) + jnp.trace(sol.covariance)
+        out = 0.0
+        for solver in ("joint", "newton"):  # one program for both ML solvers
+            sol = jaxego.register(src, dst, cov, cov, objective="ml", solver=solver, mask=mask,
+                                  throw=False)  # fmt: skip
+            out = out + jnp.sum(sol.translation) + jnp.sum(sol.rotation)
+            out = out + jnp.trace(sol.covariance)
+        return out
 
     return jax.jit(jax.grad(loss))
 
