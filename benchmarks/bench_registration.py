@@ -44,6 +44,17 @@ def scipy_ml(src, dst, sc, dc, r0, t0):
     return scipy.optimize.least_squares(residual, np.zeros(6), method="lm", xtol=1e-10, ftol=1e-10)
 
 
+def batched_ml(solver: str):
+    """The ML registration of a batch `(src, dst, src_cov, dst_cov, mask)`: one vmapped jit."""
+    return jax.jit(
+        jax.vmap(
+            lambda a, c, s_, d_, m: jaxego.register(
+                a, c, s_, d_, objective="ml", solver=solver, mask=m, throw=False
+            )
+        )
+    )
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=500)
@@ -107,20 +118,7 @@ def main():
     _timing.report(rows[len(rows) // 2 :], baseline=rows[len(rows) // 2][0])
 
     # ---- joint ML ----------------------------------------------------------------------
-    ml = jax.jit(
-        jax.vmap(
-            lambda a, c, s_, d_, m: jaxego.register(
-                a, c, s_, d_, objective="ml", mask=m, throw=False
-            )
-        )
-    )
-    newton = jax.jit(
-        jax.vmap(
-            lambda a, c, s_, d_, m: jaxego.register(
-                a, c, s_, d_, objective="ml", solver="newton", mask=m, throw=False
-            )
-        )
-    )
+    ml, newton = batched_ml("joint"), batched_ml("newton")
     c_ml = _timing.compile_time(ml, src, dst, sc, dc, mask)
     c_newton = _timing.compile_time(newton, src, dst, sc, dc, mask)
     out = ml(src, dst, sc, dc, mask)

@@ -144,20 +144,7 @@ def ml_step_budget(n: int = 100, batch: int = 500) -> dict:
 
     pairs = _problems(n, batch)
     args = (pairs.src, pairs.dst, pairs.src_cov, pairs.dst_cov, pairs.mask)
-    ml = jax.jit(
-        jax.vmap(
-            lambda a, b, sa, sb, m: jaxego.register(
-                a, b, sa, sb, objective="ml", mask=m, throw=False
-            )
-        )
-    )
-    newton = jax.jit(
-        jax.vmap(
-            lambda a, b, sa, sb, m: jaxego.register(
-                a, b, sa, sb, objective="ml", solver="newton", mask=m, throw=False
-            )
-        )
-    )
+    ml, newton = br.batched_ml("joint"), br.batched_ml("newton")
     out = jax.block_until_ready(ml(*args))
     jax.block_until_ready(newton(*args))
     med = _timing.interleaved_medians(
