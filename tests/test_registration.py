@@ -442,12 +442,13 @@ def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
     opt = jitted_register("ml", "joint")(*args, s.mask)
     y_opt = jnp.concatenate([jaxego.geometry.so3_log(opt.rotation @ r0.T),
                              (opt.translation - t0) / scale])  # fmt: skip
-    grad, hess = _ml_newton._terms(y_opt, data, fixed, hessian=True)
+    grad, hess, near = _ml_newton._terms(y_opt, data, fixed, hessian=True)
+    assert bool(near)
     np.testing.assert_allclose(grad, jax.grad(cost)(y_opt), atol=1e-5)
     h_ref = jax.hessian(cost)(y_opt)
     np.testing.assert_allclose(hess, h_ref, rtol=1e-7, atol=1e-7 * float(jnp.abs(h_ref).max()))
     zero = jnp.zeros(6)
-    grad, hess = _ml_newton._terms(zero, data, fixed, hessian=True)
+    grad, hess, _ = _ml_newton._terms(zero, data, fixed, hessian=True)
     np.testing.assert_allclose(grad, jax.grad(cost)(zero), rtol=1e-10, atol=1e-6)
     assert np.all(np.linalg.eigvalsh(np.asarray(hess)) > 0)  # positive definite either way
     y = jnp.asarray([0.01, -0.02, 0.015, 0.003, -0.002, 0.004])
@@ -486,3 +487,5 @@ def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
     assert int(capped.num_steps) == 4
     with raises_bad_input("solver='newton' solves only the ml objective"):
         jaxego.register(*args, objective="mahalanobis", solver="newton")
+    with raises_bad_input("solver='newton' needs float64"):
+        jaxego.register(*(x.astype(jnp.float32) for x in args), objective="ml", solver="newton")

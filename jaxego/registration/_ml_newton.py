@@ -60,7 +60,9 @@ def _hat(x):  # [x]× as nested lists, None for the zero diagonal
 
 
 def _terms(y, data, fixed, *, hessian: bool):
-    """Gradient of the ML cost in `y` (6,) and, with `hessian`, its Hessian (6, 6)."""
+    """Gradient of the ML cost in `y` (6,) and, with `hessian`, the Hessian the step takes
+    (6, 6) and whether that is Newton's own (positive definite, decrement below
+    `NEWTON_DECREMENT`)."""
     src, dst, src_cov, dst_cov = data
     mask, r0, t0, scale = fixed
     rotation = so3_exp(y[:3]) @ r0
@@ -111,7 +113,7 @@ def _terms(y, data, fixed, *, hessian: bool):
     jl = so3_left_jacobian(y[:3])
     grad = jnp.concatenate([jl.T @ g_local[:3], scale * g_local[3:]])
     if not hessian:
-        return grad, None
+        return grad, None, None
     s = sums[n_grad:]
     trans = symmetric_from_lower(s[21:27], 3)
     exact = symmetric_from_lower(s[:6], 3) + symmetric_from_lower(s[6:12], 3)
@@ -128,7 +130,7 @@ def _terms(y, data, fixed, *, hessian: bool):
                               [jnp.stack(s[33:42]).reshape(3, 3).T, trans]])  # fmt: skip
     local = jnp.where(near, newton, fixed_weight)
     b = jax.scipy.linalg.block_diag(jl, scale * jnp.eye(3, dtype=jl.dtype))
-    return grad, b.T @ local @ b
+    return grad, b.T @ local @ b, near
 
 
 @jax.custom_jvp
@@ -143,7 +145,7 @@ def _instantiate(t, like):
 def _scaled_gradient_jvp(primals, tangents):
     y, data, fixed, norm = primals
     y_dot, data_dot = tangents[0], tangents[1]
-    grad, hess = _terms(y, data, fixed, hessian=True)
+    grad, hess, _ = _terms(y, data, fixed, hessian=True)
     out = grad / norm
     out_dot = jnp.zeros_like(out)
     if not isinstance(y_dot, SymbolicZero):
@@ -191,4 +193,12 @@ def solve_ml_newton(problem, weights, r0, t0, scale, *, max_steps: int, rtol: fl
     )
     y = sol.value
     rotation = so3_exp(y[:3]) @ r0
-    return rotation, t0 + scale * y[3:], sol.stats["num_steps"], RESULTS.promote(sol.result)
+    # accepted only in Newton's regime: a slow fixed-weight iteration (a poor start, few
+    # points) can meet the step-size test away from the optimum, above all in float32
+    _, _, near = _terms(jax.lax.stop_gradient(y), data, fixed, hessian=True)
+    result = RESULTS.where(
+        (sol.result == optx.RESULTS.successful) & ~near,
+        RESULTS.nonlinear_divergence,
+        RESULTS.promote(sol.result),
+    )
+    return rotation, t0 + scale * y[3:], sol.stats["num_steps"], result

@@ -73,7 +73,9 @@ def register(
           find on the closed-form gradient and Hessian (`registration._ml_newton`), with
           Gauss–Newton from the closed form where Newton does not converge within
           `NEWTON_STEPS`. ~1.3–1.5× faster than `"joint"` in `vmap`ped batches at n ≥ 100;
-          at n ≤ 20 (poor closed-form starts, some fallbacks) ~0.8× in batches.
+          at n ≤ 20 (poor closed-form starts, some fallbacks) ~0.8× in batches. float64
+          only. Where the ML cost is not convex (few points, high noise) a local solver's
+          path decides its minimum: Newton's may then differ from Gauss–Newton's.
         - `"auto"` (default): closed form for Euclidean, joint otherwise.
 
     Works under `jit` and `vmap` (one problem; batch with `vmap`); padded point sets take a
@@ -133,6 +135,11 @@ def register(
     if solver == "closed_form" and src_cov is None:  # all it needs are the points' moments
         return register_euclidean_moments(src, dst, mask, throw=throw)
     problem, result = make_problem(src, dst, src_cov, dst_cov, mask)
+    if solver == "newton" and jnp.dtype(problem.src.dtype) != jnp.float64:
+        raise ValueError(
+            "solver='newton' needs float64 points (in float32 its step-size test can stop a "
+            "slow approach away from the optimum); use solver='joint'"
+        )
     d_rtol, d_atol = default_tolerances(problem.src.dtype)
     rtol = d_rtol if rtol is None else rtol
     atol = d_atol if atol is None else atol
