@@ -72,7 +72,7 @@ def register(
         - `"newton"` (ML only, beyond the paper): the same optimum by optimistix's Newton root
           find on the closed-form gradient and Hessian (`registration._ml_newton`), with
           Gauss–Newton from the closed form where Newton does not converge within
-          `NEWTON_STEPS`. ~1.3–1.5× faster than `"joint"` in `vmap`ped batches at n ≥ 100;
+          `NEWTON_STEPS`. ~1.2× faster than `"joint"` in `vmap`ped batches at n ≥ 100;
           at n ≤ 20 (poor closed-form starts, some fallbacks) ~0.8× in batches. float64
           only. Where the ML cost is not convex (few points, high noise) a local solver's
           path decides its minimum: Newton's may then differ from Gauss–Newton's.
