@@ -184,7 +184,8 @@ def main():
           f"{cf['closed'] * 1e6:.2f} µs")  # fmt: skip
     if "open3d" in cf:
         budget = cf["open3d"] / 3
-        print(f"   Open3D: {cf['open3d'] * 1e6:.2f} µs ({cf['open3d'] / cf['closed']:.2f}× ours); "
+        print(f"   Open3D: {cf['open3d'] * 1e6:.2f} µs "
+              f"({cf['open3d'] / cf['closed']:.2f}× ours); "
               f"3× Open3D leaves {budget * 1e6:.2f} µs: the moment pass alone is "
               f"{cf['moments'] / budget:.2f}× that")  # fmt: skip
 

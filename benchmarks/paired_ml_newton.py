@@ -2,8 +2,9 @@
 the whitened residuals) and `solver="newton"` (Newton on the closed-form gradient and Hessian,
 Gauss–Newton fallback), on the same batch in one process, interleaved rounds.
 
-Prints result codes, step histograms, the largest differences of the optima, and the medians
-a registration with their paired ratio (vmapped batch, float64, CPU).
+Prints the first calls' times (compile and run), result codes, step histograms, the largest
+differences of the optima, and the medians a registration with their paired ratio (vmapped
+batch, float64, CPU).
 
 Usage: python benchmarks/paired_ml_newton.py PIXEL_VARIANCE NUM_POINTS [BATCH]
        e.g. 0.5 100 500
@@ -13,31 +14,61 @@ import sys
 import time
 
 import jax
+
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp, jax.random as jr, numpy as np, optimistix as optx
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from bench_registration import batched_ml
+
 import jaxego
-from jaxego.registration._joint import NormalCholesky
 from jaxego.experiments import paper_b_motion
 from jaxego.sim import simulate_stereo_pair
-var = float(sys.argv[1]); n = int(sys.argv[2]); b = int(sys.argv[3]) if len(sys.argv) > 3 else 500
-cam = jaxego.sensors.bumblebee(); rotation, translation = paper_b_motion()
-pairs = jax.vmap(lambda k: simulate_stereo_pair(k, cam, rotation, translation, n, var, max_points=max(n, 10)))(jr.split(jr.PRNGKey(0), b))
-args = (pairs.src, pairs.dst, pairs.src_cov, pairs.dst_cov, pairs.mask)
-gn = optx.GaussNewton(1e-10, 1e-10, linear_solver=NormalCholesky())
-old = jax.jit(jax.vmap(lambda a, c, s_, d_, m: jaxego.register(a, c, s_, d_, objective="ml", mask=m, throw=False, least_squares_solver=gn)))
-new = jax.jit(jax.vmap(lambda a, c, s_, d_, m: jaxego.register(
-    a, c, s_, d_, objective="ml", solver="newton", mask=m, throw=False)))
-t0 = time.perf_counter(); o = jax.block_until_ready(old(*args)); t1 = time.perf_counter(); nw = jax.block_until_ready(new(*args)); t2 = time.perf_counter()
-print(f"first calls (compile+run): old {t1-t0:.1f} s, new {t2-t1:.1f} s")
-print("results old", np.bincount(np.asarray(o.result._value)), "new", np.bincount(np.asarray(nw.result._value)))
-print("steps old", np.bincount(np.asarray(o.num_steps)), "new", np.bincount(np.asarray(nw.num_steps)))
-print("max |ΔT| mm", float(jnp.abs(o.translation - nw.translation).max()), "max |ΔR|", float(jnp.abs(o.rotation - nw.rotation).max()),
-      "max cost rel", float((jnp.abs(o.cost - nw.cost) / o.cost).max()), "cost new<=old+1e-9:", bool(jnp.all(nw.cost <= o.cost * (1 + 1e-9))),
-      "cov rel", float((jnp.abs(o.covariance - nw.covariance)).max() / jnp.abs(o.covariance).max()))
-fns = {"old": lambda: jax.block_until_ready(old(*args)), "new": lambda: jax.block_until_ready(new(*args))}
-ts = {k: [] for k in fns}
-for _ in range(9):
-    for k, f in fns.items():
-        f(); t = time.perf_counter(); f(); ts[k].append(time.perf_counter() - t)
-for k in ts: print(k, f"{np.median(ts[k]) / b * 1e6:.1f} µs/registration")
-print("paired ratio old/new", np.median(np.array(ts["old"]) / np.array(ts["new"])))
+
+
+def main():
+    variance, n = float(sys.argv[1]), int(sys.argv[2])
+    batch = int(sys.argv[3]) if len(sys.argv) > 3 else 500
+    cam = jaxego.sensors.bumblebee()
+    rotation, translation = paper_b_motion()
+    pairs = jax.vmap(
+        lambda k: simulate_stereo_pair(
+            k, cam, rotation, translation, n, variance, max_points=max(n, 10)
+        )
+    )(jr.split(jr.PRNGKey(0), batch))
+    args = (pairs.src, pairs.dst, pairs.src_cov, pairs.dst_cov, pairs.mask)
+    joint, newton = batched_ml("joint"), batched_ml("newton")
+    t0 = time.perf_counter()
+    old = jax.block_until_ready(joint(*args))
+    t1 = time.perf_counter()
+    new = jax.block_until_ready(newton(*args))
+    t2 = time.perf_counter()
+    print(f"first calls (compile + run): joint {t1 - t0:.1f} s, newton {t2 - t1:.1f} s")
+    codes = lambda s: np.bincount(np.asarray(s.result._value)).tolist()  # noqa: E731
+    steps = lambda s: np.bincount(np.asarray(s.num_steps)).tolist()  # noqa: E731
+    print("result codes: joint", codes(old), "newton", codes(new))
+    print("steps (histogram): joint", steps(old), "newton", steps(new))
+    print(
+        f"max |ΔT| {float(jnp.abs(old.translation - new.translation).max()):.2e} mm, "
+        f"max |ΔR| {float(jnp.abs(old.rotation - new.rotation).max()):.2e}, "
+        f"max relative Δcost {float((jnp.abs(old.cost - new.cost) / old.cost).max()):.2e}, "
+        f"max relative Δcovariance "
+        f"{float(jnp.abs(old.covariance - new.covariance).max() / jnp.abs(old.covariance).max()):.2e}"
+    )
+    fns = {"joint": lambda: jax.block_until_ready(joint(*args)),
+           "newton": lambda: jax.block_until_ready(newton(*args))}  # fmt: skip
+    times = {k: [] for k in fns}
+    for _ in range(9):
+        for k, f in fns.items():
+            f()
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    for k, t in times.items():
+        print(f"{k}: {np.median(t) / batch * 1e6:.1f} µs a registration")
+    ratio = np.median(np.array(times["joint"]) / np.array(times["newton"]))
+    print(f"paired ratio joint / newton: {ratio:.2f}×")
+
+
+if __name__ == "__main__":
+    main()

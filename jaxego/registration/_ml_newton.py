@@ -9,7 +9,7 @@ $M = R\Sigma_s R^T$, $w = S^{-1}v$, $a = Rs + Mw$, $K = [a]_\times - M[w]_\times
 - Hessian: $2\sum J_u^T S^{-1} J_u + C$ with $J_u = [K, -I]$ (the derivative of
   $v - \delta S\,w$) and the curvature of the rotation block
   $C = \sum -(wa^T + aw^T) + 2(w\cdot a)I + 2[w]_\times M[w]_\times$
-  (from $d^2v$ and $d^2S$; derived in the module's test against `jax.hessian`).
+  (from $d^2v$ and $d^2S$; checked against `jax.hessian` in `tests/test_registration.py`).
 
 A step costs ~300 flops a point, against ~500 for a Gauss–Newton step on the whitened
 residuals $L_i(R)^{-1}v_i$ (whose Jacobian differentiates the Cholesky factor), and Newton
@@ -87,7 +87,7 @@ def _terms(y, data, fixed, *, hessian: bool):
               for i in range(3)]  # fmt: skip
         ktg = [[sum(k_[k][i] * _sym(g, k, j) for k in range(3)) for j in range(3)]
                for i in range(3)]  # (Kᵀ G)_ij  # fmt: skip
-        ww = sum(w[k] * a[k] for k in range(3))
+        w_dot_a = sum(w[k] * a[k] for k in range(3))
         # the rotation block: 2 KᵀGK + C, C = −(waᵀ + awᵀ) + 2(w·a)I + 2[w]× M[w]×
         rot_block = []
         gram_block = []
@@ -95,7 +95,7 @@ def _terms(y, data, fixed, *, hessian: bool):
             for j in range(i + 1):
                 kgk = sum(ktg[i][k] * k_[k][j] for k in range(3))
                 hmh = sum(hw[i][k] * m_hw[k][j] for k in range(3) if hw[i][k] is not None)
-                c = -(w[i] * a[j] + a[i] * w[j]) + 2.0 * hmh + (2.0 * ww if i == j else 0.0)
+                c = -(w[i] * a[j] + a[i] * w[j]) + 2.0 * hmh + (2.0 * w_dot_a if i == j else 0.0)
                 gram_block.append(wt * 2.0 * kgk)
                 rot_block.append(wt * c)
         cross_block = [wt * -2.0 * ktg[i][j] for i in range(3) for j in range(3)]
@@ -126,8 +126,10 @@ def _terms(y, data, fixed, *, hessian: bool):
     half = jax.scipy.linalg.solve_triangular(chol, g_local, lower=True)
     decrement = jnp.sum(half * half)
     near = jnp.all(jnp.isfinite(chol)) & (decrement < NEWTON_DECREMENT)
-    fixed_weight = jnp.block([[symmetric_from_lower(s[27:33], 3), jnp.stack(s[33:42]).reshape(3, 3)],
-                              [jnp.stack(s[33:42]).reshape(3, 3).T, trans]])  # fmt: skip
+    fixed_cross = jnp.stack(s[33:42]).reshape(3, 3)
+    fixed_weight = jnp.block(
+        [[symmetric_from_lower(s[27:33], 3), fixed_cross], [fixed_cross.T, trans]]
+    )
     local = jnp.where(near, newton, fixed_weight)
     b = jax.scipy.linalg.block_diag(jl, scale * jnp.eye(3, dtype=jl.dtype))
     return grad, b.T @ local @ b, near
