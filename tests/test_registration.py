@@ -489,3 +489,21 @@ def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
         jaxego.register(*args, objective="mahalanobis", solver="newton")
     with raises_bad_input("solver='newton' needs float64"):
         jaxego.register(*(x.astype(jnp.float32) for x in args), objective="ml", solver="newton")
+
+
+@pytest.mark.usefixtures("raising_errors")
+def test_newton_solver_gradients_of_a_batch_raise_nothing():
+    """`vmap` of `grad` through `solver="newton"` with `eqx.error_if` raising. Under `vmap`
+    the cond between Newton and its fallback runs both branches' backward passes, the branch
+    not taken on zero residuals; with LU implicit adjoints that raised. Reference: moving
+    every destination point by δ moves the translation by δ, so Σ_i ∂T_x/∂d_i = (1, 0, 0)."""
+    s = stereo_pair(4, 16, 0.5, 20)
+    batch = jnp.stack([s.dst, s.dst + 0.1])
+
+    def tx(dst):
+        return jaxego.register(s.src, dst, s.src_cov, s.dst_cov, objective="ml", solver="newton",
+                               mask=s.mask, throw=False).translation[0]  # fmt: skip
+
+    g = jax.jit(jax.vmap(jax.grad(tx)))(batch)
+    np.testing.assert_allclose(g.sum(axis=1), [[1.0, 0.0, 0.0]] * 2, atol=1e-9)
+    assert float(jnp.abs(g[:, ~s.mask]).max()) == 0.0

@@ -33,6 +33,8 @@ from ._ml_newton import solve_ml_newton
 from ._objectives import MaximumLikelihood
 
 NEWTON_STEPS = 10
+#: Implicit derivatives by SVD, finite also on the zero operator of a cond's branch not taken
+ROBUST_ADJOINT = optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
 from ._problem import RegistrationProblem
 
 
@@ -108,7 +110,7 @@ def solve_joint(
         )
     newton = newton and isinstance(objective, MaximumLikelihood)
 
-    def least_squares_from(r_start, t_start):
+    def least_squares_from(r_start, t_start, adjoint=optx.ImplicitAdjoint()):
         def residuals(y, args):
             src, dst, weights, mask = args
             rotation = so3_exp(y[:3]) @ r_start
@@ -124,6 +126,7 @@ def solve_joint(
             jnp.zeros(6, dtype=problem.src.dtype),
             args=(src, dst, weights, problem.mask),
             max_steps=max_steps,
+            adjoint=adjoint,
             throw=False,
         )
         y = sol.value
@@ -136,17 +139,22 @@ def solve_joint(
     # ML: Newton on the exact gradient (`_ml_newton`); where it does not converge
     # within `NEWTON_STEPS`, Gauss–Newton from the closed form. Under `vmap` both branches
     # run; Gauss–Newton then starts from Newton's optimum where that converged, so that it
-    # stops there after two steps.
+    # stops there after two steps. Both solves differentiate with `ROBUST_ADJOINT`: under
+    # `vmap` of `grad` the batched cond runs both branches' backward passes, the branch not
+    # taken on the zeros JAX fills in for its residuals, where an LU solve would raise through
+    # `eqx.error_if` although its result is discarded.
     r_n, t_n, newton_steps, newton_result = solve_ml_newton(
         problem, weights, r0, t0, scale, max_steps=min(NEWTON_STEPS, max_steps), rtol=rtol,
-        atol=atol,
+        atol=atol, adjoint=ROBUST_ADJOINT,
     )  # fmt: skip
     converged = newton_result == RESULTS.successful
 
     def fallback():
         r_start = jax.lax.stop_gradient(jnp.where(converged, r_n, r0))
         t_start = jax.lax.stop_gradient(jnp.where(converged, t_n, t0))
-        rotation, translation, steps, result = least_squares_from(r_start, t_start)
+        rotation, translation, steps, result = least_squares_from(
+            r_start, t_start, ROBUST_ADJOINT
+        )
         return rotation, translation, steps + newton_steps, result
 
     return jax.lax.cond(

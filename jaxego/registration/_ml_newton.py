@@ -165,7 +165,10 @@ def _scaled_gradient_jvp(primals, tangents):
 _scaled_gradient.defjvp(_scaled_gradient_jvp, symbolic_zeros=True)
 
 
-def solve_ml_newton(problem, weights, r0, t0, scale, *, max_steps: int, rtol: float, atol: float):
+def solve_ml_newton(
+    problem, weights, r0, t0, scale, *, max_steps: int, rtol: float, atol: float,
+    adjoint=optx.ImplicitAdjoint(),
+):  # fmt: skip
     """Returns `(rotation, translation, num_steps, result)` of the exact ML optimum.
 
     `weights`: the lower entries of the source and destination covariances (`(n,)` arrays,
@@ -191,6 +194,7 @@ def solve_ml_newton(problem, weights, r0, t0, scale, *, max_steps: int, rtol: fl
         jnp.zeros(6, dtype=problem.src.dtype),
         args=(data, fixed, norm),
         max_steps=max_steps,
+        adjoint=adjoint,
         throw=False,
     )
     y = sol.value
