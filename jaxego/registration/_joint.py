@@ -30,12 +30,12 @@ from ..geometry import so3_exp
 from ._closed_form import centred
 from ._components import component_weights, whiten
 from ._ml_newton import solve_ml_newton
-from ._objectives import MaximumLikelihood
+from ._problem import RegistrationProblem
 
+#: Newton steps of `solve_joint(..., newton=True)` before its Gauss–Newton fallback
 NEWTON_STEPS = 10
 #: Implicit derivatives by SVD, finite also on the zero operator of a cond's branch not taken
 ROBUST_ADJOINT = optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
-from ._problem import RegistrationProblem
 
 
 class NormalCholesky(lx.AbstractLinearSolver):
@@ -93,7 +93,8 @@ def solve_joint(
     least_squares_solver=None,
     newton: bool = False,
 ):
-    """Returns `(rotation, translation, num_steps, result)`; `newton`: ML by `_ml_newton`."""
+    """Returns `(rotation, translation, num_steps, result)`; `newton` (the ML objective only,
+    checked by `register`): Newton by `_ml_newton`, Gauss–Newton as its fallback."""
     r0 = jax.lax.stop_gradient(r0)
     t0 = jax.lax.stop_gradient(t0)
     scale = jax.lax.stop_gradient(_point_scale(problem))
@@ -101,14 +102,13 @@ def solve_joint(
     dst = tuple(problem.dst[:, i] for i in range(3))
     weights = component_weights(objective, aux)
 
-    wide = jnp.dtype(problem.src.dtype) == jnp.float64
     if least_squares_solver is None:
         # float32: QR, since the Gram matrix squares the condition number (with it, ~1 % of
         # float32 ML problems cycled to the step cap on rounding noise; measured)
+        wide = jnp.dtype(problem.src.dtype) == jnp.float64
         least_squares_solver = optx.GaussNewton(
             rtol=rtol, atol=atol, linear_solver=NormalCholesky() if wide else lx.QR()
         )
-    newton = newton and isinstance(objective, MaximumLikelihood)
 
     def least_squares_from(r_start, t_start, adjoint=optx.ImplicitAdjoint()):
         def residuals(y, args):

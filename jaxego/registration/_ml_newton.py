@@ -190,7 +190,7 @@ def solve_ml_newton(
     norm = jnp.where(jnp.isfinite(norm) & (norm > 0), norm, 1.0)
     sol = optx.root_find(
         lambda y, args: _scaled_gradient(y, *args),
-        optx.Newton(rtol=rtol, atol=atol, ),
+        optx.Newton(rtol=rtol, atol=atol),
         jnp.zeros(6, dtype=problem.src.dtype),
         args=(data, fixed, norm),
         max_steps=max_steps,
