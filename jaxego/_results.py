@@ -37,7 +37,33 @@ class RESULTS(optx.RESULTS):
         "The match was not computed: the run's `match_lags` leave this scan of the window out."
     )
     invalid_parameters = (
-        "A matcher parameter is outside its domain (κ and the spacing finite and > 0, the χ² "
-        "level in (0, 1), n_sigma finite and > 0, the clip softness finite and >= 0, max_gap "
-        "and gap_ratio >= 0; see `scan_matching.TRACED_DOMAINS`)."
+        "A matcher parameter is outside its domain (κ and the covariance scale finite and > 0, "
+        "the χ² level in (0, 1), the clip softness, max_gap and gap_ratio finite and >= 0; see "
+        "`scan_matching.TRACED_DOMAINS`)."
     )
+    invalid_sensor = "A sensor-model parameter (σ, baseline, focal length) is not finite and > 0."
+    lattice_edge = (
+        "More than `MatchParameters.max_edge_mass` of the response sits on the lattice's rim: "
+        "the truth may lie outside the lattice (re-match on a wider or re-centred one)."
+    )
+    poor_agreement = (
+        "Fewer than `MatchParameters.min_inlier_fraction` of the common bearings agree within "
+        "the χ² clip at the estimate: the profiles do not match there."
+    )
+
+
+#: the name of every result code, by its integer index (`result_index`)
+RESULT_NAMES: tuple[str, ...] = tuple(
+    name for name, _ in sorted(RESULTS._name_to_item.items(), key=lambda kv: kv[1]._value)
+)
+
+
+def result_index(result: RESULTS):
+    """The integer index of a result (or an array of them, under `vmap`): what studies count
+    and what `RESULT_NAMES` names."""
+    return result._value
+
+
+def result_name(index) -> str:
+    """The name of a result code's integer index (e.g. `"lattice_edge"`)."""
+    return RESULT_NAMES[int(index)]

@@ -70,7 +70,10 @@ def predicted_view(values, valid, phi_min, step, pos, theta_c, sensor, max_gap, 
             if pts[i] is None or pts[j] is None:
                 return False
             r_max = max(np.linalg.norm(pts[i]), np.linalg.norm(pts[j]))
-            return np.linalg.norm(pts[i] - pts[j]) < max_gap + gap_ratio * r_max
+            sep = abs(i - j)
+            if circular:
+                sep = min(sep, m - sep)
+            return np.linalg.norm(pts[i] - pts[j]) < max_gap + gap_ratio * max(sep, 1) * r_max
 
         def neighbour(j, d):
             n = j + d

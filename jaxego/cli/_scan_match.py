@@ -21,14 +21,11 @@ def run(args: argparse.Namespace) -> list[dict]:
     import jax.random as jr
 
     from .. import sim
-    from ..experiments import (
-        plan_for_scene,
-        recommended_parameters,
-        scan_match_markdown,
-        scan_match_study,
-    )
+    from ..experiments import scan_match_markdown, scan_match_study
     from ..plot import plot_nees_study, plot_scan_match
-    from ..scan_matching import scan_match
+    import numpy as np
+
+    from ..scan_matching import plan_lattice, scan_match
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -50,11 +47,10 @@ def run(args: argparse.Namespace) -> list[dict]:
     files.append(plot_nees_study(rows, args.trials, out / "fig_nees.png"))
     for name, scene in scenes.items():
         pair = sim.simulate_scan_pair(jr.PRNGKey(args.seed + 1), scene)
-        kappa = next(r["kappa"] for r in rows if r["scene"] == name and "calibrated" in r["method"])
-        shape = plan_for_scene(scene, n_sigma=3.0)
+        shape = plan_lattice(np.asarray(scene.prior_cov),
+                             bearing_step=float(pair.current.bearing_step))  # fmt: skip
         res = scan_match(pair.current, pair.previous, pair.prior_mean, pair.prior_cov,
-                         sensor=scene.sensor, lattice_shape=shape,
-                         params=recommended_parameters(kappa), throw=False)  # fmt: skip
+                         sensor=scene.sensor, lattice_shape=shape, throw=False)  # fmt: skip
         p = out / f"fig_match_{name.replace(' ', '_')}.png"
         plot_scan_match(pair.current, pair.previous, res, sensor=scene.sensor, truth=pair.truth,
                         path=p)  # fmt: skip

@@ -50,15 +50,15 @@ STUDY_ROBOT = dict(wheel_slip=0.7, lateral_slip=2.0)
 STUDY_MATCH_CORRELATION = 0.226
 #: lattice of the studies: `plan_egomotion_lattice` of a 150 mm step's odometry covariance
 #: (inflated ×2, 3σ): 5 × 3 × 17 at 1° bins
-STUDY_LATTICE = LatticeShape(5, 3, 17)
+STUDY_LATTICE = LatticeShape(5, 3, 17, n_sigma=3.0)
 
 
 def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
-    """Matcher settings per method: jaxego's recommended ones for the methods that use a
-    covariance (κ from the scan-match study), the paper's κ = 1 rule on a 3σ lattice for [7]
-    (which only takes the minimum)."""
+    """Matcher settings per method: the calibrated-κ likelihood matcher for the methods that
+    use a covariance (κ from the scan-match study), the paper's κ = 1 rule for [7] (which
+    only takes the minimum). The lattice is 3σ (`STUDY_LATTICE`)."""
     if method == "without_uncertainty":
-        return MatchParameters(n_sigma=3.0)
+        return MatchParameters.paper()
     return recommended_parameters(kappa)
 
 
@@ -81,9 +81,10 @@ def corridor_experiment(
     for method in ("proposed", "without_uncertainty"):
         # a lattice wide enough (n_sigma) to contain the truth despite the injected error,
         # which lies outside the odometry model
-        params = eqx.tree_at(lambda p: p.n_sigma, method_parameters(method), jnp.asarray(n_sigma))
+        params = method_parameters(method)
         shape = plan_egomotion_lattice(
-            run.odometry_cov, bearing_step=2 * math.pi / num_bearings, params=params
+            run.odometry_cov, bearing_step=2 * math.pi / num_bearings, n_sigma=n_sigma,
+            spacing=50.0,
         )
         sol = run_egomotion(
             run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,

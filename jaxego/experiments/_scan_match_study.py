@@ -229,8 +229,10 @@ def calibrate_kappa(
 
 
 def recommended_parameters(kappa: float = 1.0) -> MatchParameters:
-    """Jaxego's recommended matcher settings: likelihood κ rule, cell variance, 3σ lattice."""
-    return MatchParameters(kappa=kappa, n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+    """The studies' calibrated-κ matcher: the likelihood κ rule with cell variance, one
+    lattice pass and its raw moments, so that κ alone sets the covariance (`calibrate_kappa`
+    chooses it); the paper's 200 mm surface gap and no edge or agreement flags."""
+    return MatchParameters.paper(kappa=kappa, kappa_rule="likelihood", cell_variance=True)
 
 
 def summarize_trials(trials: MatchTrials) -> dict:
@@ -269,8 +271,9 @@ def scan_match_study(
     """Accuracy and NEES of the matcher in each scene, for four configurations.
 
     Configurations: the paper's (κ = 1 on the mean Diff, 1σ lattice), the paper's κ on a
-    3σ lattice, and `recommended_parameters` (likelihood rule, cell variance, 3σ lattice)
-    with κ = 1 and with κ calibrated on a separate set of trials.
+    3σ lattice, `recommended_parameters` (likelihood rule, cell variance, 3σ lattice)
+    with κ = 1 and with κ calibrated on a separate set of trials, and jaxego's defaults
+    (`MatchParameters()` on `plan_lattice`'s default lattice: no calibration).
 
     Returns:
         One row (dict) per scene × configuration, with `summarize_trials` fields, κ,
@@ -282,13 +285,17 @@ def scan_match_study(
         k_cal, k_test = jr.split(jr.fold_in(key, hash(name) % 2**31))
         cal_keys = jr.split(k_cal, num_calibration)
         test_keys = jr.split(k_test, num_trials)
+        default_shape = plan_lattice(np.asarray(scene.prior_cov),
+                                     bearing_step=2 * math.pi / scene.num_bearings)  # fmt: skip
         configs = [
-            ("paper (κ=1, 1σ lattice)", 1.0, MatchParameters(n_sigma=1.0)),
-            ("paper κ=1, 3σ lattice", 3.0, MatchParameters(n_sigma=3.0)),
-            ("likelihood κ=1, 3σ", 3.0, LIKELIHOOD),
-        ]
-        for label, n_sigma, params in configs:
-            shape = plan_for_scene(scene, n_sigma=n_sigma)
+            ("paper (κ=1, 1σ lattice)", plan_for_scene(scene, n_sigma=1.0),
+             MatchParameters.paper()),
+            ("paper κ=1, 3σ lattice", plan_for_scene(scene, n_sigma=3.0),
+             MatchParameters.paper()),
+            ("likelihood κ=1, 3σ", plan_for_scene(scene, n_sigma=3.0), LIKELIHOOD),
+            ("jaxego defaults", default_shape, MatchParameters()),
+        ]  # fmt: skip
+        for label, shape, params in configs:
             t0 = time.perf_counter()
             trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
             rows.append(

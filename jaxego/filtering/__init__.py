@@ -1,11 +1,17 @@
 """Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
 
 from ._egomotion import (
+    ACTIONS as ACTIONS,
     LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
     METHODS as METHODS,
     EgoMotionSolution as EgoMotionSolution,
     plan_egomotion_lattice as plan_egomotion_lattice,
     run_egomotion as run_egomotion,
+)
+from ._local_map_odometry import (
+    LocalMapStep as LocalMapStep,
+    fuse_degenerate as fuse_degenerate,
+    local_map_step as local_map_step,
 )
 from ._likelihood import (
     MatchScaleFit as MatchScaleFit,

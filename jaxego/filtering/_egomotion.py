@@ -51,6 +51,7 @@ from ..scan_matching import (
     symmetric_scan_match,
 )
 from ..sensors import AbstractSensorModel, RangeProfile
+from ._local_map_odometry import ACTIONS as ACTIONS, MATCHED, ODOMETRY, local_map_step
 from ._window_filter import (
     check_match_correlation,
     check_motion_inputs,
@@ -92,6 +93,11 @@ class EgoMotionSolution(eqx.Module):
             stated covariances (0 where not fused; the input of `fit_innovation_t`).
         observation_weights: `(T, k + 1)` the robust update's weights (ones without
             `robust_dof`).
+        actions: `(T,)` what each scan's step did with its match, an index into `ACTIONS`
+            (`"matched"`, `"fused"`: odometry in the match's unconstrained directions,
+            `"rematched"`: on a wider lattice, `"odometry"`: the match was skipped).
+        edge_mass, inlier_fraction, covariance_inflation: `(T,)` the diagnostics of each
+            scan's (newest) match (see `MatchResult`).
     """
 
     ego_motions: Float[Array, "T 3"]
@@ -107,6 +113,33 @@ class EgoMotionSolution(eqx.Module):
     innovation_dof: Int[Array, " T"]
     observation_nis: Float[Array, "T k1"]
     observation_weights: Float[Array, "T k1"]
+    actions: Int[Array, " T"]
+    edge_mass: Float[Array, " T"]
+    inlier_fraction: Float[Array, " T"]
+    covariance_inflation: Float[Array, " T"]
+
+
+class ScanStep(eqx.Module):
+    """One scan's outputs inside `egomotion_steps` (stacked over scans by `lax.scan`; the
+    fields of `EgoMotionSolution` without the leading axis)."""
+
+    ego_motion: Float[Array, "3"]
+    ego_covariance: Float[Array, "3 3"]
+    window_ego_motions: Float[Array, "k 3"]
+    pose: Float[Array, "3"]
+    pose_covariance: Float[Array, "3 3"]
+    match_results: Int[Array, " k1"]
+    match_used: Bool[Array, " k1"]
+    initialised_from_odometry: Bool[Array, ""]
+    keyframe: Bool[Array, ""]
+    innovation_nis: Float[Array, ""]
+    innovation_dof: Int[Array, ""]
+    observation_nis: Float[Array, " k1"]
+    observation_weights: Float[Array, " k1"]
+    action: Int[Array, ""]
+    edge_mass: Float[Array, ""]
+    inlier_fraction: Float[Array, ""]
+    covariance_inflation: Float[Array, ""]
 
 
 def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
@@ -173,16 +206,20 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 jnp.concatenate([cur_ok[None], hok[:-1]]),
                 jnp.concatenate([jnp.ones((1,), bool), hex_[:-1]]))  # fmt: skip
 
-    def accumulate(carry, x, ego, res, ok, codes, used):
-        """The sequential methods' step: compose the ego-motion (its covariance, or the
-        odometry's where the match failed) onto the previous pose; no window."""
+    def accumulate(carry, x, ego, ego_cov, res, ok, codes, used, action,
+                   nis=None):  # fmt: skip
+        """The sequential methods' step: compose the ego-motion onto the previous pose; no
+        window."""
         gposes, gcov, hist = carry
         cur_v, cur_ok, _, uc = x
-        ego_cov = jnp.where(ok, res.covariance, uc)
         g, gc = _compose_cov(gposes[0], gcov, ego, ego_cov)
-        y = (ego, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
-             jnp.asarray(True), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
-             jnp.zeros((k + 1,), dtype), jnp.ones((k + 1,), dtype))  # fmt: skip
+        zero = jnp.zeros((), dtype)
+        y = ScanStep(ego, ego_cov, jnp.zeros((k, 3), dtype), g, gc, codes, used, ~ok,
+                     jnp.asarray(True), zero if nis is None else nis,
+                     jnp.where(ok, 3, 0).astype(jnp.int32) if nis is not None
+                     else jnp.zeros((), jnp.int32), jnp.zeros((k + 1,), dtype),
+                     jnp.ones((k + 1,), dtype), jnp.asarray(action, jnp.int32), res.edge_mass,
+                     res.inlier_fraction, res.covariance_inflation)  # fmt: skip
         return (jnp.concatenate([g[None], gposes[:-1]]), gc, push(hist, cur_v, cur_ok)), y
 
     if method == "proposed":
@@ -230,7 +267,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                     eye.at[pos].set(res.covariance),
                     jnp.zeros((k + 1,), bool).at[pos].set(ok),
                     jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
-                    .at[pos].set(res.result._value))  # fmt: skip
+                    .at[pos].set(res.result._value),
+                    jax.tree_util.tree_map(lambda a: a[0], res))  # fmt: skip
 
         def body(carry, x):
             state, hist = carry
@@ -245,18 +283,22 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 )
                 ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
                 means, covs, codes = res.mean, res.covariance, res.result._value
+                newest = jax.tree_util.tree_map(lambda a: a[0], res)
             else:
-                means, covs, ok, codes = sparse_matches(state, hist, mean, cov, cur)
+                means, covs, ok, codes, newest = sparse_matches(state, hist, mean, cov, cur)
             new, out = window_step(
                 state, means, covs, ok, u, uc,
                 observation_model=observation_model, fuse_odometry=fuse_odometry,
                 match_correlation=match_correlation, robust_dof=robust_dof,
                 robust_scale=robust_scale,
             )  # fmt: skip
-            y = (out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
-                 out.pose_covariance, codes, out.used[: k + 1],
-                 out.initialised_from_odometry, jnp.asarray(True), out.innovation_nis,
-                 out.innovation_dof, out.observation_nis, out.observation_weights)  # fmt: skip
+            action = jnp.where(out.initialised_from_odometry, ODOMETRY, MATCHED)
+            y = ScanStep(out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
+                         out.pose_covariance, codes, out.used[: k + 1],
+                         out.initialised_from_odometry, jnp.asarray(True), out.innovation_nis,
+                         out.innovation_dof, out.observation_nis, out.observation_weights,
+                         action.astype(jnp.int32), newest.edge_mass, newest.inlier_fraction,
+                         newest.covariance_inflation)  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
         if keyframes is not None:
@@ -270,20 +312,26 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 # u_acc is zero right after a keyframe, so the composition is exact there
                 u_key, uc_key = _compose_cov(u_acc, uc_acc, u, uc)
                 (new, new_hist), y = every_scan((state, hist), (cur_v, cur_ok, u_key, uc_key))
-                from_key = y[0]  # estimated motion from the last keyframe
+                from_key = y.ego_motion  # estimated motion from the last keyframe
                 is_key = (jnp.hypot(from_key[0], from_key[1]) >= min_distance) | (
                     jnp.abs(from_key[2]) >= min_angle
                 )
                 pick = lambda a, b: jnp.where(is_key, a, b)
                 state = jax.tree_util.tree_map(pick, new, state)
                 hist = jax.tree_util.tree_map(pick, new_hist, hist)
-                ego = jnp.where(prev_was_key, from_key, se2_between(prev_pose, y[3]))
+                ego = jnp.where(prev_was_key, from_key, se2_between(prev_pose, y.pose))
                 u_acc = jnp.where(is_key, 0.0, u_key)
                 uc_acc = jnp.where(is_key, 0.0, uc_key)
-                nis, dof = jnp.where(is_key, y[9], 0.0), jnp.where(is_key, y[10], 0)
-                obs_nis, obs_w = jnp.where(is_key, y[11], 0.0), jnp.where(is_key, y[12], 1.0)
-                y = (ego, *y[1:8], is_key, nis, dof, obs_nis, obs_w)
-                return (state, hist, u_acc, uc_acc, y[3], is_key), y
+                y = eqx.tree_at(
+                    lambda s: (s.ego_motion, s.keyframe, s.innovation_nis, s.innovation_dof,
+                               s.observation_nis, s.observation_weights),
+                    y,
+                    (ego, is_key, jnp.where(is_key, y.innovation_nis, 0.0),
+                     jnp.where(is_key, y.innovation_dof, 0),
+                     jnp.where(is_key, y.observation_nis, 0.0),
+                     jnp.where(is_key, y.observation_weights, 1.0)),
+                )  # fmt: skip
+                return (state, hist, u_acc, uc_acc, y.pose, is_key), y
 
     elif method == "local_map":
 
@@ -297,12 +345,15 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             rel = se2_between(gposes[:n], gposes[0][None])
             ref = fused_reference(RangeProfile(hv[:n], hok[:n], *grid), rel, sensor=sensor,
                                   params=params, history_mask=hex_[:n])  # fmt: skip
-            res = scan_match(cur, ref, u, uc, **match_kw)
-            ok = res.result == RESULTS.successful
+            step = local_map_step(cur, ref, u, uc, sensor=sensor, lattice_shape=lattice_shape,
+                                  params=params)  # fmt: skip
+            res = step.match
+            ok = step.action != ODOMETRY
             codes = jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
             used = jnp.zeros((k + 1,), bool).at[0].set(ok)
-            return accumulate(carry, x, jnp.where(ok, res.mean, u), res, ok,
-                              codes.at[0].set(res.result._value), used)  # fmt: skip
+            return accumulate(carry, x, step.motion, step.covariance, res, ok,
+                              codes.at[0].set(res.result._value), used, step.action,
+                              nis=step.innovation_nis)  # fmt: skip
 
     else:
         num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
@@ -323,7 +374,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
             used = jnp.zeros((k + 1,), bool).at[: min(num_prev, k + 1)].set(
                 hex_[: min(num_prev, k + 1)] & ok
             )
-            return accumulate(carry, x, res.mean, res, ok, codes, used)
+            return accumulate(carry, x, res.mean, jnp.where(ok, res.covariance, uc), res, ok,
+                              codes, used, jnp.where(ok, MATCHED, ODOMETRY))  # fmt: skip
 
     return jax.lax.scan(body, carry, xs)
 
@@ -333,18 +385,26 @@ _steps_jit = eqx.filter_jit(
 )
 
 
-def _run_chunked(carry, xs, config, chunk_size, progress):
+def _run_chunked(carry, xs, config, chunk_size, progress, checkpoint=None):
     """Host loop over fixed-size chunks (one compiled chunk; the last is padded with empty
-    scans, whose outputs are dropped).
+    scans, whose outputs are dropped). With a `checkpoint` (`load()` → `(next scan, carry,
+    outputs)` or `None`; `save(next scan, carry, outputs)`), a run continues where a saved
+    one stopped, and each finished chunk is saved.
     """
     n = xs[0].shape[0]
-    outs = []
+    outs, start = [], 0
+    if checkpoint is not None:
+        saved = checkpoint.load()
+        if saved is not None:
+            start, carry, done = saved
+            outs = [done]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n, unit="scan", desc="egomotion")
-    for lo in range(0, n, chunk_size):
+        bar = tqdm(total=n, initial=start, unit="scan", desc="egomotion")
+        bar.set_postfix_str("compiling")
+    for lo in range(start, n, chunk_size):
         part = [a[lo : lo + chunk_size] for a in xs]
         got = part[0].shape[0]
         if got < chunk_size:
@@ -358,7 +418,12 @@ def _run_chunked(carry, xs, config, chunk_size, progress):
             ]  # fmt: skip
         carry, ys = _steps_jit(carry, tuple(part), config)
         outs.append(jax.tree_util.tree_map(lambda a: a[:got], ys))
+        if checkpoint is not None:
+            done = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *outs)
+            outs = [done]
+            checkpoint.save(lo + got, carry, done)
         if bar is not None:
+            bar.set_postfix_str("")
             bar.update(got)
     if bar is not None:
         bar.close()
@@ -369,16 +434,15 @@ def plan_egomotion_lattice(
     odometry_cov: Float[ArrayLike, "T 3 3"],
     *,
     bearing_step: float,
-    params: MatchParameters | None = None,
+    n_sigma: float = 3.0,
+    spacing: float | None = None,
     inflation: float = 2.0,
 ) -> LatticeShape:
-    """Host-side lattice shape for a run: the paper's rule on the largest odometry covariance,
+    """Host-side lattice for a run: `plan_lattice` on the largest odometry covariance,
     inflated (the filter adds its own window uncertainty to each prior).
     """
-    params = MatchParameters() if params is None else params
     cov = np.asarray(odometry_cov, np.float64)[1:] * inflation
-    return plan_lattice(cov, bearing_step=bearing_step, spacing=float(params.spacing),
-                        n_sigma=float(params.n_sigma))  # fmt: skip
+    return plan_lattice(cov, bearing_step=bearing_step, spacing=spacing, n_sigma=n_sigma)
 
 
 def run_egomotion(
@@ -403,6 +467,7 @@ def run_egomotion(
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
+    checkpoint=None,
 ) -> EgoMotionSolution:
     """Estimate the ego-motion of a sequence of range profiles (one `lax.scan`).
 
@@ -454,7 +519,10 @@ def run_egomotion(
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
             state across — for long real logs (not traceable; `progress` shows a bar).
-        progress: a tqdm progress bar over the chunks.
+        progress: a tqdm progress bar of the scans (it says when the chunk compiles).
+        checkpoint: with `chunk_size`, an object with `load()` and `save(next_scan, carry,
+            outputs)` (`pipelines.Checkpoint`): the run resumes from the last saved chunk
+            and saves each finished one.
 
     Returns:
         `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
@@ -505,9 +573,7 @@ def run_egomotion(
     if lattice_shape is None:
         if isinstance(odometry_cov, jax.core.Tracer):
             raise ValueError("pass lattice_shape explicitly when odometry_cov is traced")
-        lattice_shape = plan_egomotion_lattice(
-            odometry_cov, bearing_step=profiles.bearing_step, params=params
-        )
+        lattice_shape = plan_egomotion_lattice(odometry_cov, bearing_step=profiles.bearing_step)
     dtype = profiles.values.dtype
     odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
     none = jnp.zeros((t_scans, 1), bool)
@@ -552,25 +618,27 @@ def run_egomotion(
     if chunk_size is None:  # compiled once (an eager scan would re-trace on every call)
         _, ys = _steps_jit(carry0, xs, config)
     else:
-        ys = _run_chunked(carry0, xs, config, chunk_size, progress)
+        ys = _run_chunked(carry0, xs, config, chunk_size, progress, checkpoint)
     first = jax.tree_util.tree_map(lambda a: jnp.zeros((1, *a.shape[1:]), a.dtype), ys)
     ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), first, ys)
-    (ego, ego_cov, win, poses, covs, codes, used, from_odo, is_key, nis, dof, obs_nis,
-     obs_w) = ys
     return EgoMotionSolution(
-        ego_motions=ego,
-        ego_covariances=ego_cov,
-        window_ego_motions=win,
-        poses=poses,
-        covariances=covs,
-        match_results=codes,
-        match_used=used,
-        initialised_from_odometry=from_odo,
-        keyframes=is_key.at[0].set(True),
-        innovation_nis=nis,
-        innovation_dof=dof,
-        observation_nis=obs_nis,
-        observation_weights=obs_w,
+        ego_motions=ys.ego_motion,
+        ego_covariances=ys.ego_covariance,
+        window_ego_motions=ys.window_ego_motions,
+        poses=ys.pose,
+        covariances=ys.pose_covariance,
+        match_results=ys.match_results,
+        match_used=ys.match_used,
+        initialised_from_odometry=ys.initialised_from_odometry,
+        keyframes=ys.keyframe.at[0].set(True),
+        innovation_nis=ys.innovation_nis,
+        innovation_dof=ys.innovation_dof,
+        observation_nis=ys.observation_nis,
+        observation_weights=ys.observation_weights,
+        actions=ys.action,
+        edge_mass=ys.edge_mass,
+        inlier_fraction=ys.inlier_fraction,
+        covariance_inflation=ys.covariance_inflation,
     )
 
 

@@ -3,10 +3,12 @@ stereo image folders (EuRoC/ASL, rectified pairs)."""
 
 from ._carmen import (
     CarmenLog as CarmenLog,
-    flaser_bearings as flaser_bearings,
+    LogReport as LogReport,
+    increments as increments,
     read_carmen as read_carmen,
-    write_carmen as write_carmen,
 )
+from ._carmen_lines import LASER_MESSAGES as LASER_MESSAGES, flaser_bearings as flaser_bearings
+from ._carmen_write import write_carmen as write_carmen
 from ._relations import Relations as Relations, read_relations as read_relations
 from ._stereo_folders import (
     StereoSequence as StereoSequence,

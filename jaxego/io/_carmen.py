@@ -1,26 +1,36 @@
-r"""CARMEN laser logs (`FLASER`, `ROBOTLASER1`, `ODOM`, `PARAM`; plain, `.gz` or `.bz2`).
+r"""CARMEN laser logs: every laser message (`FLASER`, `ROBOTLASER1`, `RAWLASER1`–`4`) and
+`ODOM`, plain, `.gz` or `.bz2` (line formats: `jaxego.io._carmen_lines`).
 
-Scans become range profiles over the laser's field of view:
-
-- `FLASER n r_1 … r_n x y θ odom_x odom_y odom_θ ipc_timestamp host logger_timestamp`
-  (the old format stores no beam angles: the beams span 180° from −90°, i.e. a step of
-  π/n for even n — 180 beams at 1°, 360 at 0.5° — and π/(n − 1) for odd n — 181, 361);
-  `x y θ` is the laser pose from odometry.
-- `ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r_1 … r_n
-  n_rem rem_1 … laser_x laser_y laser_θ robot_x robot_y robot_θ tv rv fwd side turn
-  ipc_timestamp host logger_timestamp` (angles and maximum range are stored).
+**One bearing grid.** Range profiles have a static shape, so every scan of a log is placed on
+one grid: the step is the log's angular resolution and the grid starts at the smallest first
+bearing. A scan whose first beam lies $k$ whole steps and a fraction $\delta < \Delta\phi$
+into the grid fills bins $k \dots k + n - 1$ (beam counts may change within the log: bins a
+scan does not cover are missing readings), and $\delta$ is kept as its `bearing_offsets`
+entry: the scan is exact in a frame rotated by $+\delta$ from the laser's, which is how the
+laser pipeline uses it. Interleaved scanners (four 0.25° phases of a 1° scan) need no
+resampling this way. Scans whose angular resolution differs from the log's cannot share the
+grid and are treated as corrupt.
 
 **Missing readings.** A reading is missing when it is not finite, ≤ 0, or at or above the
-maximum range. The maximum range is, in order: the `max_range` argument; `ROBOTLASER1`'s
-field; else the log's "no return" code, detected as its largest reading if that value holds
-at least 0.1 % of all readings (the Intel log: 81.83 m, 2.8 %).
+maximum range ("no return"). The maximum range is, in order: the `max_range` argument; the
+line's stored maximum (`ROBOTLASER1`, `RAWLASER*`); else the log's "no return" code, detected
+as its largest reading if that value holds at least 0.1 % of all readings (Intel: 81.83 m).
 
-**Corrupt lines.** A line of a known message type that cannot be parsed (too few fields, a
-non-number, a beam count that disagrees with the log's) raises `ParseError` naming the file
-and line — or, with `on_error="skip"`, is skipped and counted in `CarmenLog.skipped_lines`.
+**Time order.** Scans are returned in ipc-time order. Scans logged slightly out of order (IPC
+jitter: the Intel log has 631, displaced by at most 0.9 s) are put in order and that is
+reported once. A scan whose timestamp lies more than `OUT_OF_PLACE_INTERVALS` median scan
+intervals from the running median of its neighbours in the file, or that repeats a kept
+scan's timestamp, is an error of the log.
+
+**Errors.** With `on_error="raise"` (default) the first corrupt line (too few fields, a
+non-number, an angular resolution that is not the log's) or timestamp error raises a
+`ParseError` naming the file, the line number and the reason. With `on_error="skip"` such
+lines are left out and each is reported (`CarmenLog.reports`). A truncated compressed file
+raises, or, with `"skip"`, keeps the lines read before the break and reports it.
 """
 
 import dataclasses
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -30,29 +40,69 @@ import numpy as np
 
 from ..geometry import se2_between
 from ..sensors import RangeProfile
+from ._carmen_lines import (
+    LASER_MESSAGES,
+    LaserRecord,
+    flaser_bearings,
+    parse_laser,
+    parse_odom,
+)
 from ._text import ParseError, open_text
 
-LASER_MESSAGES = ("FLASER", "ROBOTLASER1")
 #: a largest reading shared by at least this fraction of readings is a "no return" code
 NO_RETURN_FRACTION = 1e-3
+#: a scan this many median scan intervals away from its neighbours' running median is out of
+#: place (not IPC jitter)
+OUT_OF_PLACE_INTERVALS = 30.0
+#: scans in the running median that places a scan among its neighbours
+_NEIGHBOURS = 11
+#: two angular resolutions that differ by less than this (relative) are the same
+_STEP_TOLERANCE = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class LogReport:
+    """One thing the reader did not take as it stood.
+
+    Attributes:
+        line: the line number (1-based; 0 for a report about the whole log).
+        kind: `"corrupt"`, `"resolution"`, `"out_of_place"`, `"duplicate"`, `"truncated"`
+            or `"reordered"`.
+        action: `"skipped"` (the line is left out) or `"kept"`.
+        message: what was wrong, in words.
+    """
+
+    line: int
+    kind: str
+    action: str
+    message: str
+
+    def __str__(self) -> str:
+        where = f"line {self.line}: " if self.line else ""
+        return f"{where}{self.message} ({self.action})"
 
 
 class CarmenLog(eqx.Module):
-    """Laser scans and odometry of a CARMEN log (NumPy float64, host data).
+    """Laser scans and odometry of a CARMEN log (NumPy float64, host data; metres, radians).
 
     Attributes:
         timestamps: `(T,)` ipc timestamps of the scans (s; the relations use these).
         logger_timestamps: `(T,)` seconds since the log started.
-        ranges: `(T, n)` readings (m), missing ones as `nan`.
-        valid: `(T, n)` which readings are returns.
-        laser_poses: `(T, 3)` the laser's odometry pose `(x, y, θ)` at each scan.
-        robot_poses: `(T, 3)` the robot's odometry pose at each scan.
-        odometry_timestamps, odometry_poses: the `ODOM` messages `(K,)`, `(K, 3)`.
-        bearing_min, bearing_step: the beams' angles (rad), static.
-        max_range: the maximum range used to flag missing readings (m), static.
-        message: `"FLASER"` or `"ROBOTLASER1"`, static.
-        skipped_lines: static, corrupt lines skipped (`on_error="skip"`) plus scans dropped
-            for repeating an earlier scan's timestamp (scans are put in ipc-time order).
+        ranges: `(T, M)` readings on the log's bearing grid (m), missing ones as `nan`.
+        valid: `(T, M)` which readings are returns.
+        bearing_offsets: `(T,)` each scan's sub-step rotation δ ∈ [0, Δφ) against the grid
+            (rad; zeros unless the scans' first bearings differ by fractions of a step).
+        laser_poses: `(T, 3)` the laser's odometry pose `(x, y, θ)` stored on each line
+            (`nan` for `RAWLASER*` lines, which store none).
+        robot_poses: `(T, 3)` the robot's odometry pose stored on each line (`nan` likewise).
+        line_numbers: `(T,)` the line each scan came from.
+        odometry_timestamps, odometry_poses: the `ODOM` messages in time order `(K,)`,
+            `(K, 3)`.
+        bearing_min, bearing_step: the grid's first bearing and step (rad), static.
+        max_range: the maximum range that flagged missing readings (m), static.
+        message: the laser message read (`"FLASER"`, …), static.
+        beam_counts: static `((count, scans), …)`, most frequent first.
+        reports: static, every line the reader skipped or changed (`LogReport`).
         params: static, the `PARAM` lines as `((name, value), …)`.
     """
 
@@ -60,15 +110,18 @@ class CarmenLog(eqx.Module):
     logger_timestamps: np.ndarray
     ranges: np.ndarray
     valid: np.ndarray
+    bearing_offsets: np.ndarray
     laser_poses: np.ndarray
     robot_poses: np.ndarray
+    line_numbers: np.ndarray
     odometry_timestamps: np.ndarray
     odometry_poses: np.ndarray
     bearing_min: float = eqx.field(static=True)
     bearing_step: float = eqx.field(static=True)
     max_range: float = eqx.field(static=True)
     message: str = eqx.field(static=True)
-    skipped_lines: int = eqx.field(static=True, default=0)
+    beam_counts: tuple = eqx.field(static=True, default=())
+    reports: tuple = eqx.field(static=True, default=())
     params: tuple = eqx.field(static=True, default=())
 
     @property
@@ -77,29 +130,42 @@ class CarmenLog(eqx.Module):
 
     @property
     def num_beams(self) -> int:
+        """`M`, the bins of the bearing grid."""
         return int(self.ranges.shape[1])
 
+    @property
+    def skipped_lines(self) -> int:
+        """How many lines were left out (`reports` says which and why)."""
+        return sum(r.action == "skipped" for r in self.reports)
+
+    @property
+    def has_line_poses(self) -> bool:
+        """Whether every scan's line stores an odometry pose (not `RAWLASER*`)."""
+        return bool(np.all(np.isfinite(self.laser_poses)))
+
     def profiles(self, *, scale: float = 1.0, dtype=None) -> RangeProfile:
-        """Stacked `RangeProfile` `(T, n)`; `scale` converts metres (1000: millimetres)."""
+        """Stacked `RangeProfile` `(T, M)`; `scale` converts metres (1000: millimetres)."""
         dtype = dtype or jnp.asarray(0.0).dtype
         values = np.where(self.valid, self.ranges * scale, 1.0)
         return RangeProfile(jnp.asarray(values, dtype), jnp.asarray(self.valid),
                             self.bearing_min, self.bearing_step)  # fmt: skip
 
     def odometry(self, *, scale: float = 1.0) -> np.ndarray:
-        """`(T, 3)` laser motion from scan t-1 to scan t in frame t-1 (row 0 zero)."""
-        inc = np.asarray(se2_between(jnp.asarray(self.laser_poses[:-1]),
-                                     jnp.asarray(self.laser_poses[1:])))  # fmt: skip
-        inc = np.concatenate([np.zeros((1, 3)), inc])
-        return inc * np.array([scale, scale, 1.0])
+        """`(T, 3)` laser motion from scan t-1 to scan t in frame t-1 (row 0 zero), from the
+        lines' own laser poses; `scale` converts metres.
+
+        Raises:
+            ValueError: the lines store no poses (`RAWLASER*`: use the `ODOM` messages).
+        """
+        if not self.has_line_poses:
+            raise ValueError(f"{self.message} lines store no pose: use the log's ODOM messages")
+        return increments(self.laser_poses, scale=scale)
 
     def with_beam_spacing(
         self, bearing_step: float, bearing_min: float | None = None
     ) -> "CarmenLog":
-        """The same log read with another beam spacing (rad) and, optionally, first bearing.
-
-        The old `FLASER` format stores neither (see `flaser_bearings`).
-        """
+        """The same log read with another beam spacing (rad) and, optionally, first bearing
+        (the old `FLASER` format stores neither, see `flaser_bearings`)."""
         if not (np.isfinite(bearing_step) and bearing_step > 0):
             raise ValueError(f"bearing_step must be positive, got {bearing_step}")
         start = self.bearing_min if bearing_min is None else float(bearing_min)
@@ -109,50 +175,45 @@ class CarmenLog(eqx.Module):
 
     def take(self, index) -> "CarmenLog":
         """The scans at `index` (a slice or index array); odometry messages are kept."""
-        pick = lambda a: a[index]
-        return CarmenLog(pick(self.timestamps), pick(self.logger_timestamps),
-                         pick(self.ranges), pick(self.valid), pick(self.laser_poses),
-                         pick(self.robot_poses), self.odometry_timestamps,
-                         self.odometry_poses, self.bearing_min, self.bearing_step,
-                         self.max_range, self.message, self.skipped_lines,
-                         self.params)  # fmt: skip
+        fields = ("timestamps", "logger_timestamps", "ranges", "valid", "bearing_offsets",
+                  "laser_poses", "robot_poses", "line_numbers")  # fmt: skip
+        return dataclasses.replace(self, **{f: getattr(self, f)[index] for f in fields})
 
 
-def flaser_bearings(num_beams: int) -> tuple[float, float]:
-    """`(bearing_min, bearing_step)` of an old-format `FLASER` scan of `num_beams` beams."""
-    step = np.pi / (num_beams - 1) if num_beams % 2 else np.pi / num_beams
-    return -0.5 * np.pi, float(step)
+def increments(poses: np.ndarray, *, scale: float = 1.0) -> np.ndarray:
+    """`(T, 3)` motions between consecutive poses `(T, 3)`, each in the earlier pose's frame
+    (row 0 zero); `scale` multiplies the translations."""
+    poses = np.asarray(poses, np.float64)
+    inc = np.asarray(se2_between(jnp.asarray(poses[:-1]), jnp.asarray(poses[1:])), np.float64)
+    inc = np.concatenate([np.zeros((1, 3)), inc])
+    return inc * np.array([scale, scale, 1.0])
 
 
-def _parse_flaser(f):
-    n = int(f[1])
-    if n < 1:
-        raise ValueError("beam count must be positive")
-    need = 2 + n + 9
-    if len(f) < need:
-        raise ValueError(f"FLASER with {n} beams needs {need} fields, found {len(f)}")
-    ranges = [float(v) for v in f[2 : 2 + n]]
-    rest = f[2 + n :]
-    laser = [float(v) for v in rest[0:3]]
-    robot = [float(v) for v in rest[3:6]]
-    return n, ranges, laser, robot, float(rest[6]), float(rest[8]), None
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory, not a CARMEN log")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: the file is empty")
 
 
-def _parse_robotlaser(f):
-    start, fov, res, max_range = (float(v) for v in f[2:6])
-    n = int(f[8])
-    ranges = [float(v) for v in f[9 : 9 + n]]
-    if len(ranges) != n:
-        raise ValueError(f"ROBOTLASER1 with {n} beams is truncated")
-    k = 9 + n
-    n_rem = int(f[k])
-    k += 1 + n_rem
-    need = k + 14
-    if len(f) < need:
-        raise ValueError(f"ROBOTLASER1 needs {need} fields, found {len(f)}")
-    laser = [float(v) for v in f[k : k + 3]]
-    robot = [float(v) for v in f[k + 3 : k + 6]]
-    return n, ranges, laser, robot, float(f[k + 11]), float(f[k + 13]), (start, res, max_range)
+def _read_lines(path: Path, on_error: str, reports: list) -> list[tuple[int, str]]:
+    """All lines `(number, text)`; a truncated compressed file raises or is cut (`skip`)."""
+    lines = []
+    try:
+        with open_text(path) as fh:
+            for number, line in enumerate(fh, start=1):
+                lines.append((number, line))
+    except (EOFError, OSError) as err:
+        where = len(lines)
+        reason = f"the file is truncated or damaged after line {where} ({err})"
+        if on_error == "raise":
+            raise ParseError(path, where, lines[-1][1] if lines else "", reason) from None
+        reports.append(LogReport(where, "truncated", "kept", reason + "; read up to there"))
+        if lines:  # the last line read may itself be cut
+            lines.pop()
+    return lines
 
 
 def read_carmen(
@@ -162,89 +223,149 @@ def read_carmen(
     max_range: float | None = None,
     on_error: str = "raise",
 ) -> CarmenLog:
-    """Read the laser scans and odometry of a CARMEN log.
+    """Read the laser scans and odometry of a CARMEN log (see the module docs).
 
     Args:
         path: `.clf`, `.log` or any text log; `.gz`/`.bz2` are decompressed.
-        message: `"FLASER"` or `"ROBOTLASER1"`; default the laser message the log has most of.
+        message: one of `LASER_MESSAGES`; default the laser message the log has most of.
         max_range: readings at or above it are missing (m); default see the module docs.
-        on_error: `"raise"` (a `ParseError` naming the line) or `"skip"` (counted).
+        on_error: `"raise"` (a `ParseError` naming the line) or `"skip"` (left out and
+            reported in `CarmenLog.reports`).
 
     Raises:
-        ParseError: a corrupt line (with `on_error="raise"`).
-        ValueError: no laser scans, or an unknown `message`/`on_error`.
+        FileNotFoundError, IsADirectoryError: `path` is not a file.
+        ParseError: a corrupt line, a timestamp error or a truncated file (`"raise"`).
+        ValueError: an empty file, no laser scans, or an unknown `message`/`on_error`.
     """
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     if message is not None and message not in LASER_MESSAGES:
         raise ValueError(f"message must be one of {LASER_MESSAGES}, got {message!r}")
+    if max_range is not None and not (math.isfinite(max_range) and max_range > 0):
+        raise ValueError(f"max_range must be positive and finite, got {max_range!r}")
+    path = Path(path)
+    _check_file(path)
+    reports: list[LogReport] = []
+
+    def fail(number: int, line: str, kind: str, reason: str) -> None:
+        if on_error == "raise":
+            raise ParseError(path, number, line, reason)
+        reports.append(LogReport(number, kind, "skipped", reason))
+
     scans = {m: [] for m in LASER_MESSAGES}
-    odom, params, skipped = [], [], 0
-    with open_text(path) as fh:
-        for number, line in enumerate(fh, start=1):
-            f = line.split()
-            if not f or f[0].startswith("#"):
-                continue
-            kind = f[0]
-            try:
-                if kind == "FLASER":
-                    scans[kind].append((number, line, _parse_flaser(f)))
-                elif kind == "ROBOTLASER1":
-                    scans[kind].append((number, line, _parse_robotlaser(f)))
-                elif kind == "ODOM":
-                    if len(f) < 8:
-                        raise ValueError(f"ODOM needs at least 8 fields, found {len(f)}")
-                    odom.append([float(f[7]), float(f[1]), float(f[2]), float(f[3])])
-                elif kind == "PARAM" and len(f) >= 3:
-                    params.append((f[1], f[2]))
-            except (ValueError, IndexError) as err:
-                if on_error == "skip":
-                    skipped += 1
-                    continue
-                raise ParseError(path, number, line, f"corrupt {kind} line ({err})") from None
+    odom, params, text = [], [], {}
+    for number, line in _read_lines(path, on_error, reports):
+        f = line.split()
+        if not f or f[0].startswith("#"):
+            continue
+        kind = f[0]
+        try:
+            if kind in scans:
+                scans[kind].append(parse_laser(f, number))
+                text[number] = line
+            elif kind == "ODOM":
+                odom.append(parse_odom(f))
+            elif kind == "PARAM" and len(f) >= 3:
+                params.append((f[1], f[2]))
+        except (ValueError, IndexError) as err:
+            fail(number, line, "corrupt", f"corrupt {kind} line ({err})")
     if message is None:
         message = max(LASER_MESSAGES, key=lambda m: len(scans[m]))
-    chosen = scans[message]
-    if not chosen:
+    records = scans[message]
+    if not records:
         raise ValueError(f"{path}: no {message} scans found")
-    counts = Counter(rec[2][0] for rec in chosen)
-    n_beams = counts.most_common(1)[0][0]
-    rows = []
-    for number, line, rec in chosen:
-        if rec[0] != n_beams:
-            if on_error == "skip":
-                skipped += 1
-                continue
-            raise ParseError(path, number, line,
-                             f"{rec[0]} beams where the log's scans have {n_beams}")  # fmt: skip
-        rows.append(rec)
-    ranges = np.asarray([r[1] for r in rows], np.float64)
-    geometry = rows[0][6]
-    if geometry is not None:
-        bearing_min, bearing_step, stored_max = geometry
+    records = _common_resolution(records, fail, text)
+    records = _time_order(records, fail, text, reports)
+    return _assemble(records, message, max_range, odom, params, reports)
+
+
+def _common_resolution(records: list[LaserRecord], fail, text) -> list[LaserRecord]:
+    steps = Counter(round(r.step, 9) for r in records)
+    step = steps.most_common(1)[0][0]
+    kept = []
+    for r in records:
+        if abs(r.step - step) > _STEP_TOLERANCE * step:
+            fail(r.line, text[r.line], "resolution",
+                 f"angular resolution {r.step:.6g} rad differs from the log's {step:.6g} rad")  # fmt: skip
+            continue
+        kept.append(r)
+    return kept
+
+
+def _time_order(records: list[LaserRecord], fail, text, reports) -> list[LaserRecord]:
+    """Refuse (or skip) out-of-place and repeated timestamps, then sort (reported)."""
+    ts = np.asarray([r.timestamp for r in records])
+    if len(ts) >= 3:
+        positive = np.diff(np.sort(ts))
+        positive = positive[positive > 0]
+        interval = float(np.median(positive)) if positive.size else 0.0
+        h = _NEIGHBOURS // 2
+        padded = np.pad(ts, h, mode="edge")
+        windows = np.lib.stride_tricks.sliding_window_view(padded, _NEIGHBOURS)
+        running = np.median(windows, axis=1)
+        far = np.abs(ts - running) > OUT_OF_PLACE_INTERVALS * interval
     else:
-        (bearing_min, bearing_step), stored_max = flaser_bearings(n_beams), None
+        far = np.zeros(len(ts), bool)
+    kept, seen = [], set()
+    for r, out in zip(records, far):
+        if out:
+            fail(r.line, text[r.line], "out_of_place",
+                 f"timestamp {r.timestamp:.6f} s is far from its neighbours' (more than "
+                 f"{OUT_OF_PLACE_INTERVALS:g} scan intervals)")  # fmt: skip
+            continue
+        if r.timestamp in seen:
+            fail(r.line, text[r.line], "duplicate",
+                 f"timestamp {r.timestamp:.6f} s repeats an earlier scan's")  # fmt: skip
+            continue
+        seen.add(r.timestamp)
+        kept.append(r)
+    order = sorted(range(len(kept)), key=lambda i: kept[i].timestamp)
+    moved = sum(i != j for i, j in enumerate(order))
+    if moved:
+        shift = max(abs(i - j) for i, j in enumerate(order))
+        reports.append(LogReport(0, "reordered", "kept",
+                                 f"{moved} scans were logged out of time order and were put in "
+                                 f"time order (displaced by at most {shift} scans)"))  # fmt: skip
+    return [kept[i] for i in order]
+
+
+def _assemble(records, message, max_range, odom, params, reports) -> CarmenLog:
+    step = records[0].step
+    grid_min = min(r.start for r in records)
+    whole, offsets = [], []
+    for r in records:
+        k = math.floor((r.start - grid_min) / step + 1e-6)
+        whole.append(k)
+        offsets.append(max(0.0, (r.start - grid_min) - k * step))
+    m = max(k + len(r.ranges) for k, r in zip(whole, records))
+    ranges = np.full((len(records), m), np.nan)
+    for i, (k, r) in enumerate(zip(whole, records)):
+        ranges[i, k : k + len(r.ranges)] = r.ranges
+    stored = [r.max_range for r in records if r.max_range is not None]
     if max_range is None:
-        max_range = stored_max if stored_max else _no_return_code(ranges)
+        max_range = min(stored) if stored else _no_return_code(ranges)
     valid = np.isfinite(ranges) & (ranges > 0) & (ranges < max_range)
-    ts = np.asarray([r[4] for r in rows], np.float64)
-    order = np.argsort(ts, kind="stable")
-    keep = order[np.r_[True, np.diff(ts[order]) > 0]]  # duplicated timestamps: first wins
+    no_pose = (np.nan, np.nan, np.nan)
     odom = np.asarray(odom, np.float64).reshape(-1, 4)
+    odom = odom[np.argsort(odom[:, 0], kind="stable")]
+    counts = Counter(len(r.ranges) for r in records).most_common()
     return CarmenLog(
-        timestamps=ts[keep],
-        logger_timestamps=np.asarray([r[5] for r in rows], np.float64)[keep],
-        ranges=np.where(valid, ranges, np.nan)[keep],
-        valid=valid[keep],
-        laser_poses=np.asarray([r[2] for r in rows], np.float64)[keep],
-        robot_poses=np.asarray([r[3] for r in rows], np.float64)[keep],
+        timestamps=np.asarray([r.timestamp for r in records]),
+        logger_timestamps=np.asarray([r.logger_timestamp for r in records]),
+        ranges=np.where(valid, ranges, np.nan),
+        valid=valid,
+        bearing_offsets=np.asarray(offsets),
+        laser_poses=np.asarray([r.laser_pose or no_pose for r in records], np.float64),
+        robot_poses=np.asarray([r.robot_pose or no_pose for r in records], np.float64),
+        line_numbers=np.asarray([r.line for r in records], np.int64),
         odometry_timestamps=odom[:, 0],
         odometry_poses=odom[:, 1:],
-        bearing_min=float(bearing_min),
-        bearing_step=float(bearing_step),
+        bearing_min=float(grid_min),
+        bearing_step=float(step),
         max_range=float(max_range),
         message=message,
-        skipped_lines=skipped + int(len(rows) - len(keep)),
+        beam_counts=tuple(counts),
+        reports=tuple(reports),
         params=tuple(params),
     )
 
@@ -259,72 +380,4 @@ def _no_return_code(ranges: np.ndarray) -> float:
     return np.inf
 
 
-def write_carmen(path: str | Path, log: CarmenLog, *, host: str = "jaxego") -> None:
-    """Write a `CarmenLog` as a CARMEN log that `read_carmen` reads back.
 
-    One `ODOM` line per odometry message and one laser line per scan (`log.message`:
-    `FLASER` or `ROBOTLASER1`, see the module docs), in ipc-time order, preceded by the
-    `PARAM` lines; `.gz`/`.bz2` paths are compressed. Readings are written in metres to
-    0.1 mm. A missing reading is written as `0` in `FLASER` (never a return) and as the
-    stored maximum range in `ROBOTLASER1`. `FLASER` stores no beam angles: they must be
-    `flaser_bearings(num_beams)`, or the log would read back with other bearings.
-    Velocities (not kept by `CarmenLog`) are written as zeros.
-
-    Raises:
-        ValueError: a `FLASER` log whose bearings are not the format's, a `ROBOTLASER1` log
-            without a finite maximum range, inconsistent array shapes, or a non-finite
-            reading marked valid.
-    """
-    if np.ndim(log.ranges) != 2:
-        raise ValueError(f"log.ranges must be (scans, beams), got shape {np.shape(log.ranges)}")
-    n_scans, n_beams = log.ranges.shape
-    shapes = {"timestamps": (n_scans,), "logger_timestamps": (n_scans,),
-              "valid": (n_scans, n_beams), "laser_poses": (n_scans, 3),
-              "robot_poses": (n_scans, 3)}  # fmt: skip
-    for name, shape in shapes.items():
-        if np.shape(getattr(log, name)) != shape:
-            raise ValueError(f"log.{name} has shape {np.shape(getattr(log, name))}, "
-                             f"expected {shape}")  # fmt: skip
-    if not np.all(np.isfinite(np.where(log.valid, log.ranges, 0.0))):
-        raise ValueError("log.ranges has non-finite readings marked valid")
-    if np.shape(log.odometry_poses) != (len(log.odometry_timestamps), 3):
-        raise ValueError("log.odometry_poses must have one (x, y, θ) row per odometry timestamp")
-    if log.message == "FLASER":
-        start, step = flaser_bearings(n_beams)
-        if not (np.isclose(log.bearing_min, start) and np.isclose(log.bearing_step, step)):
-            raise ValueError(
-                f"FLASER stores no beam angles: {n_beams} beams read back at "
-                f"({start:.6f}, {step:.6f}) rad, not ({log.bearing_min:.6f}, "
-                f"{log.bearing_step:.6f}); write it as ROBOTLASER1"
-            )
-    elif log.message == "ROBOTLASER1":
-        if not np.isfinite(log.max_range):
-            raise ValueError("ROBOTLASER1 stores a finite maximum range; log.max_range is inf")
-    else:
-        raise ValueError(f"log.message must be one of {LASER_MESSAGES}, got {log.message!r}")
-    missing = 0.0 if log.message == "FLASER" else log.max_range
-    ranges = np.where(log.valid, log.ranges, missing)
-    lines = []  # (ipc timestamp, order, text)
-    for name, value in log.params:
-        lines.append((-np.inf, len(lines), f"PARAM {name} {value}"))
-    log_start = log.timestamps[0] - log.logger_timestamps[0] if n_scans else 0.0
-    for t, pose in zip(log.odometry_timestamps, log.odometry_poses):
-        x, y, th = (f"{v:.6f}" for v in pose)
-        lines.append((t, len(lines), f"ODOM {x} {y} {th} 0 0 0 {t:.6f} {host} {t - log_start:.6f}"))
-    fov = log.bearing_step * (n_beams - 1)
-    for i in range(n_scans):
-        r = " ".join(f"{v:.4f}" for v in ranges[i])
-        laser = " ".join(f"{v:.6f}" for v in log.laser_poses[i])
-        robot = " ".join(f"{v:.6f}" for v in log.robot_poses[i])
-        stamp = f"{log.timestamps[i]:.6f} {host} {log.logger_timestamps[i]:.6f}"
-        if log.message == "FLASER":
-            text = f"FLASER {n_beams} {r} {laser} {robot} {stamp}"
-        else:
-            text = (f"ROBOTLASER1 0 {log.bearing_min:.12f} {fov:.12f} {log.bearing_step:.12f} "
-                    f"{log.max_range:.4f} 0.01 0 {n_beams} {r} 0 {laser} {robot} 0 0 0 0 0 "
-                    f"{stamp}")  # fmt: skip
-        lines.append((log.timestamps[i], len(lines), text))
-    lines.sort(key=lambda x: (x[0], x[1]))
-    with open_text(path, "wt") as fh:
-        fh.write("# CARMEN log written by jaxego.io.write_carmen\n")
-        fh.writelines(text + "\n" for _, _, text in lines)

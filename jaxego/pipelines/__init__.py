@@ -1,17 +1,21 @@
 """Pipelines on real data: laser-log odometry (paper A), stereo image odometry (paper B)."""
 
-from ._laser_odometry import (
-    LASER_SIGMA_MM as LASER_SIGMA_MM,
-    ROBUST_PILOT_SCANS as ROBUST_PILOT_SCANS,
-    LaserOdometryResult as LaserOdometryResult,
+from ._laser_calibration import (
+    LogCalibration as LogCalibration,
     OdometryNoise as OdometryNoise,
-    calibrate_odometry_noise as calibrate_odometry_noise,
-    calibrate_robust_update as calibrate_robust_update,
+    OdometrySource as OdometrySource,
+    calibrate_log as calibrate_log,
+    fit_odometry_noise as fit_odometry_noise,
+    scan_poses as scan_poses,
+)
+from ._laser_odometry import (
+    CONSISTENCY_BAND as CONSISTENCY_BAND,
+    Checkpoint as Checkpoint,
+    LaserOdometryResult as LaserOdometryResult,
     laser_match_lags as laser_match_lags,
-    laser_match_parameters as laser_match_parameters,
     laser_odometry as laser_odometry,
     plan_laser_lattice as plan_laser_lattice,
-    write_trajectory_png as write_trajectory_png,
+    trajectory_figure as trajectory_figure,
 )
 from ._stereo_odometry import (
     Drift as Drift,

@@ -19,8 +19,10 @@ from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
 from ..sensors import AbstractSensorModel, RangeProfile
+from ._checks import prepare
+from ._evaluate import diff_sums
 from ._lattice import LatticeShape, lattice_phase_offsets, lattice_positions
-from ._match import MatchResult, diff_sums, finish_match, prepare
+from ._match import MatchResult, finish_match
 from ._parameters import MatchParameters
 from ._response import lattice_floor
 
@@ -53,27 +55,21 @@ def _summed_diff(
     previous_mask = jnp.asarray(previous_mask)
     if previous_mask.shape != (k,) or previous_mask.dtype != jnp.bool_:
         raise ValueError(f"previous_mask must be bool of shape ({k},), got {previous_mask.shape}")
-    current, previous, mean, cov, params, chunk, code = prepare(
+    params = MatchParameters.paper() if params is None else params
+    current, previous, mean, cov, params, sensor, chunk, code = prepare(
         current,
         previous,
         prior_mean,
         prior_cov,
         lattice_shape,
         params,
+        sensor,
         num_scans=k,
         previous_mask=previous_mask,
     )
     dtype = mean.dtype
     previous_poses = jnp.where(jnp.isfinite(previous_poses), previous_poses, 0.0).astype(dtype)
-    lattice = lattice_positions(
-        mean,
-        cov,
-        lattice_shape,
-        bearing_step=current.bearing_step,
-        spacing=params.spacing,
-        n_sigma=params.n_sigma,
-        rule=params.lattice_rule,
-    )
+    lattice = lattice_positions(mean, cov, lattice_shape, bearing_step=current.bearing_step)
     positions = lattice.positions.reshape(-1, 2)
     floor = lattice_floor(lattice)
 
@@ -139,8 +135,8 @@ def _baseline(
         lattice_shape=lattice_shape, params=params,
     )  # fmt: skip
     return finish_match(
-        diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params, moments=moments,
-        throw=throw,
+        diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params,
+        n_theta=lattice_shape.n_theta, moments=moments, throw=throw,
     )  # fmt: skip
 
 
@@ -169,7 +165,9 @@ def match_without_uncertainty(
         prior_cov: its covariance (sets the lattice).
         sensor: sensor model.
         lattice_shape: static lattice shape.
-        params: matcher parameters (κ unused here).
+        params: matcher parameters (κ unused here; default `MatchParameters.paper()`, the
+            method as the paper describes it; refinement and the split covariance do not
+            apply).
         previous_mask: `(K,)` bool, inactive slots (a window not yet full) are skipped.
         throw: raise on a flagged result.
 

@@ -9,14 +9,13 @@ $|m| \le \lceil n_\sigma\sigma_\theta/\Delta\phi\rceil$ (at least 3), so that a 
 is a whole-bin shift of the bearing index.
 
 Shapes are static, positions are traced: `plan_lattice` picks the shape $(n_u, n_v, n_\theta)$
-on the host; `lattice_positions` places the points for a traced $(\mu, \Sigma)$, so one
-compiled kernel serves a `vmap` over trials with different priors. Two placement rules
-(static `MatchParameters.lattice_rule`):
+and the placement rule on the host (one `LatticeShape` carries both); `lattice_positions`
+places the points for a traced $(\mu, \Sigma)$, so one compiled kernel serves a `vmap` over
+trials with different priors. Two placement rules (`LatticeShape.rule`):
 
 - `"scaled"` (default, the paper's): step $h_a = L_a / n_a$ — the lattice covers the
-  `n_sigma` ellipse for whatever $\Sigma$ is traced; gradients flow to `n_sigma`.
-- `"fixed"`: step $h_a$ = `spacing` on both axes — the lattice resolution is the traced
-  parameter `spacing` (gradients flow to it), the count stays the planned one.
+  `n_sigma` ellipse for whatever $\Sigma$ is traced.
+- `"fixed"`: step $h_a$ = `spacing` on both axes, the count the planned one.
 
 A step is never below $10^{-3}$ `spacing` (a degenerate prior yields a tiny but finite
 lattice, not a collapsed one).
@@ -34,23 +33,37 @@ from .._numerics import safe_sqrt
 
 #: default upper bound on the number of lattice cells (n_u · n_v · n_θ) `plan_lattice` allows
 MAX_LATTICE_CELLS = 2_000_000
+#: points along the prior's major axis when `plan_lattice` derives the spacing from the prior:
+#: cells of 2/3 σ at `n_sigma` = 3, fine enough for the cell-variance response and the
+#: refinement passes to find the peak, at a cost that does not depend on the length unit
+PLAN_POINTS = 9
 
 
 class LatticeShape(eqx.Module):
-    r"""Static shape of the candidate lattice: `(n_u, n_v, n_theta)`, all odd and ≥ 1.
+    r"""A planned candidate lattice: its static shape *and* the rule that places it.
 
-    `n_u` counts points along the major principal axis of the x-y prior, `n_v` along the
-    minor one, `n_theta` whole-bin orientation shifts. `theta_phases` P ≥ 1 (beyond the
-    paper, default 1) splits each bearing bin into P sub-bin orientations: the predicted view
-    is built at P phase offsets $(p - (P-1)/2)\,\Delta\phi/P$ and each is shifted by whole
-    bins, so the θ step is $\Delta\phi/P$ over `num_thetas = n_theta · P` candidates. Laser
-    scans at 1° need it: their response is far narrower than a bin.
+    Shape: `n_u` points along the major principal axis of the x-y prior, `n_v` along the
+    minor one, `n_theta` whole-bin orientation shifts, all odd and ≥ 1. `theta_phases`
+    P ≥ 1 splits each bearing bin into P sub-bin orientations: the predicted view is built at
+    P phase offsets $(p - (P-1)/2)\,\Delta\phi/P$ and each is shifted by whole bins, so the θ
+    step is $\Delta\phi/P$ over `num_thetas = n_theta · P` candidates.
+
+    Rule (how `lattice_positions` places it for a traced prior; see the module docs):
+    `rule="scaled"` spreads the `n_u × n_v` points over the prior's `n_sigma` ellipse,
+    `rule="fixed"` steps them by `spacing`. `spacing` is a length in the prior's unit (the
+    cell size of the plan; a step never falls below $10^{-3}$ spacing, or, without a
+    spacing, $10^{-3}$ of the prior's x-y standard deviation); `n_sigma` is the ellipse's
+    size in standard deviations. `plan_lattice` fills all of it, so the lattice a match
+    evaluates is the one that was planned.
     """
 
     n_u: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
     n_theta: int = eqx.field(static=True)
     theta_phases: int = eqx.field(static=True, default=1)
+    spacing: float | None = eqx.field(static=True, default=None)
+    n_sigma: float = eqx.field(static=True, default=3.0)
+    rule: str = eqx.field(static=True, default="scaled")
 
     def __check_init__(self):
         for name in ("n_u", "n_v", "n_theta"):
@@ -61,6 +74,18 @@ class LatticeShape(eqx.Module):
             raise ValueError(
                 f"LatticeShape.theta_phases must be a positive int, got {self.theta_phases!r}"
             )
+        for name in ("spacing", "n_sigma"):
+            v = getattr(self, name)
+            if v is None and name == "spacing":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and v > 0
+            ):
+                raise ValueError(f"LatticeShape.{name} must be a positive finite number, got {v!r}")
+        if self.rule not in ("scaled", "fixed"):
+            raise ValueError(f"LatticeShape.rule must be 'scaled' or 'fixed', got {self.rule!r}")
+        if self.rule == "fixed" and self.spacing is None:
+            raise ValueError("LatticeShape(rule='fixed') needs a spacing")
 
     @property
     def num_thetas(self) -> int:
@@ -129,28 +154,39 @@ def plan_lattice(
     prior_cov: Float[ArrayLike, "*batch 3 3"],
     *,
     bearing_step: float,
-    spacing: float = 50.0,
-    n_sigma: float = 1.0,
+    spacing: float | None = None,
+    n_sigma: float = 3.0,
     max_cells: int = MAX_LATTICE_CELLS,
     theta_phases: int = 1,
+    rule: str = "scaled",
 ) -> LatticeShape:
-    r"""Static lattice shape from the prior covariance by paper A's rule (host-side).
+    r"""Plan a lattice from the prior covariance by paper A's rule (host-side).
+
+    Along each principal axis of the x-y prior's `n_sigma` ellipse (full length $L_a$) the
+    lattice has the smallest odd $n_a \ge 3$ points with $L_a/n_a <$ `spacing`; θ shifts
+    cover $\pm n_\sigma\sigma_\theta$ in whole bearing steps (at least 3). With the
+    default `spacing=None` the spacing follows from the prior itself — the major axis gets
+    `PLAN_POINTS` points — so the plan has the same shape in any length unit.
 
     Args:
         prior_cov: concrete prior covariance(s) `(..., 3, 3)` of $(x, y, \theta)$; with a
             batch the shape is the largest over it (one shape for a whole study).
         bearing_step: the range profiles' $\Delta\phi$ (rad).
-        spacing: the rule's maximum cell size (paper: 50, in the length unit of $\Sigma$).
-        n_sigma: ellipse size in standard deviations (paper: 1).
+        spacing: the rule's maximum cell size (the prior's length unit; paper: 50 mm), or
+            `None` (see above).
+        n_sigma: ellipse size in standard deviations (default 3; the paper's is 1, whose
+            ellipse holds only 39 % of the prior).
         max_cells: refuse lattices with more cells than this (memory budget).
         theta_phases: sub-bin orientation phases (see `LatticeShape`).
+        rule: how the planned points are placed for each traced prior (`LatticeShape`).
 
     Returns:
-        `LatticeShape(n_u, n_v, n_theta)`.
+        The `LatticeShape`, carrying `spacing`, `n_sigma` and `rule`.
 
     Raises:
         ValueError: traced, non-finite or non-PSD covariance, wrong shape, non-positive
-            parameters, or a lattice larger than `max_cells`.
+            parameters, a prior without x-y extent and no `spacing`, or a lattice larger
+            than `max_cells`.
 
     References:
         Paper A, §III-B (the 200 mm × 140 mm → 5 × 3 example).
@@ -163,16 +199,20 @@ def plan_lattice(
     if not np.all(np.isfinite(cov)):
         raise ValueError("prior_cov contains NaN or inf")
     _check_psd(cov)
-    if not (bearing_step > 0 and spacing > 0 and n_sigma > 0):
-        raise ValueError(
-            f"bearing_step, spacing and n_sigma must be positive, got {bearing_step}, "
-            f"{spacing}, {n_sigma}"
-        )
+    for name, value in (("bearing_step", bearing_step), ("n_sigma", n_sigma)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    if spacing is not None and not (math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing must be positive and finite or None, got {spacing!r}")
     cov = cov.reshape(-1, 3, 3)
     xy = 0.5 * (cov[:, :2, :2] + np.swapaxes(cov[:, :2, :2], -1, -2))
     eig = np.clip(np.linalg.eigvalsh(xy), 0.0, None)  # ascending
     major = 2 * n_sigma * np.sqrt(eig[:, 1].max())
     minor = 2 * n_sigma * np.sqrt(eig[:, 0].max())
+    if spacing is None:
+        if not major > 0:
+            raise ValueError("prior_cov has no x-y extent: pass spacing explicitly")
+        spacing = major / (PLAN_POINTS - 0.5)
     sigma_theta = np.sqrt(np.clip(cov[:, 2, 2], 0.0, None).max())
     m = math.ceil(n_sigma * sigma_theta / bearing_step - 1e-9)
     shape = LatticeShape(
@@ -180,6 +220,9 @@ def plan_lattice(
         n_v=_odd_count(minor, spacing),
         n_theta=max(3, 2 * m + 1),
         theta_phases=theta_phases,
+        spacing=float(spacing),
+        n_sigma=float(n_sigma),
+        rule=rule,
     )
     if shape.num_cells > max_cells:
         raise ValueError(
@@ -221,21 +264,16 @@ def lattice_positions(
     shape: LatticeShape,
     *,
     bearing_step: float,
-    spacing: Float[Array, ""],
-    n_sigma: Float[Array, ""],
-    rule: str = "scaled",
     theta_scaled: bool = False,
 ) -> Lattice:
-    r"""Place the lattice for a traced prior (see the module docstring for the rules).
+    r"""Place the planned lattice for a traced prior (see the module docstring for the rules).
 
     Args:
         prior_mean: $\mu = (x, y, \theta)$.
-        prior_cov: $\Sigma$ (only its x-y block sets the positions).
-        shape: static `LatticeShape`.
+        prior_cov: $\Sigma$ (its x-y block sets the positions; its θ variance the θ offsets
+            when `theta_scaled`).
+        shape: the planned `LatticeShape` (its `rule`, `spacing` and `n_sigma` apply).
         bearing_step: static $\Delta\phi$ (the θ step).
-        spacing: traced cell-size parameter.
-        n_sigma: traced ellipse size.
-        rule: static, `"scaled"` or `"fixed"`.
         theta_scaled: static; `False` (the paper): θ offsets are whole-bin shifts plus the
             shape's sub-bin phases. `True` (refinement passes, `n_theta` must be 1): the
             `theta_phases` orientations are spread like the x-y axes,
@@ -245,17 +283,19 @@ def lattice_positions(
         The `Lattice`; positions are $\mu_{xy} + i h_u \mathbf u + j h_v \mathbf v$ with
         centred integer offsets $i, j$.
     """
-    if rule not in ("scaled", "fixed"):
-        raise ValueError(f"lattice rule must be 'scaled' or 'fixed', got {rule!r}")
     dtype = prior_mean.dtype
+    n_sigma = jnp.asarray(shape.n_sigma, dtype)
     eigvals, axes = _principal_axes(prior_cov[:2, :2])
     counts = jnp.asarray([shape.n_u, shape.n_v], dtype=dtype)
-    if rule == "scaled":
+    if shape.rule == "scaled":
         raw = 2 * n_sigma * safe_sqrt(eigvals) / counts
     else:
-        raw = jnp.broadcast_to(spacing, (2,)).astype(dtype)
-    floor = 1e-3 * spacing
-    steps = jnp.sqrt(raw**2 + floor**2)
+        raw = jnp.full((2,), shape.spacing, dtype)
+    if shape.spacing is not None:
+        floor = jnp.asarray(1e-3 * shape.spacing, dtype)
+    else:
+        floor = 1e-3 * safe_sqrt(0.5 * (prior_cov[0, 0] + prior_cov[1, 1]))
+    steps = jnp.sqrt(raw**2 + floor**2 + jnp.finfo(dtype).tiny)
     iu = jnp.arange(shape.n_u, dtype=dtype) - (shape.n_u - 1) / 2
     iv = jnp.arange(shape.n_v, dtype=dtype) - (shape.n_v - 1) / 2
     offsets = jnp.stack(jnp.meshgrid(iu * steps[0], iv * steps[1], indexing="ij"), axis=-1)

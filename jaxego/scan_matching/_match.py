@@ -2,10 +2,29 @@ r"""`scan_match`: one range-profile scan match with uncertainty (paper A §III, 
 
 Convention: `prior_mean` and the result are the pose $X_t^{(t-i)} = (x, y, \theta)$ of the
 *current* scan's frame in the *previous* scan's frame; bearings are in the robot frame,
-counter-clockwise. The whole lattice is evaluated in one jit-compiled pass: for each (x, y)
-candidate the predicted view of the previous profile is built once (O(M)) and compared with
-the current profile under every θ shift (O(n_θ M)); positions are processed in chunks with
-`lax.map` so that memory stays bounded.
+counter-clockwise.
+
+A match runs in three steps (all in one compiled program):
+
+1. **Lattice.** The planned lattice (`plan_lattice`) is placed around the prior and every
+   cell's clipped-difference sum is evaluated (`_evaluate.py`); the response
+   $\exp(-E)$ with the energy of `MatchParameters.kappa_rule` gives weights whose moments
+   are the paper's estimate and covariance (eqs. 9–10) plus the cell floor.
+2. **Refinement** (`refinement_passes`, beyond the paper): a small lattice is re-centred on
+   the response's mean and covariance and matched again, so a precise sensor's estimate is
+   not quantised to the first lattice's cells.
+3. **Split-sample covariance** (`covariance="split"`, beyond the paper). The likelihood of
+   independent bearings is far sharper than the real error of a match: neighbouring
+   predictions share the previous scan's readings, whose noise makes its surfaces jagged, and
+   the current scan's errors are correlated along surfaces. None of that shows in the
+   residuals at the optimum. The data themselves measure it: the bearings are split into
+   $K$ interleaved classes and class $k$ of the current scan is matched against class
+   $k + K/2$ of the previous one — $K$ estimates from disjoint data. Their sample covariance
+   over $K$ is the covariance of an estimate from all the data, and
+   $s = \max(1, \mathrm{tr}(\Sigma_p^{-1}\hat\Sigma)/3)$ is how much the likelihood's
+   covariance $\Sigma_p$ understates it. The estimate stays the likelihood's (its accuracy);
+   its covariance is $s\,\Sigma_p$ — the covariance of a likelihood tempered by $1/s$ —
+   times `covariance_scale`.
 """
 
 import equinox as eqx
@@ -14,36 +33,43 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
-from .._numerics import is_psd3, materialize, materialize_differentiable
+from .._numerics import wrap_angle
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
+from ._checks import check_lattice, first_failure, prepare
+from ._evaluate import LatticeDiff, evaluate_lattice, response_energy
+from ._lattice import Lattice, LatticeShape
 from ._parameters import TRACED_DOMAINS, MatchParameters, sanitize_parameters
 from ._predicted_view import predicted_view
-from ._response import (
-    chi2_threshold,
-    lattice_floor,
-    response_moments,
-    response_weights,
-    shifted_differences,
-)
+from ._response import chi2_threshold, lattice_floor, response_moments, response_weights
+
+#: the first lattice of each split-sample match: 5 × 5 positions and 5 orientations spread over
+#: the prior's 3σ ellipse, centred on the full match (then refined like it)
+SPLIT_LATTICE = LatticeShape(5, 5, 1, 5, n_sigma=3.0)
 
 
 class MatchResult(eqx.Module):
     r"""Result of a scan match.
 
     Attributes:
-        mean: `(3,)` response-weighted pose $p_{t,t-i}$ of the current frame in the previous
-            frame (θ not wrapped: it is the prior's θ plus a lattice offset).
-        covariance: `(3, 3)` its covariance $\Sigma_p$ (moments + quantisation floor).
-        best_pose: `(3,)` the lattice pose with the smallest Diff.
-        diff: `(n_u, n_v, n_theta)` Diff per candidate (τ, the largest possible value, where a
-            candidate is invalid).
-        response: `(n_u, n_v, n_theta)` normalised response weights (sum 1).
-        num_common_bearings: `(n_u, n_v, n_theta)` bearings compared per candidate.
-        candidate_valid: `(n_u, n_v, n_theta)` bool, enough common bearings.
+        mean: `(3,)` pose $p_{t,t-i}$ of the current frame in the previous frame (θ not
+            wrapped: the prior's θ plus an offset).
+        covariance: `(3, 3)` its covariance $\Sigma_p$.
+        best_pose: `(3,)` the lattice pose with the smallest energy (also when the match's
+            own checks flag it; the prior when the input is bad).
+        diff: `(n_u, n_v, num_thetas)` Diff per candidate of the planned lattice (τ, the
+            largest possible value, where a candidate is invalid).
+        response: `(n_u, n_v, num_thetas)` normalised response weights (sum 1) on it.
+        num_common_bearings: `(n_u, n_v, num_thetas)` bearings compared per candidate.
+        candidate_valid: `(n_u, n_v, num_thetas)` bool, enough common bearings.
         num_valid_bearings: common bearings at the best candidate.
-        lattice: the traced `Lattice` (positions, θ offsets, axes, steps).
+        lattice: the traced `Lattice` of the planned lattice.
+        edge_mass: the response mass in the lattice's outermost cells (x-y rim, first and
+            last θ shift): large when the truth may lie outside the lattice.
+        inlier_fraction: the fraction of common bearings within the χ² clip at `mean` (0
+            for the baselines, which do not compute it).
+        covariance_inflation: the split-sample factor $s \ge 1$ (1 with
+            `covariance="response"`).
         result: `RESULTS.successful`, or why the match fell back to the prior.
     """
 
@@ -56,256 +82,44 @@ class MatchResult(eqx.Module):
     candidate_valid: Bool[Array, "n_u n_v num_thetas"]
     num_valid_bearings: Int[Array, ""]
     lattice: Lattice
+    edge_mass: Float[Array, ""]
+    inlier_fraction: Float[Array, ""]
+    covariance_inflation: Float[Array, ""]
     result: RESULTS
 
 
-class LatticeDiff(eqx.Module):
-    r"""Everything of one lattice pass that does not depend on κ (`scan_match_diff`).
-
-    The response $\exp(-\kappa_{eff}\mathrm{Diff})$ is the only place κ enters a match
-    without refinement passes, so the lattice is evaluated once and `match_response` turns it
-    into a `MatchResult` for any κ (a calibration sweep over κ costs one lattice evaluation).
-    Every other setting (the χ² level that clipped the sums, the minimum bearings, the κ rule)
-    is the evaluation's, kept in `params`.
-
-    Attributes:
-        diff: `(n_u, n_v, num_thetas)` mean clipped difference per candidate.
-        sums: `(n_u, n_v, num_thetas)` clipped-difference sums.
-        counts: `(n_u, n_v, num_thetas)` common bearings.
-        valid: `(n_u, n_v, num_thetas)` enough common bearings.
-        num_reference: valid bearings of the current profile.
-        lattice: the traced `Lattice`.
-        prior_mean, prior_cov: the sanitised prior (the fallback of a flagged match).
-        code: the input checks' result code.
-        params: the `MatchParameters` of the evaluation (cast to its dtype).
-    """
-
-    diff: Float[Array, "n_u n_v num_thetas"]
-    sums: Float[Array, "n_u n_v num_thetas"]
-    counts: Int[Array, "n_u n_v num_thetas"]
-    valid: Bool[Array, "n_u n_v num_thetas"]
-    num_reference: Int[Array, ""]
-    lattice: Lattice
-    prior_mean: Float[Array, "3"]
-    prior_cov: Float[Array, "3 3"]
-    code: RESULTS
-    params: MatchParameters
+def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Float[Array, ""]:
+    """Response mass in the outermost cells: the x-y rim (axes with more than one point) and
+    the first and last whole-bin θ shift (with more than two shifts)."""
+    n_u, n_v, n_t = weights.shape
+    rim = jnp.zeros(weights.shape, bool)
+    if n_u > 1:
+        rim = rim.at[0].set(True).at[-1].set(True)
+    if n_v > 1:
+        rim = rim.at[:, 0].set(True).at[:, -1].set(True)
+    if n_theta > 2:
+        phases = n_t // n_theta
+        rim = rim.at[:, :, :phases].set(True).at[:, :, n_t - phases :].set(True)
+    return jnp.sum(jnp.where(rim, weights, 0.0))
 
 
-# ---------------------------------------------------------------------------------------------
-# boundary checks (static) and input hygiene (traced, flagged)
-
-
-def check_profiles(current: RangeProfile, previous: RangeProfile, *, batched: bool) -> None:
-    """Static checks: one current profile, previous profile(s) on the same bearing grid."""
-    if not isinstance(current, RangeProfile) or not isinstance(previous, RangeProfile):
-        raise ValueError("current and previous must be RangeProfile instances")
-    if current.values.ndim != 1:
-        raise ValueError(
-            f"current profile must have shape (num_bearings,), got {current.values.shape}; "
-            "batch with jax.vmap"
-        )
-    want = 2 if batched else 1
-    if previous.values.ndim != want:
-        shape = "(num_previous, num_bearings)" if batched else "(num_bearings,)"
-        raise ValueError(f"previous profile must have shape {shape}, got {previous.values.shape}")
-    if not current.same_grid(previous):
-        raise ValueError(
-            "current and previous range profiles have different bearing grids: "
-            f"(M={current.num_bearings}, φ_min={current.bearing_min}, Δφ={current.bearing_step}) "
-            f"vs (M={previous.num_bearings}, φ_min={previous.bearing_min}, "
-            f"Δφ={previous.bearing_step})"
-        )
-
-
-def check_prior(prior_mean, prior_cov) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
-    """Static shape/dtype checks of the prior; returns them as float arrays."""
-    prior_mean, prior_cov = jnp.asarray(prior_mean), jnp.asarray(prior_cov)
-    if prior_mean.shape != (3,):
-        raise ValueError(f"prior_mean must have shape (3,), got {prior_mean.shape}")
-    if prior_cov.shape != (3, 3):
-        raise ValueError(f"prior_cov must have shape (3, 3), got {prior_cov.shape}")
-    for name, x in (("prior_mean", prior_mean), ("prior_cov", prior_cov)):
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            raise ValueError(f"{name} must be floating point, got {x.dtype}")
-    return prior_mean, prior_cov
-
-
-def check_lattice(
-    shape: LatticeShape, num_bearings: int, params: MatchParameters, itemsize: int, num_scans=1
-) -> int:
-    """Static checks of the lattice against the grid and the memory budget; returns the
-    number of positions per `lax.map` chunk.
-    """
-    if not isinstance(shape, LatticeShape):
-        raise ValueError(f"lattice_shape must be a LatticeShape (see plan_lattice), got {shape!r}")
-    if shape.n_theta > num_bearings:
-        raise ValueError(
-            f"n_theta={shape.n_theta} exceeds the {num_bearings} bearings of the profiles"
-        )
-    # outputs: diff, response (float), counts (int32), mask, per scan during the reduction
-    out_bytes = shape.num_cells * (2 * itemsize + 5) * num_scans
-    per_position = shape.num_thetas * num_bearings * itemsize * 8 + num_bearings * itemsize * 40
-    budget = params.memory_budget_bytes
-    if out_bytes + per_position > budget:
-        raise ValueError(
-            f"a {shape.n_u}×{shape.n_v}×{shape.n_theta} lattice over {num_bearings} bearings needs "
-            f"≥ {(out_bytes + per_position) / 2**20:.1f} MiB, over memory_budget_bytes="
-            f"{budget / 2**20:.1f} MiB"
-        )
-    if params.chunk_size is not None:
-        return min(params.chunk_size, shape.num_positions)
-    # within the budget, at most 32 positions per step: larger chunks leave the CPU caches
-    # (measured, paired runs, M = 360, 15 × 15 × 31: one match the same at 32 and 64, 1.3×
-    # slower at 128; vmapped over 6 previous scans 1.08× faster at 32 than 64, 1.75× than 128)
-    fit = (budget - out_bytes) // (per_position * num_scans)
-    return max(1, min(shape.num_positions, 32, fit))
-
-
-def sanitize_profile(
-    profile: RangeProfile, min_bearings: int, active: Bool[Array, "*batch"] | None = None
-) -> tuple[RangeProfile, RESULTS]:
-    """Mask readings that are not finite or not positive; flag them and too-sparse profiles
-    (among the `active` ones of a stack).
-    """
-    v = profile.values
-    good = jnp.isfinite(v) & (v > 0)
-    bad = profile.valid & ~good
-    valid = profile.valid & good
-    values = jnp.where(valid, v, 1.0)
-    count = jnp.sum(valid, axis=-1)
-    if active is None:
-        active = jnp.ones(count.shape, dtype=bool)
-    result = RESULTS.where(
-        jnp.any(bad & active[..., None]), RESULTS.invalid_measurement, RESULTS.successful
-    )
-    few = jnp.any((count < min_bearings) & active)
-    result = RESULTS.where((result == RESULTS.successful) & few, RESULTS.too_few_bearings, result)
-    clean = RangeProfile(values, valid, profile.bearing_min, profile.bearing_step)
-    return clean, result
-
-
-def sanitize_prior(
-    prior_mean: Float[Array, "3"],
-    prior_cov: Float[Array, "3 3"],
-    *,
-    spacing: Float[Array, ""],
-    bearing_step: float,
-) -> tuple[Float[Array, "3"], Float[Array, "3 3"], RESULTS]:
-    """Replace a non-finite / non-PSD prior by a harmless stand-in and flag it."""
-    finite = jnp.all(jnp.isfinite(prior_mean)) & jnp.all(jnp.isfinite(prior_cov))
-    safe_cov = jnp.where(jnp.isfinite(prior_cov), prior_cov, 0.0)
-    ok = finite & is_psd3(safe_cov)
-    dtype = prior_cov.dtype
-    stand_in = jnp.diag(jnp.stack([spacing**2, spacing**2, jnp.asarray(bearing_step**2, dtype)]))
-    mean = jnp.where(ok, prior_mean, jnp.where(jnp.isfinite(prior_mean), prior_mean, 0.0))
-    cov = jnp.where(ok, 0.5 * (safe_cov + safe_cov.T), stand_in)
-    return mean, cov, RESULTS.where(ok, RESULTS.successful, RESULTS.invalid_prior)
-
-
-def _first_failure(*codes: RESULTS) -> RESULTS:
-    out = codes[0]
-    for c in codes[1:]:
-        out = RESULTS.where(out == RESULTS.successful, c, out)
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# the kernel
-
-
-def diff_sums(
+def inlier_fraction(
     current: RangeProfile,
     previous: RangeProfile,
-    positions: Float[Array, "num_positions 2"],
-    theta_centre: Float[Array, ""],
+    pose: Float[Array, "3"],
     *,
-    n_theta: int,
     sensor: AbstractSensorModel,
     params: MatchParameters,
-    chunk_size: int,
-    cell_covariance: Float[Array, "3 3"] | None = None,
-    phase_offsets: Float[Array, " phases"] | None = None,
-) -> tuple[Float[Array, "num_positions num_thetas"], Int[Array, "num_positions num_thetas"]]:
-    """Clipped-difference sums and common-bearing counts over a lattice (one previous RP).
-
-    `positions`, `theta_centre` and `cell_covariance` are in the previous profile's frame.
-    `phase_offsets` (rad, default one phase at 0): one predicted view per phase, each
-    shifted by `n_theta` whole bins; the outputs interleave them as `(shift, phase)`.
-    """
-    if phase_offsets is None:
-        phase_offsets = jnp.zeros((1,), theta_centre.dtype)
-    tau = chi2_threshold(params.chi2_level)
-    cur_var = sensor.measurement_variance(current.values)
-
-    def one_view(pos, theta):
-        view = predicted_view(
-            previous,
-            pos,
-            theta,
-            sensor=sensor,
-            max_gap=params.max_gap,
-            gap_ratio=params.gap_ratio,
-            cell_covariance=cell_covariance,
-            max_hole_bins=params.max_hole_bins,
-        )
-        values, variance, valid = view.values, view.variance, view.valid
-        if n_theta > 1:
-            values, variance = materialize_differentiable((values, variance))
-            valid = materialize(valid)
-        return shifted_differences(
-            current.values,
-            cur_var,
-            current.valid,
-            values,
-            variance,
-            valid,
-            n_theta=n_theta,
-            circular=current.is_full_circle,
-            tau=tau,
-            softness=params.clip_softness,
-        )
-
-    def one_position(pos):
-        # the phases' views as one batch (vmap), not one set of kernels each: a refinement
-        # pass (1 shift, 5 phases) ran ~1.4× slower per match as a Python loop
-        sums, counts = jax.vmap(lambda ph: one_view(pos, theta_centre + ph))(phase_offsets)
-        return sums.T.reshape(-1), counts.T.reshape(-1)
-
-    return jax.lax.map(one_position, positions, batch_size=chunk_size)
-
-
-def clipped_chi2_mean(tau: Float[Array, ""]) -> Float[Array, ""]:
-    r"""$\bar e = E[\min(\chi^2_1, \tau)] = F_3(\tau) + \tau(1 - F_1(\tau))$ (uses
-    $x f_1(x) = f_3(x)$), the expected clipped difference of a correctly predicted bearing.
-    """
-    half = 0.5 * tau
-    f1 = jax.scipy.special.erf(jnp.sqrt(half))
-    f3 = f1 - jnp.sqrt(2.0 * tau / jnp.pi) * jnp.exp(-half)
-    return f3 + tau * (1.0 - f1)
-
-
-def response_energy(
-    diff: Float[Array, "..."],
-    sums: Float[Array, "..."],
-    counts: Int[Array, "..."],
-    num_reference: Int[Array, ""],
-    params: MatchParameters,
-) -> Float[Array, "..."]:
-    r"""$-\log r$ of every cell.
-
-    - `"paper"`: $\kappa\,\mathrm{Diff}$ (eq. 9).
-    - `"likelihood"`: $\frac\kappa2\left[\sum_\phi \min(d, \tau) + (N_{ref} - N)\bar e\right]$,
-      the negative log-likelihood of independent clipped $\chi^2(1)$ differences, where a
-      bearing the candidate cannot compare ($N_{ref}$ = valid current bearings, $N$ those
-      compared) costs the expected clipped difference $\bar e$ — so a candidate is not
-      rewarded for losing bearings (with the mean Diff it is).
-    """
-    if params.kappa_rule == "likelihood":
-        tau = chi2_threshold(params.chi2_level)
-        missing = (num_reference - counts).astype(sums.dtype)
-        return 0.5 * params.kappa * (sums + missing * clipped_chi2_mean(tau))
-    return params.kappa * diff
+) -> Float[Array, ""]:
+    """Fraction of the bearings common to `current` and the view of `previous` from `pose`
+    whose normalised squared difference is within the χ² clip τ."""
+    view = predicted_view(previous, pose[:2], pose[2], sensor=sensor, max_gap=params.max_gap,
+                          gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
+    both = current.valid & view.valid
+    var = sensor.measurement_variance(current.values) + view.variance
+    d = (current.values - view.values) ** 2 / var
+    inside = both & (d < chi2_threshold(params.chi2_level))
+    return jnp.sum(inside) / jnp.maximum(jnp.sum(both), 1).astype(d.dtype)
 
 
 def finish_match(
@@ -320,14 +134,15 @@ def finish_match(
     code: RESULTS,
     params: MatchParameters,
     *,
+    n_theta: int,
     moments: bool = True,
     throw: bool,
 ) -> MatchResult:
-    """Response, moments, best cell, flags and fallbacks (shared with the baselines)."""
+    """Response, moments, best cell, flags and fallbacks of one lattice (the baselines and
+    `match_response`; `scan_match` adds refinement and the split covariance)."""
     tau = chi2_threshold(params.chi2_level)
-    any_valid = jnp.any(valid)
-    code = _first_failure(
-        code, RESULTS.where(any_valid, RESULTS.successful, RESULTS.no_valid_candidate)
+    code = first_failure(
+        code, RESULTS.where(jnp.any(valid), RESULTS.successful, RESULTS.no_valid_candidate)
     )
     ok = code == RESULTS.successful
     energy = response_energy(diff, sums, counts, num_reference, params)
@@ -343,9 +158,10 @@ def finish_match(
     if not moments:  # "without uncertainty": the minimum, no covariance of its own
         mean, cov = best_pose, prior_cov + lattice_floor(lattice)
     fallback_cov = prior_cov + lattice_floor(lattice)
+    one = jnp.ones((), mean.dtype)
     sol = MatchResult(
         mean=jnp.where(ok, mean, prior_mean),
-        covariance=jnp.where(ok, cov, fallback_cov),
+        covariance=jnp.where(ok, cov * params.covariance_scale, fallback_cov),
         best_pose=jnp.where(ok, best_pose, prior_mean),
         diff=diff,
         response=weights,
@@ -353,6 +169,9 @@ def finish_match(
         candidate_valid=valid,
         num_valid_bearings=jnp.where(ok, num_best, 0),
         lattice=lattice,
+        edge_mass=jnp.where(ok, edge_mass(weights, n_theta), 0.0),
+        inlier_fraction=0.0 * one,
+        covariance_inflation=one,
         result=code,
     )
     if throw:
@@ -360,43 +179,62 @@ def finish_match(
     return sol
 
 
-def prepare(
-    current: RangeProfile,
-    previous: RangeProfile,
-    prior_mean,
-    prior_cov,
-    lattice_shape: LatticeShape,
-    params: MatchParameters | None,
-    *,
-    num_scans: int | None = None,
-    previous_mask: Bool[Array, "num_previous"] | None = None,
-):
-    """Boundary checks + hygiene shared by `scan_match` (`num_scans=None`: one previous
-    profile `(M,)`) and the baselines (`num_scans=K`: a stack `(K, M)`).
-    """
-    check_profiles(current, previous, batched=num_scans is not None)
-    num_scans = 1 if num_scans is None else num_scans
-    prior_mean, prior_cov = check_prior(prior_mean, prior_cov)
-    dtype = jnp.result_type(current.values.dtype, prior_mean.dtype)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"range profiles must be floating point, got {dtype}")
-    params = (MatchParameters() if params is None else params).astype(dtype)
-    params, params_ok = sanitize_parameters(params)  # traced values outside their domain
-    code_params = RESULTS.where(params_ok, RESULTS.successful, RESULTS.invalid_parameters)
-    chunk = check_lattice(
-        lattice_shape, current.num_bearings, params, jnp.dtype(dtype).itemsize, num_scans
-    )
-    cast = lambda p: RangeProfile(p.values.astype(dtype), p.valid, p.bearing_min, p.bearing_step)
-    current, code_c = sanitize_profile(cast(current), params.min_common_bearings)
-    previous, code_p = sanitize_profile(cast(previous), params.min_common_bearings, previous_mask)
-    mean, cov, code_prior = sanitize_prior(
-        prior_mean.astype(dtype),
-        prior_cov.astype(dtype),
-        spacing=params.spacing,
-        bearing_step=current.bearing_step,
-    )
-    code = _first_failure(code_params, code_prior, code_c, code_p)
-    return current, previous, mean, cov, params, chunk, code
+def _moments(e: LatticeDiff, params, kappa, ok):
+    """Response weights, mean and covariance of an evaluated lattice under `kappa`."""
+    energy = response_energy(e.diff, e.sums, e.counts, e.num_reference, params, kappa)
+    weights = response_weights(energy, e.valid & ok, jnp.ones((), energy.dtype))
+    mean, cov = response_moments(weights, e.lattice)
+    return weights, mean, cov
+
+
+def _refine(current, previous, mean, cov, *, kappa, sensor, params, chunk):
+    """`params.refinement_passes` re-centred lattices; a pass without a valid candidate keeps
+    the previous estimate. Returns the refined `(mean, covariance)`."""
+    if not params.refinement_passes:
+        return mean, cov
+    shape = params.refinement_shape
+
+    def one_pass(_, carry):
+        m, c = carry
+        e = evaluate_lattice(current, previous, m, c, RESULTS.successful, shape,
+                             theta_scaled=True, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+        good = jnp.any(e.valid)
+        _, m2, c2 = _moments(e, params, kappa, good)
+        return jnp.where(good, m2, m), jnp.where(good, c2, c)
+
+    # one traced body for all passes: more passes cost run time, not compile time
+    return jax.lax.fori_loop(0, params.refinement_passes, one_pass, (mean, cov))
+
+
+def _split_inflation(current, previous, mean, cov, prior_cov, *, kappa, sensor, params):
+    """The split-sample factor $s$ (module docs, step 3) of the estimate `(mean, cov)`."""
+    k = params.split_classes
+    classes = jnp.arange(current.num_bearings) % k
+    chunk = min(32, SPLIT_LATTICE.num_positions)
+
+    def one(c):
+        mine = RangeProfile(current.values, current.valid & (classes == c),
+                            current.bearing_min, current.bearing_step)  # fmt: skip
+        theirs = RangeProfile(previous.values, previous.valid & (classes == (c + k // 2) % k),
+                              previous.bearing_min, previous.bearing_step)  # fmt: skip
+        e = evaluate_lattice(mine, theirs, mean, prior_cov, RESULTS.successful, SPLIT_LATTICE,
+                             theta_scaled=True, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+        good = jnp.any(e.valid)
+        _, m, c2 = _moments(e, params, kappa, good)
+        m, _ = _refine(mine, theirs, m, c2, kappa=kappa, sensor=sensor, params=params,
+                       chunk=chunk)  # fmt: skip
+        return m, good
+
+    estimates, good = jax.vmap(one)(jnp.arange(k))
+    n = jnp.sum(good)
+    w = good.astype(mean.dtype)
+    centre = jnp.sum(w[:, None] * estimates, axis=0) / jnp.maximum(n, 1)
+    d = estimates - centre
+    d = d.at[:, 2].set(wrap_angle(d[:, 2])) * w[:, None]
+    nf = n.astype(mean.dtype)
+    spread = d.T @ d / jnp.maximum(nf * (nf - 1), 1.0)  # covariance of the mean of n
+    ratio = jnp.trace(jnp.linalg.solve(cov, spread)) / 3.0
+    return jnp.where(n >= 3, jnp.maximum(ratio, 1.0), 1.0)
 
 
 @compiled
@@ -413,11 +251,10 @@ def scan_match(
 ) -> MatchResult:
     r"""Match the current range profile against a previous one, with uncertainty.
 
-    Builds the candidate lattice around the prior $(\mu, \Sigma)$ (`lattice_shape` static,
-    from `plan_lattice`; positions traced), evaluates
+    Places the planned lattice around the prior $(\mu, \Sigma)$, evaluates
     $\mathrm{Diff}(x, y, \theta) = \frac1N\sum_\phi \min(d, \tau)$ on every cell
-    (paper A eqs. 7–8), turns it into the response $\exp(-\kappa_{eff}\mathrm{Diff})$ (eq. 9)
-    and returns its weighted mean and covariance (eq. 10) plus the quantisation floor.
+    (paper A eqs. 7–8), turns it into the response (eq. 9) and returns its weighted mean
+    and covariance (eq. 10), refined and calibrated as the module docs describe.
 
     Args:
         current: profile $D_t$ `(M,)`.
@@ -425,16 +262,20 @@ def scan_match(
         prior_mean: $\mu = X_t^{(t-i)}$ from odometry or a filter `(3,)`.
         prior_cov: its covariance $\Sigma$ `(3, 3)`, symmetric PSD.
         sensor: the sensor model (measurement ↔ range, variance); traced.
-        lattice_shape: static lattice shape.
-        params: `MatchParameters` (κ, χ² level, clip softness, spacing, n_sigma, max_gap
-            traced; rules, minimum bearings and chunking static).
+        lattice_shape: the planned lattice (`plan_lattice`): shape and placement rule.
+        params: `MatchParameters` (default: the calibrated likelihood matcher;
+            `MatchParameters.paper()` for paper A's literal one).
         throw: raise on a flagged result (use `False` under `vmap` studies and count
             `result`).
 
     Returns:
-        `MatchResult`. Flagged results (`too_few_bearings`, `no_valid_candidate`,
-        `invalid_prior`, `invalid_measurement`, `invalid_parameters`) carry the prior
-        (sanitised) as mean and prior + floor as covariance: finite values and gradients.
+        `MatchResult`. Flagged results carry the prior (sanitised) as mean and prior + floor
+        as covariance — finite values and gradients: bad input (`invalid_prior`,
+        `invalid_measurement`, `invalid_parameters`, `invalid_sensor`), too little data
+        (`too_few_bearings`, `no_valid_candidate`), and the match's own checks
+        (`lattice_edge`: the response peaks on the lattice's rim; `poor_agreement`: the
+        profiles do not agree at the estimate). `edge_mass`, `inlier_fraction` and
+        `covariance_inflation` are reported for every match.
 
     Raises:
         ValueError: wrong shapes or dtypes, different bearing grids, `n_theta > M`, or a
@@ -443,44 +284,48 @@ def scan_match(
     References:
         Paper A, §III-B–D, eqs. 6–10.
     """
-    current, previous, mean, cov, params, chunk, code = prepare(
-        current, previous, prior_mean, prior_cov, lattice_shape, params
+    current, previous, mean, cov, params, sensor, chunk, code = prepare(
+        current, previous, prior_mean, prior_cov, lattice_shape, params, sensor
     )
-    one = dict(sensor=sensor, params=params, chunk=chunk, throw=False)
-    sol = _one_pass(current, previous, mean, cov, code, lattice_shape, theta_scaled=False, **one)
     if params.refinement_passes:
-        first_code = sol.result
-        refine = params.refinement_shape
-        check_lattice(refine, current.num_bearings, params, jnp.dtype(mean.dtype).itemsize, 1)
-
-        def refine_pass(sol):
-            ok = sol.result == RESULTS.successful
-            nxt = _one_pass(current, previous, sol.mean, sol.covariance, sol.result, refine,
-                            theta_scaled=True, **one)  # fmt: skip
-            good = ok & (nxt.result == RESULTS.successful)
-            pick = lambda a, b: jnp.where(good, a, b)  # noqa: E731
-            return eqx.tree_at(
-                lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings),
-                nxt,
-                (pick(nxt.mean, sol.mean), pick(nxt.covariance, sol.covariance),
-                 pick(nxt.best_pose, sol.best_pose),
-                 pick(nxt.num_valid_bearings, sol.num_valid_bearings)),
-            )  # fmt: skip
-
-        # all passes are one traced loop body, so more passes cost run time but no compile
-        # time; the carry has the refinement lattice's shape from the start (its per-cell
-        # arrays are placeholders until the first pass). One pass less to compile than a
-        # separate first pass, and 1.02–1.04× faster a laser step (paired runs)
-        shapes = jax.eval_shape(refine_pass, sol)
-        carry = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-        carry = eqx.tree_at(
-            lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings, r.result),
-            carry,
-            (sol.mean, sol.covariance, sol.best_pose, sol.num_valid_bearings, sol.result),
-        )
-        sol = jax.lax.fori_loop(0, params.refinement_passes, lambda _, r: refine_pass(r), carry)
-        # a failed refinement keeps the previous pass's estimate; the code is the paper pass's
-        sol = eqx.tree_at(lambda r: r.result, sol, first_code)
+        check_lattice(params.refinement_shape, current.num_bearings, params,
+                      jnp.dtype(mean.dtype).itemsize)  # fmt: skip
+    e = evaluate_lattice(current, previous, mean, cov, code, lattice_shape, theta_scaled=False,
+                         sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+    code = first_failure(
+        code, RESULTS.where(jnp.any(e.valid), RESULTS.successful, RESULTS.no_valid_candidate)
+    )
+    ok = code == RESULTS.successful
+    fit = dict(sensor=sensor, params=params, chunk=chunk)
+    weights, m, c = _moments(e, params, params.kappa, ok)
+    m, c = _refine(current, previous, m, c, kappa=params.kappa, **fit)
+    inflation = jnp.ones((), m.dtype)
+    if params.covariance == "split":
+        inflation = _split_inflation(current, previous, m, c, cov, kappa=params.kappa,
+                                     sensor=sensor, params=params)  # fmt: skip
+        inflation = jnp.where(ok, inflation, 1.0)
+        c = inflation * c
+    base = finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice, mean,
+                        cov, code, params, n_theta=lattice_shape.n_theta, throw=False)  # fmt: skip
+    inliers = jnp.where(ok, inlier_fraction(current, previous, m, sensor=sensor, params=params),
+                        0.0)  # fmt: skip
+    rim = jnp.where(ok, edge_mass(weights, lattice_shape.n_theta), 0.0)
+    # the match's own checks: the response peaks inside the lattice, the profiles agree
+    code = first_failure(
+        code,
+        RESULTS.where(rim > params.max_edge_mass, RESULTS.lattice_edge, RESULTS.successful),
+        RESULTS.where(inliers < params.min_inlier_fraction, RESULTS.poor_agreement,
+                      RESULTS.successful),
+    )  # fmt: skip
+    good = code == RESULTS.successful
+    sol = eqx.tree_at(
+        lambda r: (r.mean, r.covariance, r.best_pose, r.response, r.edge_mass,
+                   r.inlier_fraction, r.covariance_inflation, r.result),
+        base,
+        (jnp.where(good, m, mean),
+         jnp.where(good, c * params.covariance_scale, cov + lattice_floor(e.lattice)),
+         base.best_pose, weights, rim, inliers, inflation, code),
+    )  # fmt: skip
     if throw:
         sol = sol.result.error_if(sol, sol.result != RESULTS.successful)
     return sol
@@ -489,9 +334,10 @@ def scan_match(
 def match_response(
     evaluated: LatticeDiff, kappa: Float[Array, ""] | float | None = None, *, throw: bool = True
 ) -> MatchResult:
-    """The match of an evaluated lattice under κ = `kappa` (default: the evaluation's); every
-    other setting is the evaluation's. `scan_match` without refinement passes equals
-    `match_response(scan_match_diff(...))`.
+    """The response of an evaluated lattice under κ = `kappa` (default: the evaluation's):
+    one lattice pass, its raw moments (no refinement, no split covariance); every other
+    setting is the evaluation's. `scan_match` with `covariance="response"` and no
+    refinement passes equals `match_response(scan_match_diff(...))`.
 
     Raises:
         ValueError: `evaluated` is not a `LatticeDiff`, or `kappa` is not a real scalar
@@ -520,13 +366,11 @@ def _match_response(evaluated: LatticeDiff, kappa, *, throw: bool) -> MatchResul
         kappa = jnp.asarray(kappa, params.kappa.dtype)
         params, ok = sanitize_parameters(eqx.tree_at(lambda p: p.kappa, params, kappa))
         code = RESULTS.where(ok, RESULTS.successful, RESULTS.invalid_parameters)
-        evaluated = eqx.tree_at(lambda e: e.code, evaluated, _first_failure(evaluated.code, code))
-    return _finish(evaluated, params, throw=throw)
-
-
-def _finish(e: LatticeDiff, params: MatchParameters, *, throw: bool) -> MatchResult:
+        evaluated = eqx.tree_at(lambda e: e.code, evaluated, first_failure(evaluated.code, code))
+    e = evaluated
     return finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
-                        e.prior_mean, e.prior_cov, e.code, params, throw=throw)  # fmt: skip
+                        e.prior_mean, e.prior_cov, e.code, params, n_theta=e.n_theta,
+                        throw=throw)  # fmt: skip
 
 
 @compiled
@@ -540,60 +384,14 @@ def scan_match_diff(
     lattice_shape: LatticeShape,
     params: MatchParameters | None = None,
 ) -> LatticeDiff:
-    """The κ-independent part of `scan_match` (same arguments): the Diff lattice, for
-    `match_response`. The matcher's refinement passes re-centre the lattice on a
-    κ-dependent estimate, so `params.refinement_passes` must be 0.
+    """The κ-independent part of `scan_match`'s first lattice pass (same arguments): the Diff
+    of every cell of the planned lattice, for `match_response`.
 
     Raises:
-        ValueError: as `scan_match`, or `params.refinement_passes > 0`.
+        ValueError: as `scan_match`.
     """
-    current, previous, mean, cov, params, chunk, code = prepare(
-        current, previous, prior_mean, prior_cov, lattice_shape, params
+    current, previous, mean, cov, params, sensor, chunk, code = prepare(
+        current, previous, prior_mean, prior_cov, lattice_shape, params, sensor
     )
-    if params.refinement_passes:
-        raise ValueError(
-            "scan_match_diff: refinement passes depend on κ; use scan_match "
-            f"(params.refinement_passes={params.refinement_passes})"
-        )
-    return _evaluate(current, previous, mean, cov, code, lattice_shape, theta_scaled=False,
-                     sensor=sensor, params=params, chunk=chunk)  # fmt: skip
-
-
-def _evaluate(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
-              params, chunk) -> LatticeDiff:  # fmt: skip
-    lattice = lattice_positions(
-        mean,
-        cov,
-        lattice_shape,
-        bearing_step=current.bearing_step,
-        spacing=params.spacing,
-        n_sigma=params.n_sigma,
-        rule=params.lattice_rule,
-        theta_scaled=theta_scaled,
-    )
-    sums, counts = diff_sums(
-        current,
-        previous,
-        lattice.positions.reshape(-1, 2),
-        lattice.theta_centre,
-        n_theta=lattice_shape.n_theta,
-        sensor=sensor,
-        params=params,
-        chunk_size=chunk,
-        cell_covariance=lattice_floor(lattice) if params.cell_variance else None,
-        phase_offsets=lattice_phase_offsets(lattice, lattice_shape),
-    )
-    shape = tuple(lattice_shape)
-    diff = (sums / jnp.maximum(counts, 1).astype(sums.dtype)).reshape(shape)
-    sums, counts = sums.reshape(shape), counts.reshape(shape)
-    valid = counts >= params.min_common_bearings
-    num_reference = jnp.sum(current.valid, dtype=jnp.int32)
-    return LatticeDiff(diff, sums, counts, valid, num_reference, lattice, mean, cov, code,
-                       params)
-
-
-def _one_pass(current, previous, mean, cov, code, lattice_shape, *, theta_scaled, sensor,
-              params, chunk, throw) -> MatchResult:  # fmt: skip
-    e = _evaluate(current, previous, mean, cov, code, lattice_shape, theta_scaled=theta_scaled,
-                  sensor=sensor, params=params, chunk=chunk)  # fmt: skip
-    return _finish(e, params, throw=throw)
+    return evaluate_lattice(current, previous, mean, cov, code, lattice_shape,
+                            theta_scaled=False, sensor=sensor, params=params, chunk=chunk)  # fmt: skip

@@ -154,10 +154,11 @@ def predicted_view(
         theta_centre: reference orientation $\theta_c$; bin $b$ of the result looks along
             $\phi_{min} + b\Delta\phi + \theta_c$ in the previous frame.
         sensor: measurement model (range ↔ measurement, variance).
-        max_gap: two obstacle points $o_i, o_j$ are one surface when
-            $|o_i - o_j| <$ `max_gap` + `gap_ratio` $\max(r_i, r_j)$ (length unit) — the
-            relative part admits the wide point spacing of far, grazing walls.
-        gap_ratio: relative part of the same-surface threshold.
+        max_gap: two obstacle points $o_i, o_j$, $n$ bearing steps apart, are one surface
+            when $|o_i - o_j| <$ `max_gap` + `gap_ratio` $\cdot n \max(r_i, r_j)$ — the
+            relative part admits the wide point spacing of far, grazing walls, and of a
+            profile whose readings are sparse (length unit; default 0).
+        gap_ratio: relative part of the same-surface threshold, per bearing step.
         cell_covariance: optional covariance of the candidate pose within its lattice cell
             (the quantisation floor); its first-order effect on each prediction is added to
             the predicted variance (see `MatchParameters.cell_variance`).
@@ -261,7 +262,13 @@ def predicted_view(
     # squared distance of two readings is far inside the float range
     gap_x, gap_y = r_q_ng * cq - r_p_ng * cp, r_q_ng * sq - r_p_ng * sp
     gap = jax.lax.stop_gradient(jnp.sqrt(gap_x * gap_x + gap_y * gap_y))
-    hole_threshold = max_gap + gap_ratio * jnp.maximum(r_p_ng, r_q_ng)
+    # the relative part grows with the readings' angular separation (a surface's points are
+    # that much further apart), so a subsampled previous profile keeps its surfaces
+    sep = jnp.abs(j_hi - j_lo)
+    if circular:
+        sep = jnp.minimum(sep, m - sep)
+    sep = jnp.maximum(sep, 1).astype(dtype)
+    hole_threshold = max_gap + gap_ratio * sep * jnp.maximum(r_p_ng, r_q_ng)
     hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
     pair_ok = jnp.where(filled, w_straddles, hole_ok)
 

@@ -45,7 +45,8 @@ from .._results import RESULTS
 from ..geometry import se2_between, se2_inverse
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import LatticeShape
-from ._match import MatchResult, check_prior, check_profiles, scan_match
+from ._checks import check_prior, check_profiles
+from ._match import MatchResult, scan_match
 from ._parameters import MatchParameters
 
 

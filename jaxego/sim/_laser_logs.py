@@ -110,12 +110,15 @@ def simulate_laser_log(
         valid=valid,
         laser_poses=odometry,
         robot_poses=odometry.copy(),
+        bearing_offsets=np.zeros(truth.shape[0]),
+        line_numbers=np.arange(truth.shape[0]),
         odometry_timestamps=times.copy(),
         odometry_poses=odometry.copy(),
         bearing_min=bearing_min,
         bearing_step=bearing_step,
         max_range=max_range / MM,
         message=message,
+        beam_counts=((num_beams, truth.shape[0]),),
     )
     return log, truth
 

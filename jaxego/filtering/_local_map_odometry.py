@@ -1,0 +1,158 @@
+r"""One step of sequential scan-to-local-map odometry with failure handling (beyond paper A).
+
+The current scan is matched once, against a local map — the last scans fused into one range
+profile at their estimated poses (`scan_matching.fused_reference`) — with the odometry as the
+prior. What the match says about itself decides what the step does (`ACTIONS`):
+
+- **Truth outside the lattice.** A response whose mass sits on the lattice's rim is flagged
+  `lattice_edge` by `scan_match`; the match is repeated on a lattice re-centred on the
+  response's best cell with a prior covariance `growth` times larger, up to
+  `max_rematches` times (`"rematched"`). A heading error in the odometry, a logging gap or a
+  slip is recovered this way, not clipped.
+- **No agreement, too little data.** A match flagged for any other reason (the profiles
+  disagree at the estimate, too few bearings, no candidate) is skipped: the odometry is the
+  step's motion (`"odometry"`).
+- **Degenerate directions.** In a corridor the match constrains the motion across the walls
+  and the heading but not along the corridor, where its response is as wide as the lattice.
+  Whitened by the odometry's covariance Σ, the match covariance $C$ has eigenvalues
+  $\lambda_i$; where $\lambda_i \ge 1$ the match knows that direction no better than the
+  odometry, and the odometry's value and variance are used there (`"fused"`). Elsewhere the
+  match is used alone: odometry errors are correlated over time (slip, a miscalibrated wheel),
+  so fusing them where the scans constrain the motion would accumulate their bias. After a
+  re-match the odometry has been shown wrong, and none of it is fused.
+
+The estimated motion is composed onto the newest map scan's pose; the map is then renewed
+with the current scan.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .._numerics import wrap_angle
+from .._results import RESULTS
+from ..scan_matching import MatchResult, scan_match
+
+#: what a step did with its match, by code (`EgoMotionSolution.actions`)
+ACTIONS = ("matched", "fused", "rematched", "odometry")
+MATCHED, FUSED, REMATCHED, ODOMETRY = range(4)
+
+
+class LocalMapStep(eqx.Module):
+    """The outcome of one step: the motion estimate and what happened.
+
+    Attributes:
+        motion: `(3,)` the scan's motion from the newest map scan (its frame).
+        covariance: `(3, 3)` its covariance.
+        match: the final `MatchResult`.
+        action: `ACTIONS` code.
+        rematches: how many wider lattices were matched.
+        degenerate_directions: directions taken from the odometry (0–3).
+        innovation_nis: $(m - \\mu)^T (C + \\Sigma)^{-1} (m - \\mu)$ of the match against the
+            odometry prior (0 when the match was skipped).
+    """
+
+    motion: Float[Array, "3"]
+    covariance: Float[Array, "3 3"]
+    match: MatchResult
+    action: Int[Array, ""]
+    rematches: Int[Array, ""]
+    degenerate_directions: Int[Array, ""]
+    innovation_nis: Float[Array, ""]
+
+
+def fuse_degenerate(
+    mean: Float[Array, "3"],
+    cov: Float[Array, "3 3"],
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+) -> tuple[Float[Array, "3"], Float[Array, "3 3"], Int[Array, ""]]:
+    r"""The match `(mean, cov)` with the prior's value and variance in the directions where
+    the match is no more certain than the prior (whitened eigenvalue $\ge 1$, module docs).
+
+    Returns `(mean, cov, number of directions replaced)`. The eigenvectors are held fixed
+    for differentiation (`stop_gradient`), so gradients stay finite at repeated eigenvalues.
+    """
+    dtype = mean.dtype
+    eps = jnp.finfo(dtype).eps
+    scale = jnp.trace(prior_cov) / 3 + jnp.finfo(dtype).tiny
+    chol = jnp.linalg.cholesky(prior_cov + eps * scale * jnp.eye(3, dtype=dtype))
+    solve = lambda b: jax.scipy.linalg.solve_triangular(chol, b, lower=True)  # noqa: E731
+    white = solve(solve(cov).T)
+    white = 0.5 * (white + white.T)
+    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(white))
+    lam = jnp.einsum("ij,ik,kj->j", vec, white, vec)
+    d = mean - prior_mean
+    d = d.at[2].set(wrap_angle(d[2]))
+    y = vec.T @ solve(d[:, None])[:, 0]
+    keep = lam < 1.0
+    y = jnp.where(keep, y, 0.0)
+    lam = jnp.where(keep, lam, 1.0)
+    back = chol @ vec
+    fused_mean = prior_mean + back @ y
+    fused_cov = (back * lam) @ back.T
+    return fused_mean, 0.5 * (fused_cov + fused_cov.T), jnp.sum(~keep).astype(jnp.int32)
+
+
+def local_map_step(
+    current,
+    reference,
+    prior_mean: Float[Array, "3"],
+    prior_cov: Float[Array, "3 3"],
+    *,
+    sensor,
+    lattice_shape,
+    params,
+    max_rematches: int = 2,
+    growth: float = 4.0,
+) -> LocalMapStep:
+    """Match `current` against the map `reference` and decide (module docs).
+
+    Args:
+        current, reference: `RangeProfile`s `(M,)` on one grid (the map in the newest map
+            scan's frame).
+        prior_mean, prior_cov: the odometry's motion from the newest map scan and its
+            covariance.
+        sensor, lattice_shape, params: as `scan_match`.
+        max_rematches: static, wider lattices tried after a `lattice_edge` flag.
+        growth: the prior covariance's factor per re-match.
+    """
+    kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
+    first = scan_match(current, reference, prior_mean, prior_cov, **kw)
+    edge = RESULTS.lattice_edge._value
+
+    def again(state):
+        i, res = state
+        return (i < max_rematches) & (res.result._value == edge)
+
+    def wider(state):
+        i, res = state
+        centre = res.best_pose
+        cov = prior_cov * jnp.asarray(growth, prior_cov.dtype) ** (i + 1)
+        return i + 1, scan_match(current, reference, centre, cov, **kw)
+
+    rematches, res = jax.lax.while_loop(again, wider, (jnp.zeros((), jnp.int32), first))
+    ok = res.result == RESULTS.successful
+    fused, fused_cov, n_degenerate = fuse_degenerate(res.mean, res.covariance, prior_mean,
+                                                     prior_cov)  # fmt: skip
+    # after a re-match the odometry was wrong: none of it is fused
+    fused = jnp.where(rematches > 0, res.mean, fused)
+    fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)
+    n_degenerate = jnp.where(rematches > 0, 0, n_degenerate)
+    d = res.mean - prior_mean
+    d = d.at[2].set(wrap_angle(d[2]))
+    nis = d @ jnp.linalg.solve(res.covariance + prior_cov, d)
+    action = jnp.where(
+        ~ok, ODOMETRY, jnp.where(rematches > 0, REMATCHED, jnp.where(n_degenerate > 0, FUSED,
+                                                                     MATCHED))
+    )  # fmt: skip
+    return LocalMapStep(
+        motion=jnp.where(ok, fused, prior_mean),
+        covariance=jnp.where(ok, fused_cov, prior_cov),
+        match=res,
+        action=action.astype(jnp.int32),
+        rematches=rematches,
+        degenerate_directions=jnp.where(ok, n_degenerate, 0),
+        innovation_nis=jnp.where(ok, nis, 0.0),
+    )

@@ -1,0 +1,192 @@
+r"""One lattice pass of the scan matcher: the clipped-difference sums of every candidate
+(paper A eqs. 7–8) and the response energy they give (eq. 9).
+
+For each (x, y) candidate the predicted view of the previous profile is built once (O(M))
+and compared with the current profile under every θ shift (O(n_θ M)); positions are processed
+in chunks with `lax.map` so that memory stays bounded.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .._numerics import materialize, materialize_differentiable
+from .._results import RESULTS
+from ..sensors import AbstractSensorModel, RangeProfile
+from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions
+from ._parameters import MatchParameters
+from ._predicted_view import predicted_view
+from ._response import chi2_threshold, lattice_floor, shifted_differences
+
+
+class LatticeDiff(eqx.Module):
+    r"""Everything of one lattice pass that does not depend on κ (`scan_match_diff`).
+
+    The response $\exp(-\kappa_{eff}\mathrm{Diff})$ is the only place κ enters one lattice
+    pass, so the lattice is evaluated once and `match_response` turns it into a `MatchResult`
+    for any κ (a calibration sweep over κ costs one lattice evaluation).
+    Every other setting (the χ² level that clipped the sums, the minimum bearings, the κ rule)
+    is the evaluation's, kept in `params`.
+
+    Attributes:
+        diff: `(n_u, n_v, num_thetas)` mean clipped difference per candidate.
+        sums: `(n_u, n_v, num_thetas)` clipped-difference sums.
+        counts: `(n_u, n_v, num_thetas)` common bearings.
+        valid: `(n_u, n_v, num_thetas)` enough common bearings.
+        num_reference: valid bearings of the current profile.
+        lattice: the traced `Lattice`.
+        prior_mean, prior_cov: the sanitised prior (the fallback of a flagged match).
+        code: the input checks' result code.
+        params: the `MatchParameters` of the evaluation (cast to its dtype).
+        n_theta: static, the lattice's whole-bin θ shifts.
+    """
+
+    diff: Float[Array, "n_u n_v num_thetas"]
+    sums: Float[Array, "n_u n_v num_thetas"]
+    counts: Int[Array, "n_u n_v num_thetas"]
+    valid: Bool[Array, "n_u n_v num_thetas"]
+    num_reference: Int[Array, ""]
+    lattice: Lattice
+    prior_mean: Float[Array, "3"]
+    prior_cov: Float[Array, "3 3"]
+    code: RESULTS
+    params: MatchParameters
+    n_theta: int = eqx.field(static=True, default=1)
+
+
+def diff_sums(
+    current: RangeProfile,
+    previous: RangeProfile,
+    positions: Float[Array, "num_positions 2"],
+    theta_centre: Float[Array, ""],
+    *,
+    n_theta: int,
+    sensor: AbstractSensorModel,
+    params: MatchParameters,
+    chunk_size: int,
+    cell_covariance: Float[Array, "3 3"] | None = None,
+    phase_offsets: Float[Array, " phases"] | None = None,
+) -> tuple[Float[Array, "num_positions num_thetas"], Int[Array, "num_positions num_thetas"]]:
+    """Clipped-difference sums and common-bearing counts over a lattice (one previous RP).
+
+    `positions`, `theta_centre` and `cell_covariance` are in the previous profile's frame.
+    `phase_offsets` (rad, default one phase at 0): one predicted view per phase, each
+    shifted by `n_theta` whole bins; the outputs interleave them as `(shift, phase)`.
+    """
+    if phase_offsets is None:
+        phase_offsets = jnp.zeros((1,), theta_centre.dtype)
+    tau = chi2_threshold(params.chi2_level)
+    cur_var = sensor.measurement_variance(current.values)
+
+    def one_view(pos, theta):
+        view = predicted_view(
+            previous,
+            pos,
+            theta,
+            sensor=sensor,
+            max_gap=params.max_gap,
+            gap_ratio=params.gap_ratio,
+            cell_covariance=cell_covariance,
+            max_hole_bins=params.max_hole_bins,
+        )
+        values, variance, valid = view.values, view.variance, view.valid
+        if n_theta > 1:
+            values, variance = materialize_differentiable((values, variance))
+            valid = materialize(valid)
+        return shifted_differences(
+            current.values,
+            cur_var,
+            current.valid,
+            values,
+            variance,
+            valid,
+            n_theta=n_theta,
+            circular=current.is_full_circle,
+            tau=tau,
+            softness=params.clip_softness,
+        )
+
+    def one_position(pos):
+        # the phases' views as one batch (vmap), not one set of kernels each: a refinement
+        # pass (1 shift, 5 phases) ran ~1.4× slower per match as a Python loop
+        sums, counts = jax.vmap(lambda ph: one_view(pos, theta_centre + ph))(phase_offsets)
+        return sums.T.reshape(-1), counts.T.reshape(-1)
+
+    return jax.lax.map(one_position, positions, batch_size=chunk_size)
+
+
+def clipped_chi2_mean(tau: Float[Array, ""]) -> Float[Array, ""]:
+    r"""$\bar e = E[\min(\chi^2_1, \tau)] = F_3(\tau) + \tau(1 - F_1(\tau))$ (uses
+    $x f_1(x) = f_3(x)$), the expected clipped difference of a correctly predicted bearing.
+    """
+    half = 0.5 * tau
+    f1 = jax.scipy.special.erf(jnp.sqrt(half))
+    f3 = f1 - jnp.sqrt(2.0 * tau / jnp.pi) * jnp.exp(-half)
+    return f3 + tau * (1.0 - f1)
+
+
+def response_energy(
+    diff: Float[Array, "..."],
+    sums: Float[Array, "..."],
+    counts: Int[Array, "..."],
+    num_reference: Int[Array, ""],
+    params: MatchParameters,
+    kappa: Float[Array, ""] | None = None,
+) -> Float[Array, "..."]:
+    r"""$-\log r$ of every cell.
+
+    - `"paper"`: $\kappa\,\mathrm{Diff}$ (eq. 9).
+    - `"likelihood"`: $\frac\kappa2\left[\sum_\phi \min(d, \tau) + (N_{ref} - N)\bar e\right]$,
+      the negative log-likelihood of independent clipped $\chi^2(1)$ differences, where a
+      bearing the candidate cannot compare ($N_{ref}$ = valid current bearings, $N$ those
+      compared) costs the expected clipped difference $\bar e$ — so a candidate is not
+      rewarded for losing bearings (with the mean Diff it is).
+
+    `kappa` (default `params.kappa`) is the κ used, e.g. a tempered one.
+    """
+    kappa = params.kappa if kappa is None else kappa
+    if params.kappa_rule == "likelihood":
+        tau = chi2_threshold(params.chi2_level)
+        missing = (num_reference - counts).astype(sums.dtype)
+        return 0.5 * kappa * (sums + missing * clipped_chi2_mean(tau))
+    return kappa * diff
+
+
+def evaluate_lattice(
+    current: RangeProfile,
+    previous: RangeProfile,
+    mean: Float[Array, "3"],
+    cov: Float[Array, "3 3"],
+    code: RESULTS,
+    lattice_shape: LatticeShape,
+    *,
+    theta_scaled: bool,
+    sensor: AbstractSensorModel,
+    params: MatchParameters,
+    chunk: int,
+) -> LatticeDiff:
+    """The lattice of `lattice_shape` placed around `(mean, cov)`, and the Diff of every cell
+    (sanitised inputs, see `_checks.prepare`)."""
+    lattice = lattice_positions(
+        mean, cov, lattice_shape, bearing_step=current.bearing_step, theta_scaled=theta_scaled
+    )
+    sums, counts = diff_sums(
+        current,
+        previous,
+        lattice.positions.reshape(-1, 2),
+        lattice.theta_centre,
+        n_theta=lattice_shape.n_theta,
+        sensor=sensor,
+        params=params,
+        chunk_size=chunk,
+        cell_covariance=lattice_floor(lattice) if params.cell_variance else None,
+        phase_offsets=lattice_phase_offsets(lattice, lattice_shape),
+    )
+    shape = tuple(lattice_shape)
+    diff = (sums / jnp.maximum(counts, 1).astype(sums.dtype)).reshape(shape)
+    sums, counts = sums.reshape(shape), counts.reshape(shape)
+    valid = counts >= params.min_common_bearings
+    num_reference = jnp.sum(current.valid, dtype=jnp.int32)
+    return LatticeDiff(diff, sums, counts, valid, num_reference, lattice, mean, cov, code,
+                       params, lattice_shape.n_theta)  # fmt: skip
