@@ -43,8 +43,9 @@ class RESULTS(optx.RESULTS):
     )
     invalid_sensor = "A sensor-model parameter (σ, baseline, focal length) is not finite and > 0."
     lattice_edge = (
-        "More than `MatchParameters.max_edge_mass` of the response sits on the lattice's rim: "
-        "the truth may lie outside the lattice (re-match on a wider or re-centred one)."
+        "The response peaks on the lattice's rim, with more than `MatchParameters.max_edge_mass` "
+        "of it there: the truth may lie outside the lattice (re-match on a wider or re-centred "
+        "one)."
     )
     poor_agreement = (
         "Fewer than `MatchParameters.min_inlier_fraction` of the common bearings agree within "

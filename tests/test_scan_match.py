@@ -24,30 +24,43 @@ def test_plan_lattice_reproduces_paper_example():
     cov = np.zeros((3, 3))
     cov[:2, :2] = rot @ np.diag([100.0**2, 70.0**2]) @ rot.T
     cov[2, 2] = 0.05**2
-    shape = jaxego.plan_lattice(cov, bearing_step=math.radians(1.0))
+    shape = jaxego.plan_lattice(cov, bearing_step=math.radians(1.0), spacing=50.0, n_sigma=1.0)
     assert (shape.n_u, shape.n_v) == (5, 3)
+    assert (shape.spacing, shape.n_sigma, shape.rule) == (50.0, 1.0, "scaled")
     assert shape.n_theta == 2 * math.ceil(0.05 / math.radians(1.0)) + 1 == 7
     # the rule itself: smallest odd n >= 3 with L / n < spacing
     for length, n in [(149.0, 3), (150.0, 5), (200.0, 5), (249.0, 5), (250.0, 7), (10.0, 3)]:
         cov = np.diag([(length / 2) ** 2, 1.0, 1e-6])
-        assert jaxego.plan_lattice(cov, bearing_step=0.01).n_u == n
+        assert jaxego.plan_lattice(cov, bearing_step=0.01, spacing=50.0, n_sigma=1.0).n_u == n
     # a batch of priors gets the shape covering all of them
     batch = np.stack([np.diag([50.0**2, 40.0**2, 1e-4]), np.diag([20.0**2, 90.0**2, 4e-4])])
-    shape = jaxego.plan_lattice(batch, bearing_step=0.01, n_sigma=2.0)
+    shape = jaxego.plan_lattice(batch, bearing_step=0.01, n_sigma=2.0, spacing=50.0)
     assert shape == jaxego.plan_lattice(
-        np.diag([90.0**2, 50.0**2, 4e-4]), bearing_step=0.01, n_sigma=2.0
+        np.diag([90.0**2, 50.0**2, 4e-4]), bearing_step=0.01, n_sigma=2.0, spacing=50.0
     )
+
+
+def test_default_plan_is_unit_free():
+    # the default spacing comes from the prior: PLAN_POINTS along the major axis, and the same
+    # lattice (cells scaled) for the prior in metres or in millimetres
+    cov = np.diag([60.0**2, 30.0**2, 0.03**2])
+    mm = jaxego.plan_lattice(cov, bearing_step=math.radians(1.0))
+    m = jaxego.plan_lattice(cov * np.array([1e-6, 1e-6, 1.0])[:, None] ** 0.5
+                            * np.array([1e-3, 1e-3, 1.0]), bearing_step=math.radians(1.0))  # fmt: skip
+    assert mm.n_u == jaxego.scan_matching.PLAN_POINTS and mm.n_sigma == 3.0
+    assert (m.n_u, m.n_v, m.n_theta) == (mm.n_u, mm.n_v, mm.n_theta)
+    assert m.spacing == pytest.approx(1e-3 * mm.spacing, rel=1e-12)
+    with pytest.raises(ValueError, match="no x-y extent"):
+        jaxego.plan_lattice(np.diag([0.0, 0.0, 0.01]), bearing_step=0.01)
 
 
 def test_lattice_positions_match_numpy_reference():
     mean = jnp.asarray([100.0, -50.0, 0.2])
     a = np.array([[90.0**2, 1500.0], [1500.0, 40.0**2]])
     cov = jnp.zeros((3, 3)).at[:2, :2].set(a).at[2, 2].set(0.03**2)
-    shape = jaxego.LatticeShape(5, 3, 7)
+    shape = jaxego.LatticeShape(5, 3, 7, spacing=50.0, n_sigma=1.5)
     step = math.radians(1.0)
-    lat = lattice_positions(
-        mean, cov, shape, bearing_step=step, spacing=jnp.asarray(50.0), n_sigma=jnp.asarray(1.5)
-    )
+    lat = lattice_positions(mean, cov, shape, bearing_step=step)
     pos, thetas, axes, steps = ref.lattice(np.asarray(mean), np.asarray(cov), 5, 3, 7, step, 1.5, 50.0)
     got = np.asarray(lat.positions).reshape(-1, 2)
     # eigenvector signs are arbitrary: compare the point sets
@@ -108,8 +121,8 @@ def test_predicted_view_matches_reference(kind, cell):
 def test_scan_match_matches_reference_cell_by_cell(kind):
     cur, prev, truth, sensor = scan_pair(kind)
     mean, cov = prior_for(truth)
-    shape = jaxego.LatticeShape(5, 3, 5)
-    params = jaxego.MatchParameters(n_sigma=1.5, min_common_bearings=8)
+    shape = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
+    params = jaxego.MatchParameters.paper(min_common_bearings=8)
     res = jitted_scan_match(shape)(cur, prev, mean, cov, sensor, params)
     assert res.result == jaxego.RESULTS.successful
     pos = np.asarray(res.lattice.positions).reshape(-1, 2)
@@ -144,10 +157,9 @@ def test_scan_match_matches_reference_cell_by_cell(kind):
 def test_likelihood_rule_energy_matches_reference():
     cur, prev, truth, sensor = scan_pair("omni")
     mean, cov = prior_for(truth)
-    shape = jaxego.LatticeShape(5, 3, 5)
-    params = jaxego.MatchParameters(
-        n_sigma=1.5, min_common_bearings=8, kappa=0.3, kappa_rule="likelihood"
-    )
+    shape = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
+    params = jaxego.MatchParameters.paper(min_common_bearings=8, kappa=0.3,
+                                          kappa_rule="likelihood")  # fmt: skip
     res = jitted_scan_match(shape)(cur, prev, mean, cov, sensor, params)
     diff = np.asarray(res.diff).reshape(-1)
     n = np.asarray(res.num_common_bearings).reshape(-1)

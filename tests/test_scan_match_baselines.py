@@ -13,7 +13,8 @@ from jaxego.geometry import se2_between, se2_compose
 
 from ._scan_problems import OMNI_M, omni_sensor, prior_for, room_world, scan_pair
 
-SHAPE = jaxego.LatticeShape(5, 3, 5)
+SHAPE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
+WIDE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=2.0)
 
 
 def _stack(xs):
@@ -21,11 +22,11 @@ def _stack(xs):
 
 
 @functools.cache
-def _baseline(name):
+def _baseline(name, shape=SHAPE):
     fn = {"u": jaxego.match_without_uncertainty, "k": jaxego.match_without_kalman_filter}[name]
     return jax.jit(
         lambda c, p, poses, m, S, prm, mask: fn(
-            c, p, poses, m, S, sensor=omni_sensor(), lattice_shape=SHAPE, params=prm,
+            c, p, poses, m, S, sensor=omni_sensor(), lattice_shape=shape, params=prm,
             previous_mask=mask, throw=False,
         )
     )  # fmt: skip
@@ -34,7 +35,7 @@ def _baseline(name):
 def test_single_previous_scan_reduces_to_scan_match():
     cur, prev, truth, sensor = scan_pair("omni")
     mean, cov = prior_for(truth)
-    params = jaxego.MatchParameters(min_common_bearings=8, n_sigma=1.5)
+    params = jaxego.MatchParameters.paper(min_common_bearings=8)
     direct = jaxego.scan_match(cur, prev, mean, cov, sensor=sensor, lattice_shape=SHAPE,
                                params=params)  # fmt: skip
     one = _stack([prev])
@@ -72,10 +73,10 @@ def _trajectory_problem(seed=0):
 def test_multi_scan_baselines_are_accurate_and_mask_inactive_slots():
     cur, previous, previous_poses, truth = _trajectory_problem()
     mean, cov = prior_for(truth)
-    params = jaxego.MatchParameters(min_common_bearings=8, n_sigma=2.0)
+    params = jaxego.MatchParameters.paper(min_common_bearings=8)
     mask = jnp.ones((3,), bool)
     for name in ("u", "k"):
-        r = _baseline(name)(cur, previous, previous_poses, mean, cov, params, mask)
+        r = _baseline(name, WIDE)(cur, previous, previous_poses, mean, cov, params, mask)
         assert r.result == jaxego.RESULTS.successful
         err = np.asarray(r.mean - truth)
         # 5×3 lattice on a 2σ prior: a cell is ~55 × 40 mm
@@ -85,12 +86,12 @@ def test_multi_scan_baselines_are_accurate_and_mask_inactive_slots():
     garbage = jaxego.RangeProfile(
         previous.values.at[2].set(7.0), previous.valid, previous.bearing_min, previous.bearing_step
     )
-    masked = _baseline("k")(cur, garbage, previous_poses, mean, cov, params,
+    masked = _baseline("k", WIDE)(cur, garbage, previous_poses, mean, cov, params,
                             jnp.asarray([True, True, False]))  # fmt: skip
     two = jax.tree_util.tree_map(lambda a: a[:2], previous)
     fn2 = jax.jit(
         lambda c, p, poses, m, S, prm: jaxego.match_without_kalman_filter(
-            c, p, poses, m, S, sensor=omni_sensor(), lattice_shape=SHAPE, params=prm,
+            c, p, poses, m, S, sensor=omni_sensor(), lattice_shape=WIDE, params=prm,
             throw=False,
         )
     )  # fmt: skip

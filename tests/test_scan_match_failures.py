@@ -14,8 +14,8 @@ from jaxego import RESULTS
 from .helpers import raises_bad_input
 from ._scan_problems import OMNI_M, jitted_scan_match, omni_sensor, prior_for, scan_pair
 
-SHAPE = jaxego.LatticeShape(5, 3, 5)
-PARAMS = dict(min_common_bearings=8, n_sigma=1.5)
+SHAPE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
+PARAMS = dict(min_common_bearings=8)
 
 
 def _with(profile, values=None, valid=None):
@@ -73,8 +73,7 @@ OUT_OF_DOMAIN = {
     "kappa": (0.0, -1.0, np.nan, np.inf),
     "chi2_level": (0.0, 1.0, 1.5, np.nan),
     "clip_softness": (-0.1, np.inf),
-    "spacing": (0.0, -50.0, np.inf),
-    "n_sigma": (0.0, np.nan),
+    "covariance_scale": (0.0, -1.0, np.nan, np.inf),
     "max_gap": (-1.0, np.nan),
     "gap_ratio": (-0.1, np.nan),
 }
@@ -100,12 +99,58 @@ def test_parameters_outside_their_domain():
                 if jnp.issubdtype(leaf.dtype, jnp.floating):
                     assert np.all(np.isfinite(np.asarray(leaf))), (name, bad)
             np.testing.assert_allclose(np.asarray(res.mean), np.asarray(mean))
-    # the domains' edges inside are accepted
+    # the domains' edges inside are accepted (a χ² level of 1e-6 clips every bearing: the
+    # response is flat, which the match's own checks would flag)
     for name, value in [("clip_softness", 0.0), ("max_gap", 0.0), ("gap_ratio", 0.0),
                         ("chi2_level", 1e-6), ("kappa", 1e-6)]:  # fmt: skip
-        params = jaxego.MatchParameters(**{**PARAMS, name: value})
+        params = jaxego.MatchParameters(**{**PARAMS, name: value}, max_edge_mass=1.0,
+                                        min_inlier_fraction=0.0)  # fmt: skip
         res = jitted_scan_match(SHAPE)(cur, prev, mean, cov, omni_sensor(), params)
         assert res.result == RESULTS.successful, name
+
+
+def test_traced_sensor_outside_its_domain_is_flagged():
+    """A sensor built inside jit from a NaN, zero or negative σ or baseline: the match is
+    flagged `invalid_sensor` with the prior and finite values (it was NaN `successful`)."""
+    cur, prev, mean, cov, _ = _cases()["successful"]
+    fn = jax.jit(lambda s, b: jitted_scan_match(SHAPE)(
+        cur, prev, mean, cov, jaxego.OmniStereoSensor(b, 150.0, s),
+        jaxego.MatchParameters(**PARAMS)))  # fmt: skip
+    good = fn(jnp.asarray(1.0), jnp.asarray(300.0))
+    assert good.result == RESULTS.successful
+    for s, b in [(np.nan, 300.0), (0.0, 300.0), (1.0, -300.0), (np.inf, 300.0)]:
+        res = fn(jnp.asarray(s), jnp.asarray(b))
+        assert res.result == RESULTS.invalid_sensor, (s, b)
+        for leaf in jax.tree_util.tree_leaves(res):
+            if jnp.issubdtype(leaf.dtype, jnp.floating):
+                assert np.all(np.isfinite(np.asarray(leaf))), (s, b)
+        np.testing.assert_allclose(np.asarray(res.mean), np.asarray(mean))
+
+
+def test_the_match_flags_a_truth_outside_its_lattice_and_disagreeing_profiles():
+    """The match's own checks: a prior so far off that the response piles up on the lattice's
+    rim is `lattice_edge` (its best cell is kept, for a re-match); a current profile from
+    elsewhere is `poor_agreement`. Both return the prior, finite."""
+    cur, prev, truth, sensor = scan_pair("omni")
+    mean, cov = prior_for(truth)
+    params = jaxego.MatchParameters(**PARAMS)
+    shape = jaxego.LatticeShape(7, 5, 5, n_sigma=3.0)  # θ: ±2 bins of 5°, ±0.17 rad
+    ok = jitted_scan_match(shape)(cur, prev, mean, cov, sensor, params)
+    assert ok.result == RESULTS.successful and float(ok.edge_mass) < 0.5
+    assert float(ok.inlier_fraction) > 0.5 and float(ok.covariance_inflation) >= 1.0
+    far = mean + jnp.asarray([0.0, 0.0, 0.3])  # the truth 0.27 rad below the θ centre
+    edge = jitted_scan_match(shape)(cur, prev, far, cov, sensor, params)
+    assert edge.result == RESULTS.lattice_edge and float(edge.edge_mass) > 0.5
+    np.testing.assert_allclose(np.asarray(edge.mean), np.asarray(far))
+    assert float(edge.best_pose[2]) < float(far[2])  # the rim cell nearer the truth
+    rng = np.random.default_rng(0)
+    noise = jaxego.RangeProfile(jnp.asarray(rng.uniform(1.0, 30.0, cur.values.shape)), cur.valid,
+                                cur.bearing_min, cur.bearing_step)  # fmt: skip
+    bad = jitted_scan_match(shape)(noise, prev, mean, cov, sensor, params)
+    assert bad.result in (RESULTS.poor_agreement, RESULTS.lattice_edge), bad.result
+    paper = jitted_scan_match(shape)(noise, prev, mean, cov, sensor,
+                                     jaxego.MatchParameters.paper(**PARAMS))  # fmt: skip
+    assert paper.result == RESULTS.successful  # the paper's matcher has no such checks
 
 
 def test_one_bad_trial_does_not_break_a_batch():
@@ -165,7 +210,7 @@ def test_boundary_errors():
 
 def test_plan_lattice_and_parameter_errors():
     with raises_bad_input("exceeds max_cells"):
-        jaxego.plan_lattice(np.diag([1e8, 1e8, 1.0]), bearing_step=0.01)
+        jaxego.plan_lattice(np.diag([1e8, 1e8, 1.0]), bearing_step=0.01, spacing=50.0)
     with raises_bad_input("NaN or inf"):
         jaxego.plan_lattice(np.diag([1.0, np.nan, 1.0]), bearing_step=0.01)
     with raises_bad_input(r"shape \(\.\.\., 3, 3\)"):
@@ -183,9 +228,10 @@ def test_plan_lattice_and_parameter_errors():
     with raises_bad_input(r"batch index \(1,\)"):
         jaxego.plan_lattice(np.stack([np.eye(3), -np.eye(3)]), bearing_step=0.01)
     rounded = np.diag([4.0, 1.0, 2e-4]) @ (np.eye(3) + 1e-8)  # float32-level asymmetry passes
-    assert jaxego.plan_lattice(rounded, bearing_step=0.01) == jaxego.plan_lattice(
-        np.diag([4.0, 1.0, 2e-4]), bearing_step=0.01)
-    assert jaxego.plan_lattice(np.zeros((3, 3)), bearing_step=0.01).num_cells == 27
+    assert jaxego.plan_lattice(rounded, bearing_step=0.01, spacing=1.0) == jaxego.plan_lattice(
+        np.diag([4.0, 1.0, 2e-4]), bearing_step=0.01, spacing=1.0)
+    assert jaxego.plan_lattice(np.zeros((3, 3)), bearing_step=0.01,
+                               spacing=50.0).num_cells == 27  # fmt: skip
     for bad in (0.0, -1.0, np.nan, np.inf):
         with raises_bad_input("LaserSensor.sigma must be finite and positive"):
             jaxego.LaserSensor(bad)
@@ -200,6 +246,20 @@ def test_plan_lattice_and_parameter_errors():
         jaxego.LatticeShape(4, 3, 5)
     with raises_bad_input("kappa_rule"):
         jaxego.MatchParameters(kappa_rule="bayes")
+    with raises_bad_input("covariance must be one of"):
+        jaxego.MatchParameters(covariance="bootstrap")
+    with raises_bad_input("split_classes must be an int >= 2"):
+        jaxego.MatchParameters(split_classes=1)
+    with raises_bad_input(r"max_edge_mass must be a number in \[0, 1\]"):
+        jaxego.MatchParameters(max_edge_mass=1.5)
+    with raises_bad_input("rule must be 'scaled' or 'fixed'"):
+        jaxego.LatticeShape(3, 3, 3, rule="grid")
+    with raises_bad_input("needs a spacing"):
+        jaxego.LatticeShape(3, 3, 3, rule="fixed")
+    with raises_bad_input("params must be MatchParameters"):
+        cur, prev, truth, _ = scan_pair("omni")
+        jaxego.scan_match(cur, prev, *prior_for(truth), sensor=omni_sensor(), lattice_shape=SHAPE,
+                          params={"kappa": 1.0})  # fmt: skip
     with raises_bad_input("valid has shape"):
         jaxego.RangeProfile(jnp.ones(8), jnp.ones(7, dtype=bool))
     with raises_bad_input("span"):

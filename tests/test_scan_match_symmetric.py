@@ -9,7 +9,6 @@ import numpy as np
 
 import jaxego
 from jaxego.geometry import se2_inverse
-from jaxego.pipelines import laser_match_parameters
 from jaxego.scan_matching import symmetric_scan_match
 
 from ._scan_problems import LASER_STEP, jitted_scan_match, prior_for, scan_pair
@@ -29,9 +28,8 @@ def _inverse_prior(mean, cov):
 def _problem():
     cur, prev, truth, sensor = scan_pair("laser")
     mean, cov = prior_for(truth)
-    params = laser_match_parameters()
-    shape = jaxego.plan_lattice(cov, bearing_step=LASER_STEP, spacing=float(params.spacing),
-                                n_sigma=float(params.n_sigma))  # fmt: skip
+    params = jaxego.MatchParameters()
+    shape = jaxego.plan_lattice(cov, bearing_step=LASER_STEP)
     sym = jax.jit(
         lambda c, p, mu, cv, params: symmetric_scan_match(
             c, p, mu, cv, sensor=sensor, lattice_shape=shape, params=params, throw=False

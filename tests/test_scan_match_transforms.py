@@ -13,7 +13,8 @@ import jaxego
 from .helpers import count_compiles, finite_difference_grad, tree_allclose
 from ._scan_problems import jitted_scan_match, omni_sensor, prior_for, scan_pair
 
-SHAPE = jaxego.LatticeShape(5, 3, 5)
+SHAPE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
+WIDE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=3.0)
 
 
 def _nll(res, truth):
@@ -22,43 +23,45 @@ def _nll(res, truth):
 
 
 @functools.cache
-def _loss_fn(rule: str, lattice_rule: str = "scaled"):
-    """NLL of the truth as a function of (κ, χ² level, softness, σ_D, n_sigma, spacing)."""
+def _loss_fn(matcher: str):
+    """NLL of the truth as a function of (κ, χ² level, softness, σ_D, covariance scale), for
+    the default matcher (refinement and split covariance) or the paper's kernel with the
+    likelihood rule and cell variance."""
     cur, prev, truth, _ = scan_pair("omni")
     mean, cov = prior_for(truth)
 
     def loss(theta):
-        kappa, level, soft, sigma, n_sigma, spacing = theta
-        params = jaxego.MatchParameters(
-            kappa=kappa, chi2_level=level, clip_softness=soft, n_sigma=n_sigma,
-            spacing=spacing, kappa_rule=rule, lattice_rule=lattice_rule, cell_variance=True,
-            min_common_bearings=8,
-        )  # fmt: skip
+        kappa, level, soft, sigma, scale = theta
+        kw = dict(kappa=kappa, chi2_level=level, clip_softness=soft, covariance_scale=scale,
+                  min_common_bearings=8)  # fmt: skip
+        if matcher == "default":
+            params = jaxego.MatchParameters(**kw)
+        else:
+            params = jaxego.MatchParameters.paper(**kw, kappa_rule="likelihood",
+                                                  cell_variance=True)  # fmt: skip
         sensor = jaxego.OmniStereoSensor(150.0, 300.0, sigma)
         res = jaxego.scan_match(
-            cur, prev, mean, cov, sensor=sensor, lattice_shape=SHAPE, params=params, throw=False
+            cur, prev, mean, cov, sensor=sensor, lattice_shape=WIDE, params=params, throw=False
         )
-        return _nll(res, truth)
+        return _nll(res, truth), res.result
 
-    return jax.jit(loss), jax.jit(jax.grad(loss))
+    value = jax.jit(lambda th: loss(th)[0])
+    return value, jax.jit(jax.grad(lambda th: loss(th)[0])), jax.jit(lambda th: loss(th)[1])
 
 
 # (the paper's κ rule is covered by test_jacfwd_equals_jacrev; FD sweeps are the slow part)
-@pytest.mark.parametrize("rule,lattice_rule", [("likelihood", "scaled"), ("likelihood", "fixed")])
-def test_gradients_match_finite_differences(rule, lattice_rule):
-    loss, grad = _loss_fn(rule, lattice_rule)
-    kappa = 1.0 if rule == "paper" else 0.3
-    theta = jnp.asarray([kappa, 0.99, 0.5, 1.0, 1.5, 40.0])
+@pytest.mark.parametrize("matcher", ["default", "paper-likelihood"])
+def test_gradients_match_finite_differences(matcher):
+    loss, grad, result = _loss_fn(matcher)
+    theta = jnp.asarray([0.3, 0.99, 0.5, 1.0, 1.3])
+    assert result(theta) == jaxego.RESULTS.successful
     g = np.asarray(grad(theta))
     assert np.all(np.isfinite(g))
     fd = finite_difference_grad(loss, theta, eps=1e-6)
     # the discrete bin assignment is locally constant: the loss is smooth in every parameter
     np.testing.assert_allclose(g, fd, rtol=2e-4, atol=1e-6 * np.abs(fd).max())
-    # every parameter matters except the one the lattice rule ignores (the scaled rule sees
-    # `spacing` only through the 1e-3·spacing lower bound on a step)
-    unused = 5 if lattice_rule == "scaled" else 4  # spacing / n_sigma
-    assert np.all(np.abs(np.delete(g, unused)) > 1e-6 * np.abs(g).max())
-    assert abs(g[unused]) < 1e-5 * np.abs(g).max()
+    # every parameter matters
+    assert np.all(np.abs(g) > 1e-6 * np.abs(g).max()), g
 
 
 def test_jacfwd_equals_jacrev():
@@ -66,8 +69,8 @@ def test_jacfwd_equals_jacrev():
     mean, cov = prior_for(truth)
 
     def f(x):
-        params = jaxego.MatchParameters(kappa=x[0], chi2_level=x[1], clip_softness=0.5,
-                                        min_common_bearings=8, n_sigma=1.5)  # fmt: skip
+        params = jaxego.MatchParameters.paper(kappa=x[0], chi2_level=x[1], clip_softness=0.5,
+                                              min_common_bearings=8)  # fmt: skip
         r = jaxego.scan_match(
             cur, prev, mean, cov, sensor=sensor, lattice_shape=SHAPE, params=params, throw=False
         )
@@ -80,14 +83,14 @@ def test_jacfwd_equals_jacrev():
 
 
 def test_jit_equals_eager_and_vmap_equals_loop():
-    params = jaxego.MatchParameters(min_common_bearings=8, n_sigma=1.5)
+    params = jaxego.MatchParameters(min_common_bearings=8)
     pairs = [scan_pair("omni", seed=s) for s in range(3)]
     means, covs = zip(*[prior_for(p[2], scale=1.0 + 0.2 * i) for i, p in enumerate(pairs)])
     sensor = omni_sensor()
-    fn = jitted_scan_match(SHAPE)
+    fn = jitted_scan_match(WIDE)
     with jax.disable_jit():
         eager = jaxego.scan_match(
-            pairs[0][0], pairs[0][1], means[0], covs[0], sensor=sensor, lattice_shape=SHAPE,
+            pairs[0][0], pairs[0][1], means[0], covs[0], sensor=sensor, lattice_shape=WIDE,
             params=params, throw=False,
         )  # fmt: skip
     jitted = fn(pairs[0][0], pairs[0][1], means[0], covs[0], sensor, params)
@@ -108,7 +111,7 @@ def test_jit_equals_eager_and_vmap_equals_loop():
 def test_no_recompile_for_new_values():
     traced, counter = count_compiles(
         lambda c, p, m, S, prm: jaxego.scan_match(
-            c, p, m, S, sensor=omni_sensor(), lattice_shape=SHAPE, params=prm, throw=False
+            c, p, m, S, sensor=omni_sensor(), lattice_shape=WIDE, params=prm, throw=False
         )
     )
     fn = jax.jit(traced)
@@ -126,12 +129,12 @@ def test_float32_smoke():
     f32 = lambda p: jaxego.RangeProfile(
         p.values.astype(jnp.float32), p.valid, p.bearing_min, p.bearing_step
     )
-    params = jaxego.MatchParameters(min_common_bearings=8, n_sigma=1.5)
+    params = jaxego.MatchParameters(min_common_bearings=8)
     r32 = jaxego.scan_match(
         f32(cur), f32(prev), mean.astype(jnp.float32), cov.astype(jnp.float32),
-        sensor=sensor, lattice_shape=SHAPE, params=params,
+        sensor=sensor, lattice_shape=WIDE, params=params,
     )  # fmt: skip
-    r64 = jitted_scan_match(SHAPE)(cur, prev, mean, cov, sensor, params)
+    r64 = jitted_scan_match(WIDE)(cur, prev, mean, cov, sensor, params)
     assert r32.mean.dtype == jnp.float32 and r32.response.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(r32.mean), np.asarray(r64.mean), rtol=1e-3, atol=0.05)
     np.testing.assert_allclose(
@@ -176,7 +179,7 @@ def test_gradients_finite_at_degenerate_inputs():
     def loss(kappa, c, p, S):
         params = jaxego.MatchParameters(kappa=kappa, min_common_bearings=8, clip_softness=0.3)
         r = jaxego.scan_match(
-            c, p, mean, S, sensor=sensor, lattice_shape=SHAPE, params=params, throw=False
+            c, p, mean, S, sensor=sensor, lattice_shape=WIDE, params=params, throw=False
         )
         return _nll(r, truth), r.result
 

@@ -25,6 +25,7 @@ from . import (
     _stereo_lab,
     _stereo_odometry,
 )
+from ._errors import CommandError
 
 #: name -> (module with add_arguments/run, help text)
 COMMANDS = {
@@ -134,10 +135,24 @@ def write_reproduction_index(out: Path, runs: list[dict]) -> Path:
     return path
 
 
+def _fail(command: str, err: BaseException, debug: bool) -> int:
+    if debug:
+        raise err
+    text = str(err).strip().splitlines()
+    print(f"jaxego {command}: error: {text[0] if text else type(err).__name__}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `jaxego` console script."""
+    """Entry point of the `jaxego` console script.
+
+    A command's bad input (a missing or corrupt file, an option out of range) is one line on
+    stderr and exit status 2 (`--debug`: the traceback); an interrupt is exit status 130.
+    """
     parser = argparse.ArgumentParser(prog="jaxego", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"jaxego {_version()}")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error instead of one line")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module, help_text) in COMMANDS.items():
         module.add_arguments(sub.add_parser(name, help=help_text))
@@ -171,7 +186,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"index: {args.out / 'INDEX.md'}")
         return 0
     module, _ = COMMANDS[args.command]
-    module.run(args)
+    from ..io import ParseError
+
+    try:
+        module.run(args)
+    except (CommandError, ParseError, ValueError, OSError) as err:
+        return _fail(args.command, err, args.debug)
+    except KeyboardInterrupt:
+        print(f"jaxego {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

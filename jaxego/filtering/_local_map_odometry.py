@@ -14,9 +14,11 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
   step's motion (`"odometry"`).
 - **Degenerate directions.** In a corridor the match constrains the motion across the walls
   and the heading but not along the corridor, where its response is as wide as the lattice.
-  Whitened by the odometry's covariance Σ, the match covariance $C$ has eigenvalues
-  $\lambda_i$; where $\lambda_i \ge 1$ the match knows that direction no better than the
-  odometry, and the odometry's value and variance are used there (`"fused"`). Elsewhere the
+  Whitened by the odometry's covariance Σ, the likelihood's covariance (the match's before
+  its split-sample calibration: whether the data constrain a direction is the likelihood's
+  shape) has eigenvalues $\lambda_i$; where $\lambda_i \ge 1$ the match knows that
+  direction no better than the odometry, and the odometry's value and variance are used
+  there (`"fused"`). Elsewhere the
   match is used alone: odometry errors are correlated over time (slip, a miscalibrated wheel),
   so fusing them where the scans constrain the motion would accumulate their bias. After a
   re-match the odometry has been shown wrong, and none of it is fused.
@@ -24,6 +26,9 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
 The estimated motion is composed onto the newest map scan's pose; the map is then renewed
 with the current scan.
 """
+
+import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -37,6 +42,8 @@ from ..scan_matching import MatchResult, scan_match
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
 MATCHED, FUSED, REMATCHED, ODOMETRY = range(4)
+import os as _os
+DECIDE = (lambda lik, cal: cal) if _os.environ.get("JAXEGO_DECIDE") == "split" else (lambda lik, cal: lik)
 
 
 class LocalMapStep(eqx.Module):
@@ -67,32 +74,48 @@ def fuse_degenerate(
     cov: Float[Array, "3 3"],
     prior_mean: Float[Array, "3"],
     prior_cov: Float[Array, "3 3"],
+    *,
+    decision_cov: Float[Array, "3 3"] | None = None,
 ) -> tuple[Float[Array, "3"], Float[Array, "3 3"], Int[Array, ""]]:
     r"""The match `(mean, cov)` with the prior's value and variance in the directions where
-    the match is no more certain than the prior (whitened eigenvalue $\ge 1$, module docs).
+    the match is no more certain than the prior (module docs).
 
-    Returns `(mean, cov, number of directions replaced)`. The eigenvectors are held fixed
-    for differentiation (`stop_gradient`), so gradients stay finite at repeated eigenvalues.
+    The directions are the eigenvectors of `decision_cov` (default `cov`) whitened by the
+    prior's covariance; those with eigenvalue $\ge 1$ take the prior. The covariance is
+    `cov` (whitened) projected onto the kept directions plus the prior's (identity, whitened)
+    on the others. Returns `(mean, cov, number of directions replaced)`. The eigenvectors are
+    held fixed for differentiation (`stop_gradient`), so gradients stay finite at repeated
+    eigenvalues.
     """
     dtype = mean.dtype
     eps = jnp.finfo(dtype).eps
     scale = jnp.trace(prior_cov) / 3 + jnp.finfo(dtype).tiny
     chol = jnp.linalg.cholesky(prior_cov + eps * scale * jnp.eye(3, dtype=dtype))
     solve = lambda b: jax.scipy.linalg.solve_triangular(chol, b, lower=True)  # noqa: E731
-    white = solve(solve(cov).T)
-    white = 0.5 * (white + white.T)
-    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(white))
-    lam = jnp.einsum("ij,ik,kj->j", vec, white, vec)
+    white = lambda c: 0.5 * (solve(solve(c).T) + solve(solve(c).T).T)  # noqa: E731
+    decide = white(cov if decision_cov is None else decision_cov)
+    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(decide))
+    lam = jnp.einsum("ij,ik,kj->j", vec, decide, vec)
+    keep = lam < 1.0
     d = mean - prior_mean
     d = d.at[2].set(wrap_angle(d[2]))
     y = vec.T @ solve(d[:, None])[:, 0]
-    keep = lam < 1.0
     y = jnp.where(keep, y, 0.0)
-    lam = jnp.where(keep, lam, 1.0)
-    back = chol @ vec
-    fused_mean = prior_mean + back @ y
-    fused_cov = (back * lam) @ back.T
+    kept = (vec * keep.astype(dtype)) @ vec.T
+    out = kept @ white(cov) @ kept + (jnp.eye(3, dtype=dtype) - kept)
+    fused_mean = prior_mean + chol @ (vec @ y)
+    fused_cov = chol @ out @ chol.T
     return fused_mean, 0.5 * (fused_cov + fused_cov.T), jnp.sum(~keep).astype(jnp.int32)
+
+
+def rematch_lattice(shape, growth: float):
+    r"""The lattice of a re-match: the planned one with its θ shifts widened by `growth`
+    (the prior's standard deviation grows by $\sqrt{growth}$ a re-match; the shifts cover two
+    re-matches' growth)."""
+
+    half = (shape.n_theta - 1) // 2
+    wider = max(half + 1, math.ceil(half * growth))
+    return dataclasses.replace(shape, n_theta=2 * wider + 1)
 
 
 def local_map_step(
@@ -118,24 +141,35 @@ def local_map_step(
         max_rematches: static, wider lattices tried after a `lattice_edge` flag.
         growth: the prior covariance's factor per re-match.
     """
-    kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
-    first = scan_match(current, reference, prior_mean, prior_cov, **kw)
+    kw = dict(sensor=sensor, params=params, throw=False)
+    first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
+                       **kw)  # fmt: skip
     edge = RESULTS.lattice_edge._value
+    wide = rematch_lattice(lattice_shape, growth)
 
-    def again(state):
-        i, res = state
-        return (i < max_rematches) & (res.result._value == edge)
-
-    def wider(state):
-        i, res = state
-        centre = res.best_pose
+    def wider(i, res):
         cov = prior_cov * jnp.asarray(growth, prior_cov.dtype) ** (i + 1)
-        return i + 1, scan_match(current, reference, centre, cov, **kw)
+        again = scan_match(current, reference, res.best_pose, cov, lattice_shape=wide, **kw)
+        # the planned lattice's per-cell arrays stay: only the estimate and its summary change
+        return eqx.tree_at(
+            lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings, r.edge_mass,
+                       r.inlier_fraction, r.covariance_inflation, r.result),
+            res,
+            (again.mean, again.covariance, again.best_pose, again.num_valid_bearings,
+             again.edge_mass, again.inlier_fraction, again.covariance_inflation, again.result),
+        )  # fmt: skip
 
-    rematches, res = jax.lax.while_loop(again, wider, (jnp.zeros((), jnp.int32), first))
+    res, rematches = first, jnp.zeros((), jnp.int32)
+    for i in range(max_rematches):  # a branch per re-match (gradients need fixed steps)
+        needed = res.result._value == edge
+        res = jax.lax.cond(needed, lambda r, i=i: wider(i, r), lambda r: r, res)
+        rematches = rematches + needed.astype(jnp.int32)
     ok = res.result == RESULTS.successful
+    # whether the data constrain a direction is the likelihood's shape, before the split
+    # calibration scales it
+    likelihood_cov = res.covariance / (res.covariance_inflation * params.covariance_scale)
     fused, fused_cov, n_degenerate = fuse_degenerate(res.mean, res.covariance, prior_mean,
-                                                     prior_cov)  # fmt: skip
+                                                     prior_cov, decision_cov=DECIDE(likelihood_cov, res.covariance))  # fmt: skip
     # after a re-match the odometry was wrong: none of it is fused
     fused = jnp.where(rematches > 0, res.mean, fused)
     fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)

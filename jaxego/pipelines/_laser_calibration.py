@@ -15,6 +15,11 @@ never from ground truth:
   its predecessor: $\hat\sigma = 1.4826\,\mathrm{MAD}/\sqrt2$ pooled over the pairs (the
   difference holds the noise of both readings). The datasheet value of a scanner is a
   floor that real logs (mixed pixels, quantisation, glass) exceed.
+- **Laser mount.** Logs often give the robot's pose as the laser's, but a laser ahead of the
+  wheel axis moves sideways as the robot turns on the spot. For a mount $M = (a, b)$ the
+  laser's motion is $M^{-1} \oplus u \oplus M$, whose translation is
+  $u_t + (R(u_\theta) - I)(a, b)^T$: $(a, b)$ by robust least squares on the matched
+  translations (`fit_mount`), and the odometry is composed with it.
 - **Odometry noise.** `OdometryNoise`'s five coefficients by Gaussian maximum likelihood on
   the residuals of the odometry increments against the matches (`_irls`).
 
@@ -101,6 +106,8 @@ class LogCalibration(eqx.Module):
 
     Attributes:
         source: the `OdometrySource`.
+        mount: static `(a, b)`, the laser's position in the frame of the poses the source
+            gives (the log's unit; zero when they are the laser's already).
         sigma: the laser's range σ (the log's length unit).
         noise: the `OdometryNoise` of the chosen source.
         num_pairs: consecutive pairs matched; `num_matched` of them succeeded.
@@ -113,6 +120,7 @@ class LogCalibration(eqx.Module):
     num_pairs: int = eqx.field(static=True)
     num_matched: int = eqx.field(static=True)
     notes: tuple = eqx.field(static=True, default=())
+    mount: tuple = eqx.field(static=True, default=(0.0, 0.0))
 
 
 def mount_offset(log: CarmenLog) -> np.ndarray:
@@ -131,9 +139,10 @@ def odom_covers(log: CarmenLog) -> bool:
     return t.size >= 2 and t[0] <= log.timestamps[0] + 1.0 and t[-1] >= log.timestamps[-1] - 1.0
 
 
-def scan_poses(log: CarmenLog, source: OdometrySource) -> np.ndarray:
-    """`(T, 3)` laser poses (log frame) at the scans from `source`; each scan's frame turned
-    by its `bearing_offsets` entry, the frame its readings are exact in on the log's grid."""
+def scan_poses(log: CarmenLog, source: OdometrySource, mount=(0.0, 0.0)) -> np.ndarray:
+    """`(T, 3)` laser poses (log frame) at the scans from `source`, composed with the laser's
+    `mount` `(a, b)` in that source's frame; each scan's frame turned by its
+    `bearing_offsets` entry, the frame its readings are exact in on the log's grid."""
     if source.kind == "line":
         if not log.has_line_poses:
             raise ValueError(f"{log.message} lines store no pose: use the ODOM messages")
@@ -146,11 +155,31 @@ def scan_poses(log: CarmenLog, source: OdometrySource) -> np.ndarray:
         q = log.timestamps + source.latency
         robot = np.stack([np.interp(q, t, p[:, 0]), np.interp(q, t, p[:, 1]),
                           np.interp(q, t, th)], axis=1)  # fmt: skip
-        mount = jnp.broadcast_to(jnp.asarray(mount_offset(log)), robot.shape)
-        poses = np.asarray(se2_compose(jnp.asarray(robot), mount), np.float64)
+        stored = jnp.broadcast_to(jnp.asarray(mount_offset(log)), robot.shape)
+        poses = np.asarray(se2_compose(jnp.asarray(robot), stored), np.float64)
     turn = np.zeros_like(poses)
+    turn[:, :2] = np.asarray(mount, np.float64)
     turn[:, 2] = log.bearing_offsets
     return np.asarray(se2_compose(jnp.asarray(poses), jnp.asarray(turn)), np.float64)
+
+
+def fit_mount(inc: np.ndarray, matched: np.ndarray, *, iterations: int = 10) -> np.ndarray:
+    """`(2,)` the mount `(a, b)` for which $M^{-1} \oplus u \oplus M$ best explains the matched
+    translations `(N, 3)` of the odometry increments `(N, 3)` (module docs): least squares
+    of $t_m - t_u = (R(\theta_u) - I)(a, b)^T$, iteratively reweighted (Huber, 1.345 robust
+    σ) against failed matches."""
+    c, s = np.cos(inc[:, 2]), np.sin(inc[:, 2])
+    a = np.stack([np.stack([c - 1, -s], -1), np.stack([s, c - 1], -1)], 1)  # (N, 2, 2)
+    r = matched[:, :2] - inc[:, :2]
+    a, r = a.reshape(-1, 2), r.reshape(-1)
+    w = np.ones_like(r)
+    x = np.zeros(2)
+    for _ in range(iterations):
+        x, *_ = np.linalg.lstsq(a * w[:, None], r * w, rcond=None)
+        e = r - a @ x
+        scale = 1.4826 * np.median(np.abs(e)) + 1e-12
+        w = np.sqrt(np.minimum(1.0, 1.345 * scale / np.maximum(np.abs(e), 1e-12)))
+    return x
 
 
 def candidate_sources(log: CarmenLog) -> list[OdometrySource]:
@@ -315,5 +344,8 @@ def calibrate_log(
         best = OdometrySource("line")
     best = OdometrySource(best.kind, best.latency, scores[best])
     src_inc = increments(scan_poses(log, best))[pairs[ok]]
+    mount = fit_mount(src_inc, motions[ok])
+    src_inc = increments(scan_poses(log, best, mount))[pairs[ok]]
     noise = fit_odometry_noise(src_inc, motions[ok], sigma)
-    return LogCalibration(best, sigma, noise, len(pairs), int(ok.sum()), tuple(notes))
+    return LogCalibration(best, sigma, noise, len(pairs), int(ok.sum()), tuple(notes),
+                          tuple(float(v) for v in mount))  # fmt: skip

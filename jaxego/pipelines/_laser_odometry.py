@@ -209,7 +209,7 @@ def laser_odometry(
     lags = laser_match_lags(match_lags, k, method)
     start = time.perf_counter()
     calibration = calibrate_log(log) if calibration is None else calibration
-    poses = scan_poses(log, calibration.source)
+    poses = scan_poses(log, calibration.source, calibration.mount)
     inc = increments(poses)
     cov = np.asarray(calibration.noise.covariance(jnp.asarray(inc)))
     if lattice_shape is None:

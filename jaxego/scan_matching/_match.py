@@ -65,7 +65,8 @@ class MatchResult(eqx.Module):
         num_valid_bearings: common bearings at the best candidate.
         lattice: the traced `Lattice` of the planned lattice.
         edge_mass: the response mass in the lattice's outermost cells (x-y rim, first and
-            last θ shift): large when the truth may lie outside the lattice.
+            last θ shift): large, with the response's peak there, when the truth may lie
+            outside the lattice.
         inlier_fraction: the fraction of common bearings within the χ² clip at `mean` (0
             for the baselines, which do not compute it).
         covariance_inflation: the split-sample factor $s \ge 1$ (1 with
@@ -88,11 +89,11 @@ class MatchResult(eqx.Module):
     result: RESULTS
 
 
-def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Float[Array, ""]:
-    """Response mass in the outermost cells: the x-y rim (axes with more than one point) and
-    the first and last whole-bin θ shift (with more than two shifts)."""
-    n_u, n_v, n_t = weights.shape
-    rim = jnp.zeros(weights.shape, bool)
+def lattice_rim(shape: tuple[int, int, int], n_theta: int):
+    """`(n_u, n_v, num_thetas)` bool: the outermost cells — the x-y rim (axes with more than
+    one point) and the first and last whole-bin θ shift (with more than two shifts)."""
+    n_u, n_v, n_t = shape
+    rim = jnp.zeros(shape, bool)
     if n_u > 1:
         rim = rim.at[0].set(True).at[-1].set(True)
     if n_v > 1:
@@ -100,7 +101,12 @@ def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Floa
     if n_theta > 2:
         phases = n_t // n_theta
         rim = rim.at[:, :, :phases].set(True).at[:, :, n_t - phases :].set(True)
-    return jnp.sum(jnp.where(rim, weights, 0.0))
+    return rim
+
+
+def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Float[Array, ""]:
+    """Response mass in the lattice's outermost cells (`lattice_rim`)."""
+    return jnp.sum(jnp.where(lattice_rim(weights.shape, n_theta), weights, 0.0))
 
 
 def inlier_fraction(
@@ -119,7 +125,7 @@ def inlier_fraction(
     var = sensor.measurement_variance(current.values) + view.variance
     d = (current.values - view.values) ** 2 / var
     inside = both & (d < chi2_threshold(params.chi2_level))
-    return jnp.sum(inside) / jnp.maximum(jnp.sum(both), 1).astype(d.dtype)
+    return jnp.sum(inside).astype(d.dtype) / jnp.maximum(jnp.sum(both), 1).astype(d.dtype)
 
 
 def finish_match(
@@ -187,23 +193,40 @@ def _moments(e: LatticeDiff, params, kappa, ok):
     return weights, mean, cov
 
 
+#: a refinement pass whose response puts more than this on one cell has not resolved the
+#: peak: another, finer pass follows (up to `refinement_passes`)
+RESOLVED_PEAK = 0.5
+
+
 def _refine(current, previous, mean, cov, *, kappa, sensor, params, chunk):
-    """`params.refinement_passes` re-centred lattices; a pass without a valid candidate keeps
-    the previous estimate. Returns the refined `(mean, covariance)`."""
+    """`params.refinement_passes` re-centred lattices of `params.refinement_shape`; once the
+    response is resolved (no cell holds more than `RESOLVED_PEAK` of it) the remaining passes
+    are skipped, and a pass without a valid candidate keeps the previous estimate. Each pass spans 3σ of the
+    previous one's covariance, so a collapsed response shrinks the cells to 0.58 of the
+    last. Returns the refined `(mean, covariance)`."""
     if not params.refinement_passes:
         return mean, cov
     shape = params.refinement_shape
 
-    def one_pass(_, carry):
-        m, c = carry
-        e = evaluate_lattice(current, previous, m, c, RESULTS.successful, shape,
-                             theta_scaled=True, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
-        good = jnp.any(e.valid)
-        _, m2, c2 = _moments(e, params, kappa, good)
-        return jnp.where(good, m2, m), jnp.where(good, c2, c)
+    def one_pass(state, _):
+        m, c, resolved = state
 
-    # one traced body for all passes: more passes cost run time, not compile time
-    return jax.lax.fori_loop(0, params.refinement_passes, one_pass, (mean, cov))
+        def refine(m, c):
+            e = evaluate_lattice(current, previous, m, c, RESULTS.successful, shape,
+                                 theta_scaled=True, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+            good = jnp.any(e.valid)
+            weights, m2, c2 = _moments(e, params, kappa, good)
+            done = ~good | (jnp.max(weights) <= RESOLVED_PEAK)
+            return jnp.where(good, m2, m), jnp.where(good, c2, c), done
+
+        # a resolved response skips the remaining passes (a branch, not a loop bound:
+        # reverse-mode gradients need a fixed number of steps)
+        m, c, resolved = jax.lax.cond(resolved, lambda m, c: (m, c, resolved), refine, m, c)
+        return (m, c, resolved), None
+
+    (mean, cov, _), _ = jax.lax.scan(one_pass, (mean, cov, jnp.zeros((), bool)), None,
+                                     length=params.refinement_passes)  # fmt: skip
+    return mean, cov
 
 
 def _split_inflation(current, previous, mean, cov, prior_cov, *, kappa, sensor, params):
@@ -228,10 +251,10 @@ def _split_inflation(current, previous, mean, cov, prior_cov, *, kappa, sensor, 
     estimates, good = jax.vmap(one)(jnp.arange(k))
     n = jnp.sum(good)
     w = good.astype(mean.dtype)
-    centre = jnp.sum(w[:, None] * estimates, axis=0) / jnp.maximum(n, 1)
+    nf = n.astype(mean.dtype)
+    centre = jnp.sum(w[:, None] * estimates, axis=0) / jnp.maximum(nf, 1.0)
     d = estimates - centre
     d = d.at[:, 2].set(wrap_angle(d[:, 2])) * w[:, None]
-    nf = n.astype(mean.dtype)
     spread = d.T @ d / jnp.maximum(nf * (nf - 1), 1.0)  # covariance of the mean of n
     ratio = jnp.trace(jnp.linalg.solve(cov, spread)) / 3.0
     return jnp.where(n >= 3, jnp.maximum(ratio, 1.0), 1.0)
@@ -310,10 +333,13 @@ def scan_match(
     inliers = jnp.where(ok, inlier_fraction(current, previous, m, sensor=sensor, params=params),
                         0.0)  # fmt: skip
     rim = jnp.where(ok, edge_mass(weights, lattice_shape.n_theta), 0.0)
+    peak_on_rim = lattice_rim(weights.shape, lattice_shape.n_theta).reshape(-1)[
+        jnp.argmax(weights.reshape(-1))]
     # the match's own checks: the response peaks inside the lattice, the profiles agree
     code = first_failure(
         code,
-        RESULTS.where(rim > params.max_edge_mass, RESULTS.lattice_edge, RESULTS.successful),
+        RESULTS.where(peak_on_rim & (rim > params.max_edge_mass), RESULTS.lattice_edge,
+                      RESULTS.successful),
         RESULTS.where(inliers < params.min_inlier_fraction, RESULTS.poor_agreement,
                       RESULTS.successful),
     )  # fmt: skip

@@ -58,19 +58,21 @@ class MatchParameters(eqx.Module):
             the covariance, and the response is tempered by the same factor (see
             `scan_match`). `"response"` returns the response's moments as they are (paper).
         split_classes: K ≥ 2 interleaved bearing classes of the split (default 8).
-        max_edge_mass: a match whose response has more than this on the lattice's rim is
-            flagged `lattice_edge` (default 0.5; 1 never flags).
+        max_edge_mass: a match whose response peaks on the lattice's rim with more than this
+            of its mass there is flagged `lattice_edge` (default 0.5; 1 never flags).
         min_inlier_fraction: a match where fewer than this fraction of the common bearings
             lie within the χ² clip at the estimate is flagged `poor_agreement` (default
-            0.25; 0 never flags).
+            0.5: a random profile can reach a third at its best pose; 0 never flags).
         min_common_bearings: a candidate needs at least this many common bearings (≥ 1).
         max_hole_bins: widest hole (in bins) the predicted view fills by interpolation.
         cell_variance: add to each predicted variance the first-order effect of the pose
             spread *within* a lattice cell, so that a cell's response stands for the whole
             cell and a coarse lattice still finds a sharp peak (default on; off in the paper).
         refinement_passes: after the first lattice, re-centre a lattice of
-            `refinement_shape` on the response's mean and covariance and match again, this
-            many times (default 3), so that the estimate is not quantised to the cells.
+            `refinement_shape` on the response's mean and covariance and match again, until
+            the response spreads over its cells (no cell holds more than half of it) or this
+            many passes are done (default 6), so that the estimate is not quantised to the
+            cells: each pass of a collapsed response shrinks the cells to 0.58 of the last.
         refinement_shape: `LatticeShape` of the refinement passes, `n_theta == 1`: its
             `theta_phases` orientations spread over the previous pass's θ uncertainty.
         chunk_size: lattice positions evaluated per `lax.map` step (`None`: from the memory
@@ -89,11 +91,11 @@ class MatchParameters(eqx.Module):
     covariance: str = eqx.field(static=True, default="split")
     split_classes: int = eqx.field(static=True, default=8)
     max_edge_mass: float = eqx.field(static=True, default=0.5)
-    min_inlier_fraction: float = eqx.field(static=True, default=0.25)
+    min_inlier_fraction: float = eqx.field(static=True, default=0.5)
     min_common_bearings: int = eqx.field(static=True, default=10)
     max_hole_bins: int = eqx.field(static=True, default=8)
     cell_variance: bool = eqx.field(static=True, default=True)
-    refinement_passes: int = eqx.field(static=True, default=3)
+    refinement_passes: int = eqx.field(static=True, default=6)
     refinement_shape: LatticeShape | None = eqx.field(static=True, default=DEFAULT_REFINEMENT)
     chunk_size: int | None = eqx.field(static=True, default=None)
     memory_budget_bytes: int = eqx.field(static=True, default=256 * 2**20)
