@@ -231,8 +231,8 @@ def test_local_map_first_match_is_a_plain_scan_match():
     truth = se2_between(poses[::-1][:-1], poses[::-1][1:])
     odo = jnp.concatenate([jnp.zeros((1, 3)), truth + jnp.asarray([30.0, -20.0, 0.02])])
     cov = jnp.tile(jnp.diag(jnp.asarray([60.0, 60.0, 0.04]) ** 2), (4, 1, 1))
-    params = jaxego.MatchParameters()  # the paper's (no refinement: a cheap compile)
-    shape = jaxego.plan_lattice(cov[1], bearing_step=LASER_STEP, n_sigma=2.0)
+    params = jaxego.MatchParameters.paper()  # no refinement: a cheap compile
+    shape = jaxego.plan_lattice(cov[1], bearing_step=LASER_STEP, n_sigma=2.0, spacing=50.0)
     sol = jaxego.run_egomotion(profiles, odo, cov, sensor=laser_sensor(), method="local_map",
                                map_scans=3, lattice_shape=shape, params=params)  # fmt: skip
     one = jaxego.scan_match(
@@ -240,6 +240,8 @@ def test_local_map_first_match_is_a_plain_scan_match():
         jaxego.RangeProfile(profiles.values[0], profiles.valid[0], LASER_MIN, LASER_STEP),
         odo[1], cov[1], sensor=laser_sensor(), lattice_shape=shape, params=params,
     )  # fmt: skip
+    # the match constrains every direction better than the odometry: no fusion, no re-match
+    assert str(np.asarray(jaxego.filtering.ACTIONS)[int(sol.actions[1])]) == "matched"
     np.testing.assert_allclose(np.asarray(sol.ego_motions[1]), np.asarray(one.mean), rtol=1e-9)
     assert np.asarray(sol.match_used)[1:, 0].all()
     err = np.asarray(sol.ego_motions[1:] - truth)

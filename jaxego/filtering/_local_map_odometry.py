@@ -6,9 +6,10 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
 
 - **Truth outside the lattice.** A response whose mass sits on the lattice's rim is flagged
   `lattice_edge` by `scan_match`; the match is repeated on a lattice re-centred on the
-  response's best cell with a prior covariance `growth` times larger, up to
-  `max_rematches` times (`"rematched"`). A heading error in the odometry, a logging gap or a
-  slip is recovered this way, not clipped.
+  response's best cell with a prior covariance `growth` times larger and its θ range widened
+  alike, up to `max_rematches` times, the last searching at least ±45° (`"rematched"`). A
+  heading error in the odometry, a logging gap or a slip is recovered this way, not
+  clipped.
 - **No agreement, too little data.** A match flagged for any other reason (the profiles
   disagree at the estimate, too few bearings, no candidate) is skipped: the odometry is the
   step's motion (`"odometry"`).
@@ -42,8 +43,6 @@ from ..scan_matching import MatchResult, scan_match
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
 MATCHED, FUSED, REMATCHED, ODOMETRY = range(4)
-import os as _os
-DECIDE = (lambda lik, cal: cal) if _os.environ.get("JAXEGO_DECIDE") == "split" else (lambda lik, cal: lik)
 
 
 class LocalMapStep(eqx.Module):
@@ -108,14 +107,22 @@ def fuse_degenerate(
     return fused_mean, 0.5 * (fused_cov + fused_cov.T), jnp.sum(~keep).astype(jnp.int32)
 
 
-def rematch_lattice(shape, growth: float):
-    r"""The lattice of a re-match: the planned one with its θ shifts widened by `growth`
-    (the prior's standard deviation grows by $\sqrt{growth}$ a re-match; the shifts cover two
-    re-matches' growth)."""
+#: the last re-match searches at least this far in θ either side (rad)
+WIDE_THETA = math.pi / 4
 
+
+def rematch_lattices(shape, growth: float, bearing_step: float, levels: int) -> list:
+    r"""The lattices of the re-matches: the planned shape with its θ shifts widened by
+    $\sqrt{growth}$ a level, as the prior's standard deviation grows; the last level covers
+    at least ±`WIDE_THETA` (a heading error of the odometry, a logging gap)."""
     half = (shape.n_theta - 1) // 2
-    wider = max(half + 1, math.ceil(half * growth))
-    return dataclasses.replace(shape, n_theta=2 * wider + 1)
+    out = []
+    for level in range(1, levels + 1):
+        wider = max(half + 1, math.ceil(half * math.sqrt(growth) ** level))
+        if level == levels:
+            wider = max(wider, math.ceil(WIDE_THETA / bearing_step))
+        out.append(dataclasses.replace(shape, n_theta=2 * wider + 1))
+    return out
 
 
 def local_map_step(
@@ -145,11 +152,11 @@ def local_map_step(
     first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
                        **kw)  # fmt: skip
     edge = RESULTS.lattice_edge._value
-    wide = rematch_lattice(lattice_shape, growth)
+    wides = rematch_lattices(lattice_shape, growth, current.bearing_step, max_rematches)
 
     def wider(i, res):
         cov = prior_cov * jnp.asarray(growth, prior_cov.dtype) ** (i + 1)
-        again = scan_match(current, reference, res.best_pose, cov, lattice_shape=wide, **kw)
+        again = scan_match(current, reference, res.best_pose, cov, lattice_shape=wides[i], **kw)
         # the planned lattice's per-cell arrays stay: only the estimate and its summary change
         return eqx.tree_at(
             lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings, r.edge_mass,
@@ -169,7 +176,7 @@ def local_map_step(
     # calibration scales it
     likelihood_cov = res.covariance / (res.covariance_inflation * params.covariance_scale)
     fused, fused_cov, n_degenerate = fuse_degenerate(res.mean, res.covariance, prior_mean,
-                                                     prior_cov, decision_cov=DECIDE(likelihood_cov, res.covariance))  # fmt: skip
+                                                     prior_cov, decision_cov=likelihood_cov)  # fmt: skip
     # after a re-match the odometry was wrong: none of it is fused
     fused = jnp.where(rematches > 0, res.mean, fused)
     fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)

@@ -136,7 +136,8 @@ def mount_offset(log: CarmenLog) -> np.ndarray:
 def odom_covers(log: CarmenLog) -> bool:
     """Whether the `ODOM` messages span the scans (interpolation is possible)."""
     t = log.odometry_timestamps
-    return t.size >= 2 and t[0] <= log.timestamps[0] + 1.0 and t[-1] >= log.timestamps[-1] - 1.0
+    return bool(t.size >= 2 and t[0] <= log.timestamps[0] + 1.0
+                and t[-1] >= log.timestamps[-1] - 1.0)  # fmt: skip
 
 
 def scan_poses(log: CarmenLog, source: OdometrySource, mount=(0.0, 0.0)) -> np.ndarray:
@@ -164,7 +165,7 @@ def scan_poses(log: CarmenLog, source: OdometrySource, mount=(0.0, 0.0)) -> np.n
 
 
 def fit_mount(inc: np.ndarray, matched: np.ndarray, *, iterations: int = 10) -> np.ndarray:
-    """`(2,)` the mount `(a, b)` for which $M^{-1} \oplus u \oplus M$ best explains the matched
+    r"""`(2,)` the mount `(a, b)` for which $M^{-1} \oplus u \oplus M$ best explains the matched
     translations `(N, 3)` of the odometry increments `(N, 3)` (module docs): least squares
     of $t_m - t_u = (R(\theta_u) - I)(a, b)^T$, iteratively reweighted (Huber, 1.345 robust
     σ) against failed matches."""
