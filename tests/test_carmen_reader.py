@@ -1,15 +1,21 @@
 """The CARMEN reader: every laser line, one bearing grid for changing beam counts and phases,
-line-numbered errors, time order, truncated and missing files (no JAX kernel compiles here)."""
+line-numbered errors, time order, truncated and missing files; `write_carmen` round trips."""
 
 import bz2
 import gzip
 import itertools
 import math
 
+import equinox as eqx
+import jax.numpy as jnp
+import jax.random as jr
 import numpy as np
 import pytest
 
-from jaxego import data, io
+from jaxego import data, io, sim
+from jaxego.experiments import study_room
+
+from .helpers import raises_bad_input
 
 
 @pytest.fixture(scope="module")
@@ -184,3 +190,49 @@ def test_with_beam_spacing_rereads_the_bearings(tmp_path, intel_lines):
         log.with_beam_spacing(0.0)
     with pytest.raises(ValueError, match="bearing_min"):
         log.with_beam_spacing(0.01, bearing_min=np.nan)
+
+
+@pytest.mark.parametrize(
+    "message,num_beams", [("FLASER", 180), ("FLASER", 361), ("ROBOTLASER1", 361)]
+)
+def test_write_carmen_round_trips(tmp_path, message, num_beams):
+    """`write_carmen` writes what `read_carmen` reads back: the simulator's log (missing
+    readings, odometry, timestamps, the old FLASER beam convention or ROBOTLASER1's stored
+    angles and maximum range), plain and compressed."""
+    controls = jnp.asarray([(55.0, 0.0)] * 6 + [(20.0, 0.17)] * 3)
+    start = jnp.asarray([-2500.0, -1500.0, 0.0])
+    log, truth = sim.simulate_laser_log(jr.PRNGKey(0), study_room(), start, controls,
+                                        num_beams=num_beams, message=message)  # fmt: skip
+    assert truth.shape == (10, 3) and log.num_scans == 10 and log.num_beams == num_beams
+    assert 0 < (~log.valid).sum() < log.valid.size  # dropouts and no-return bearings
+    for name in ("x.clf", "x.clf.gz"):
+        io.write_carmen(tmp_path / name, log)
+        back = io.read_carmen(tmp_path / name)
+        assert back.message == message and back.skipped_lines == 0
+        np.testing.assert_array_equal(back.valid, log.valid)
+        ok = back.valid
+        np.testing.assert_allclose(back.ranges[ok], log.ranges[ok], atol=5e-5, rtol=0)
+        for field in ("timestamps", "logger_timestamps", "laser_poses", "robot_poses",
+                      "odometry_timestamps", "odometry_poses"):
+            np.testing.assert_allclose(getattr(back, field), getattr(log, field),
+                                       atol=5e-7, rtol=0)  # fmt: skip
+        assert back.bearing_min == pytest.approx(log.bearing_min, abs=1e-11)
+        assert back.bearing_step == pytest.approx(log.bearing_step, abs=1e-11)
+    # FLASER stores no angles: a log with other bearings must be written as ROBOTLASER1
+    if message == "FLASER":
+        with pytest.raises(ValueError, match="write it as ROBOTLASER1"):
+            io.write_carmen(tmp_path / "y.clf", log.with_beam_spacing(np.pi / 179))
+    with pytest.raises(ValueError, match="non-finite readings marked valid"):
+        io.write_carmen(tmp_path / "z.clf", eqx.tree_at(lambda g: g.ranges, log,
+                                                        np.full_like(log.ranges, np.nan)))  # fmt: skip
+    with pytest.raises(ValueError, match="message must be"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2)),
+                               message="LASER")  # fmt: skip
+    with raises_bad_input(r"start_pose must have shape \(3,\)"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(2), jnp.ones((2, 2)))
+    with raises_bad_input("controls must be floating point"):
+        sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2), int))
+    for name in ("dropout", "outlier_fraction"):
+        with pytest.raises(ValueError, match=f"{name} must be a probability"):
+            sim.simulate_laser_log(jr.PRNGKey(0), study_room(), jnp.zeros(3), jnp.ones((2, 2)),
+                                   **{name: 1.5})  # fmt: skip

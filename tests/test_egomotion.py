@@ -40,7 +40,7 @@ def _jitted(method, k=3, match_lags=None, symmetric=False, map_scans=None):
     # (the sensor made inside the lambda, the same argument names): the suite compiles each
     # program once for both. Keep the two alike.
     params = recommended_parameters(0.4) if method != "without_uncertainty" else (
-        jaxego.MatchParameters(n_sigma=3.0)
+        jaxego.MatchParameters.paper()
     )
     return jax.jit(
         lambda profiles, odo, cov: jaxego.run_egomotion(
@@ -216,7 +216,7 @@ def _check_trajectory_gradient(theta, sensor_of, **run_kw):
 
     def loss(theta):
         params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
-                                        n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+                                        kappa_rule="likelihood", cell_variance=True)
         kw = {n: (v(theta) if callable(v) else v) for n, v in run_kw.items()}
         sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
                                    sensor=sensor_of(theta), params=params,

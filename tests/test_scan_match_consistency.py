@@ -52,7 +52,7 @@ def test_nees_inside_its_band_after_calibrating_kappa(world):
     # lattice misses the truth most of the time and it is overconfident
     paper = summarize_trials(
         match_trials(test_keys, scene, plan_for_scene(scene, n_sigma=1.0),
-                     jaxego.MatchParameters())
+                     jaxego.MatchParameters.paper())
     )  # fmt: skip
     print(f"{world}: calibrated κ={kappa:.3g} {summary}; paper κ=1: {paper}")
     assert paper["mean_nees"] > hi

@@ -16,7 +16,9 @@ from jaxego.experiments import TUNABLE_FIELDS, matcher_nll, tune_matcher
 from .helpers import raises_bad_input
 
 SHAPE = jaxego.LatticeShape(5, 5, 5)
-START = dict(kappa=4.0, chi2_level=0.9, n_sigma=3.0, kappa_rule="likelihood", cell_variance=True)
+# the response's own covariance, one lattice pass: what κ and the level shape directly
+START = dict(kappa=4.0, chi2_level=0.9, kappa_rule="likelihood", cell_variance=True,
+             covariance="response", refinement_passes=0)
 
 
 @functools.cache

@@ -9,8 +9,8 @@ $$\mathcal L = \frac1N \sum_i \tfrac12 e_i^T \Sigma_{p,i}^{-1} e_i + \tfrac12 \l
 
 It rewards accurate matches *and* covariances that describe their errors: too confident a
 response is punished by the first term, too timid by the second. Every traced parameter of
-the matcher enters it differentiably (κ, the χ² level, the clip softness, the lattice spacing
-and extent, and the sensor's σ), so `tune_matcher` minimises it with optimistix's BFGS over
+the matcher enters it differentiably (κ, the χ² level, the clip softness, the covariance
+scale, and the sensor's σ), so `tune_matcher` minimises it with optimistix's BFGS over
 unconstrained coordinates: log for the positive parameters, logit for the χ² level.
 Flagged matches (`result != successful`) are left out of the mean.
 
@@ -42,8 +42,7 @@ TUNABLE_FIELDS = {
     "kappa": "positive",
     "chi2_level": "unit",
     "clip_softness": "positive",
-    "spacing": "positive",
-    "n_sigma": "positive",
+    "covariance_scale": "positive",
     "sigma": "positive",
 }
 

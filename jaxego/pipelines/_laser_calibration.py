@@ -10,7 +10,8 @@ never from ground truth:
   pose on the next line is seconds old), but where the `ODOM` timestamps arrive in bursts
   (stamped by the receiving process) interpolating them is wrong. Each candidate's turn
   between consecutive scans is compared with the matched turn; the candidate with the
-  smallest median disagreement wins (the line poses on a tie within 5 %).
+  smallest median disagreement wins; it replaces the line poses only when its median is 5 %
+  lower and it is closer on significantly more than half of the pairs (a sign test, 3 σ).
 - **Laser σ.** The range differences between each matched scan and the predicted view of
   its predecessor: $\hat\sigma = 1.4826\,\mathrm{MAD}/\sqrt2$ pooled over the pairs (the
   difference holds the noise of both readings). The datasheet value of a scanner is a
@@ -19,7 +20,8 @@ never from ground truth:
   wheel axis moves sideways as the robot turns on the spot. For a mount $M = (a, b)$ the
   laser's motion is $M^{-1} \oplus u \oplus M$, whose translation is
   $u_t + (R(u_\theta) - I)(a, b)^T$: $(a, b)$ by robust least squares on the matched
-  translations (`fit_mount`), and the odometry is composed with it.
+  translations (`fit_mount`), each component kept only when beyond 3 standard errors, and
+  the odometry is composed with it.
 - **Odometry noise.** `OdometryNoise`'s five coefficients by Gaussian maximum likelihood on
   the residuals of the odometry increments against the matches (`_irls`).
 
@@ -50,6 +52,10 @@ ODOM_LATENCIES = tuple(np.round(np.arange(-0.3, 0.301, 0.05), 3))
 CALIBRATION_PAIRS = 300
 #: a source must beat the line poses by this much (relative) to replace them
 SOURCE_MARGIN = 0.05
+#: ... and do so on significantly more pairs than half (sign test, standard deviations)
+SOURCE_SIGNIFICANCE = 3.0
+#: a mount component is used when beyond this many of its standard errors
+MOUNT_SIGNIFICANCE = 3.0
 
 
 class OdometryNoise(eqx.Module):
@@ -168,7 +174,9 @@ def fit_mount(inc: np.ndarray, matched: np.ndarray, *, iterations: int = 10) -> 
     r"""`(2,)` the mount `(a, b)` for which $M^{-1} \oplus u \oplus M$ best explains the matched
     translations `(N, 3)` of the odometry increments `(N, 3)` (module docs): least squares
     of $t_m - t_u = (R(\theta_u) - I)(a, b)^T$, iteratively reweighted (Huber, 1.345 robust
-    σ) against failed matches."""
+    σ) against failed matches. A component is kept only where it is significant — beyond
+    `MOUNT_SIGNIFICANCE` of its standard error — and is 0 otherwise: a log that barely turns
+    (a corridor) does not identify the lever arm."""
     c, s = np.cos(inc[:, 2]), np.sin(inc[:, 2])
     a = np.stack([np.stack([c - 1, -s], -1), np.stack([s, c - 1], -1)], 1)  # (N, 2, 2)
     r = matched[:, :2] - inc[:, :2]
@@ -180,7 +188,12 @@ def fit_mount(inc: np.ndarray, matched: np.ndarray, *, iterations: int = 10) -> 
         e = r - a @ x
         scale = 1.4826 * np.median(np.abs(e)) + 1e-12
         w = np.sqrt(np.minimum(1.0, 1.345 * scale / np.maximum(np.abs(e), 1e-12)))
-    return x
+    aw = a * w[:, None]
+    info = aw.T @ aw
+    if np.linalg.cond(info) > 1e12:
+        return np.zeros(2)
+    se = scale * np.sqrt(np.diag(np.linalg.inv(info)))
+    return np.where(np.abs(x) > MOUNT_SIGNIFICANCE * se, x, 0.0)
 
 
 def candidate_sources(log: CarmenLog) -> list[OdometrySource]:
@@ -334,15 +347,21 @@ def calibrate_log(
             return defaulted(f"only {int(ok.sum())} of {len(pairs)} calibration matches "
                              "succeeded")  # fmt: skip
         sigma = max(robust_sigma(diffs), 1e-4 * median_range)
-    best, scores = first, {}
+    scores, turns = {}, {}
     for src in sources:
         src_inc = increments(scan_poses(log, src))[pairs[ok]]
-        turn = np.abs(np.angle(np.exp(1j * (src_inc[:, 2] - motions[ok, 2]))))
-        scores[src] = float(np.median(turn))
-    line = scores.get(OdometrySource("line"), np.inf)
+        turns[src] = np.abs(np.angle(np.exp(1j * (src_inc[:, 2] - motions[ok, 2]))))
+        scores[src] = float(np.median(turns[src]))
     best = min(scores, key=scores.get)
-    if best.kind != "line" and scores[best] > (1 - SOURCE_MARGIN) * line:
-        best = OdometrySource("line")
+    line = OdometrySource("line")
+    if best.kind != "line" and line in scores:
+        # replace the line poses only on clear evidence: a lower median by the margin, and
+        # better on significantly more than half of the pairs (a sign test)
+        n = len(turns[best])
+        wins = np.sum(turns[best] < turns[line])
+        z = (wins - n / 2) / math.sqrt(n / 4)
+        if scores[best] > (1 - SOURCE_MARGIN) * scores[line] or z < SOURCE_SIGNIFICANCE:
+            best = line
     best = OdometrySource(best.kind, best.latency, scores[best])
     src_inc = increments(scan_poses(log, best))[pairs[ok]]
     mount = fit_mount(src_inc, motions[ok])
