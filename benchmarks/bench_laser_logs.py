@@ -37,9 +37,9 @@ def published(name: str):
     return None
 
 
-def run_log(path: Path) -> dict:
+def run_log(path: Path, figure: Path | None = None) -> dict:
     from jaxego import io, trajectory
-    from jaxego.pipelines import laser_odometry
+    from jaxego.pipelines import laser_odometry, trajectory_figure
 
     log = io.read_carmen(path)
     start = time.perf_counter()
@@ -55,6 +55,7 @@ def run_log(path: Path) -> dict:
                actions=health["actions"],
                consistency=health["innovation_consistency"]["ratio"])  # fmt: skip
     rel_path = next((p for p in path.parent.glob("*.relations")), None)
+    e = None
     if rel_path is not None:
         rel = io.read_relations(rel_path)
         ts = log.timestamps
@@ -66,6 +67,12 @@ def run_log(path: Path) -> dict:
                              local=float(e.local_translation.mean),
                              rotation=float(np.degrees(e.rotation.mean)),
                              local_rotation=float(np.degrees(e.local_rotation.mean)))  # fmt: skip
+        e = trajectory.relation_errors(trajectory.Trajectory.from_se2(res.poses, ts), rel)
+    if figure is not None:
+        kw = {} if e is None else dict(relation_times=np.asarray(rel.t1),
+                                       relation_errors=np.asarray(e.translation_errors))  # fmt: skip
+        trajectory_figure(figure, res, title=f"{path.name}: laser odometry, defaults", **kw)
+        row["figure"] = figure.name
     return row
 
 
@@ -111,7 +118,12 @@ def main():
     rows = []
     for path in logs:
         print(f"== {path}", flush=True)
-        rows.append(run_log(path))
+        fig = None
+        if args.markdown:
+            stem = path.name.split(".")[0]
+            fig = args.markdown.parent / f"laser-logs-{stem}.png"
+            fig.parent.mkdir(parents=True, exist_ok=True)
+        rows.append(run_log(path, fig))
         print(markdown(rows[-1:]), flush=True)
     table = markdown(rows)
     print(table)
@@ -119,7 +131,8 @@ def main():
         head = ("# Laser odometry on real logs\n\nWritten by `benchmarks/bench_laser_logs.py` "
                 "(default settings on every log; relations where the data has them).\n\n")  # fmt: skip
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(head + table)
+        figures = "".join(f"\n![{r['log']}]({r['figure']})\n" for r in rows if "figure" in r)
+        args.markdown.write_text(head + table + figures)
 
 
 if __name__ == "__main__":

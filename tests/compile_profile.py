@@ -34,7 +34,7 @@ _current_test = ["-"]
 class _CompileLog(logging.Handler):
     def __init__(self, path: Path):
         super().__init__(logging.DEBUG)
-        self._file = open(path, "a", encoding="utf-8")  # kept open for the session
+        self._file = open(path, "a", encoding="utf-8")  # kept open for the run
 
     def emit(self, record):
         msg = record.getMessage()

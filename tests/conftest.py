@@ -13,10 +13,8 @@ def _legacy_cpu_emitters() -> str:
     """`XLA_FLAGS` for XLA's legacy CPU fusion emitters where this jaxlib accepts the flag
     (probed in a subprocess: XLA aborts on an unknown flag), else ''.
 
-    The suite is compile-bound, and these emitters compile its programs ~30 % faster: the
-    whole suite took 715 s against 1051 s with XLA's default emitters in session 24 (clean
-    clone, cold cache, 2 workers; all tests pass with both). The scan-match kernel runs
-    alike (two alternating bench runs: within this machine's noise). Set `XLA_FLAGS`
+    The suite is compile-bound, and these emitters compile its programs about a quarter
+    faster (all tests pass with both); the compiled kernels run alike. Set `XLA_FLAGS`
     yourself (`XLA_FLAGS= pytest` for XLA's defaults) and the suite keeps yours."""
     import subprocess
     import sys
@@ -73,9 +71,7 @@ def raising_mode():
     traces, so JAX's in-memory caches are cleared on entry and exit: no kernel compiled in the
     suite's NaN mode is reused inside, and none compiled inside leaks out (the persistent cache
     holds neither: the raising kernels carry a host callback, which JAX does not cache). Keying
-    the caches by the mode instead (`jax.make_user_context`) and not clearing was slower in
-    session 22: four test files took 479 s against 416 s (one pair of runs); in session 21 a
-    run with these tests last (fewer clearings early) took 1139 s against 1060 s."""
+    the caches by the mode instead (`jax.make_user_context`) and not clearing is slower."""
     import equinox._errors
 
     before = equinox._errors.EQX_ON_ERROR

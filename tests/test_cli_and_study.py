@@ -178,7 +178,7 @@ def test_cli_reproduce_runs_each_reproduction_and_writes_an_index(tmp_path, monk
     monkeypatch.setattr(cli, "REPRODUCTIONS", {"first-study": ["--trials", "7"],
                                                "second-study": [],
                                                "first-again": ["--trials", "3"]})  # fmt: skip
-    # a reproduction that runs a sub-command with fixed arguments (as laser-local-map does)
+    # a reproduction that runs a sub-command with fixed arguments (as laser-window does)
     again_command = {"first-again": ("first-study", ["--trials", "9"])}
     monkeypatch.setattr(cli, "REPRODUCTION_COMMANDS", again_command)
     monkeypatch.setattr(cli, "_enable_compile_cache", lambda: None)

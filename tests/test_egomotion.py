@@ -215,8 +215,11 @@ def _check_trajectory_gradient(theta, sensor_of, **run_kw):
     run = _run(seed=3, T=5, bump=False)
 
     def loss(theta):
+        # one lattice pass and the response's covariance: the run's own derivatives, not the
+        # refinement's and split covariance's (`test_scan_match_transforms.py` checks those)
         params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
-                                        kappa_rule="likelihood", cell_variance=True)
+                                        kappa_rule="likelihood", cell_variance=True,
+                                        covariance="response", refinement_passes=0)
         kw = {n: (v(theta) if callable(v) else v) for n, v in run_kw.items()}
         sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
                                    sensor=sensor_of(theta), params=params,

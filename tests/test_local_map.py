@@ -231,7 +231,8 @@ def test_local_map_first_match_is_a_plain_scan_match():
     truth = se2_between(poses[::-1][:-1], poses[::-1][1:])
     odo = jnp.concatenate([jnp.zeros((1, 3)), truth + jnp.asarray([30.0, -20.0, 0.02])])
     cov = jnp.tile(jnp.diag(jnp.asarray([60.0, 60.0, 0.04]) ** 2), (4, 1, 1))
-    params = jaxego.MatchParameters.paper()  # no refinement: a cheap compile
+    # the likelihood response refined below the 3° cells, without the split covariance
+    params = jaxego.MatchParameters(covariance="response", refinement_passes=3)
     shape = jaxego.plan_lattice(cov[1], bearing_step=LASER_STEP, n_sigma=2.0, spacing=50.0)
     sol = jaxego.run_egomotion(profiles, odo, cov, sensor=laser_sensor(), method="local_map",
                                map_scans=3, lattice_shape=shape, params=params)  # fmt: skip
@@ -240,12 +241,14 @@ def test_local_map_first_match_is_a_plain_scan_match():
         jaxego.RangeProfile(profiles.values[0], profiles.valid[0], LASER_MIN, LASER_STEP),
         odo[1], cov[1], sensor=laser_sensor(), lattice_shape=shape, params=params,
     )  # fmt: skip
-    # the match constrains every direction better than the odometry: no fusion, no re-match
-    assert str(np.asarray(jaxego.filtering.ACTIONS)[int(sol.actions[1])]) == "matched"
-    np.testing.assert_allclose(np.asarray(sol.ego_motions[1]), np.asarray(one.mean), rtol=1e-9)
+    # no re-match; where the paper's wide response knows a direction no better than the
+    # odometry, that direction is the odometry's (`fuse_degenerate` of the plain match)
+    fused, _, n = jaxego.filtering.fuse_degenerate(one.mean, one.covariance, odo[1], cov[1])
+    action = str(np.asarray(jaxego.filtering.ACTIONS)[int(sol.actions[1])])
+    assert action == ("fused" if int(n) else "matched")
+    np.testing.assert_allclose(np.asarray(sol.ego_motions[1]), np.asarray(fused), rtol=1e-9)
     assert np.asarray(sol.match_used)[1:, 0].all()
     err = np.asarray(sol.ego_motions[1:] - truth)
-    # the prior is 36 mm and 0.02 rad off; the paper's response-weighted mean on 3° bins
-    # (no refinement) keeps part of that, but every estimate is closer to the truth
+    # the prior is 36 mm and 0.02 rad off; every estimate is far closer to the truth
     assert np.all(np.hypot(err[:, 0], err[:, 1]) < 0.8 * math.hypot(30.0, 20.0)), err
     assert np.all(np.abs(err[:, 2]) < 0.6 * 0.02), err

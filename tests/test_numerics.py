@@ -164,8 +164,8 @@ def test_horn_rotation_matches_svd_reference(num_points, spread, noise, dtype):
     # the characteristic-quartic solver + Newton polish is as accurate as an SVD / eigh,
     # including near-collinear minimal sets (close top eigenvalues) and pure noise. 4000
     # minimal sets: among them, in float32, those whose rounded quartic root fell nearer the
-    # second eigenvalue — Horn's second eigenvector, 140–170° off (before session 24; seen at
-    # 1000 sets only with XLA's legacy CPU emitters, which round differently)
+    # second eigenvalue would give Horn's second eigenvector, 140–170° off without the Ritz
+    # step (XLA's legacy CPU emitters round differently: 4000 sets find such cases)
     rng = np.random.default_rng(0)
     batch = 4000 if num_points == 3 else 1000
     src = rng.normal(size=(batch, num_points, 3)) * spread

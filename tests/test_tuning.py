@@ -17,8 +17,10 @@ from .helpers import raises_bad_input
 
 SHAPE = jaxego.LatticeShape(5, 5, 5)
 # the response's own covariance, one lattice pass: what κ and the level shape directly
+# (the match's own edge and agreement flags off: every pair enters the loss)
 START = dict(kappa=4.0, chi2_level=0.9, kappa_rule="likelihood", cell_variance=True,
-             covariance="response", refinement_passes=0)
+             covariance="response", refinement_passes=0, max_edge_mass=1.0,
+             min_inlier_fraction=0.0)
 
 
 @functools.cache

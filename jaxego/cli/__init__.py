@@ -3,7 +3,7 @@
 Each sub-command lives in its own module with `add_arguments(parser)` and `run(args)`;
 `REPRODUCTIONS` lists those that `jaxego reproduce` runs, in order, with the arguments of a
 quick reproduction run; `REPRODUCTION_COMMANDS` maps a reproduction that is a sub-command
-with fixed arguments (e.g. `laser-local-map`: `laser-odometry --method local_map`) to them.
+with fixed arguments (e.g. `laser-window`: `laser-odometry --method proposed`) to them.
 New sub-commands register themselves in `COMMANDS`. `jaxego reproduce`
 writes `INDEX.md` into its output folder: each reproduction's command, wall time and files.
 """
@@ -32,7 +32,7 @@ COMMANDS = {
     "registration-study": (_registration, "paper B's Monte Carlo registration study (Figs. 1–3)"),
     "scan-match-study": (_scan_match, "paper A's scan matcher: accuracy and NEES in two worlds"),
     "egomotion-study": (_egomotion, "paper A's corridor experiment (Fig. 11) and Table I"),
-    "laser-odometry": (_laser_odometry, "paper A on a CARMEN laser log (default: Intel lab)"),
+    "laser-odometry": (_laser_odometry, "laser odometry on a CARMEN log (default: the Intel lab log)"),
     "stereo-odometry": (_stereo_odometry, "paper B on a stereo image folder (EuRoC or rectified)"),
     "stereo-lab-study": (_stereo_lab, "paper B's lab test (Table 2) on rendered stereo sequences"),
 }
@@ -43,12 +43,12 @@ REPRODUCTIONS = {
     "egomotion-study": ["--trials", "6", "--chunk", "6", "--steps", "8",
                         "--calibration-trials", "6"],
     "laser-odometry": ["--scans", "600"],
-    "laser-local-map": ["--scans", "600"],
+    "laser-window": ["--scans", "600"],
     "stereo-lab-study": ["--steps", "10", "--frames", "8"],
 }
 #: reproductions that run a sub-command with arguments: name -> (sub-command, arguments)
 REPRODUCTION_COMMANDS = {
-    "laser-local-map": ("laser-odometry", ["--method", "local_map"]),  # beyond the paper
+    "laser-window": ("laser-odometry", ["--method", "proposed"]),  # paper A's window filter
 }
 
 

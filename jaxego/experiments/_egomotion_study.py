@@ -47,7 +47,7 @@ STUDY_ROBOT = dict(wheel_slip=0.7, lateral_slip=2.0)
 #: the window filter's match correlation ρ for the room study's settings (k = 5, 360
 #: bearings, `STUDY_LATTICE`, `method_parameters("proposed")`), from
 #: `calibrate_match_correlation(jr.split(jr.PRNGKey(100), 40), iterations=9)`
-STUDY_MATCH_CORRELATION = 0.226
+STUDY_MATCH_CORRELATION = 0.284
 #: lattice of the studies: `plan_egomotion_lattice` of a 150 mm step's odometry covariance
 #: (inflated ×2, 3σ): 5 × 3 × 17 at 1° bins
 STUDY_LATTICE = LatticeShape(5, 3, 17, n_sigma=3.0)
@@ -119,11 +119,8 @@ def room_trials(
     """Per-step ego-motion errors in robot-local coordinates over room runs.
 
     The runs are mapped one at a time (`lax.map`), not vmapped: each run is a `lax.scan` of
-    vectorised window-filter steps already. Measured in session 25 (20 runs of 12 steps,
-    2-core CPU, three runs of each, two with XLA's legacy CPU emitters): tracing 2.8–3.4 s
-    against 5.0–6.2 s under `vmap`, lowering 0.9–1.4 against 1.7–2.3 s, XLA's compile
-    8.8–11.3 against 9.7–15.6 s and the run 0.86–1.02 against 1.27–1.38 s; the same NEES
-    to the sixth digit.
+    vectorised window-filter steps already; on a CPU the map traces, compiles and runs
+    faster than `vmap`, with the same NEES.
 
     `match_correlation` (traced) is the filter's ρ (proposed method only).
     Returns a dict of arrays `(N, T-1, ...)`: `error` (estimated − true ego-motion, θ

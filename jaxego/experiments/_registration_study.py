@@ -191,11 +191,8 @@ def registration_study(
     of steps; `batch_size > 1` maps over chunks of that many vmapped trials (a vmapped
     iterative solve runs every lane until the slowest converges). The registration kernels
     work over `(n,)` arrays of point components, so a trial alone keeps the CPU's vector
-    units busy: measured in session 25 (the default study, 2-core CPU, five runs of each,
-    alternating), the plain map compiles in 30–38 s against 41–60 s for chunks of 10
-    (under `vmap` the tracing takes ~12 s instead of 4–6 s, and XLA's compile grows by
-    a quarter) and runs
-    as fast (22–29 s against 23–30 s), the tables equal to 2e-14. The cells run on
+    units busy: on a CPU the plain map compiles faster than chunks of vmapped trials and
+    runs as fast, with the same tables. The cells run on
     `workers` host threads at once (default: one per CPU core, at most 4): XLA's CPU runtime
     keeps a single call's small kernels on about one core, and the cells are independent, so
     two threads ran the study's cells ~1.5× faster on a 2-core CPU (results identical: each

@@ -112,10 +112,9 @@ def trial_diffs(
     """Simulate one pair per key and evaluate its lattice (`scan_match_diff`; no refinement
     passes): everything of `match_trials` that does not depend on κ.
 
-    The pairs are mapped one at a time (`lax.map`; each lattice is vectorised over its
-    positions already): 200 corridor pairs on a 9 × 9 × 13 lattice ran in 0.63–0.72 s
-    against 0.75–0.90 s vmapped (three alternating runs of each, session 25; compile
-    alike), the same Diff lattices."""
+    The pairs are mapped one at a time (`lax.map`): each lattice is vectorised over its
+    positions already, and on a CPU the map runs as fast as `vmap` or faster, with the same
+    Diff lattices."""
 
     def one(key):
         pair = simulate_scan_pair(key, scene)

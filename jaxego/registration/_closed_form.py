@@ -189,9 +189,8 @@ def horn_rotation(src_c: Float[Array, "n 3"], dst_c: Float[Array, "n 3"]) -> Flo
 
 #: Newton steps on SO(3) after the quartic (they restore backward-stable accuracy when the
 #: top eigenvalues of N are close — near-collinear minimal sets — where the quartic's root is
-#: ill-conditioned). Worst case over 4 × 1000 noisy 3-point sets (session 24, with the Ritz
-#: step in `horn_quaternion`): 1.2e-10° in float64, 0.02° in float32 (LAPACK's float32 SVD:
-#: 0.012°); without the Ritz step, some float32 sets came out 140–170° off.
+#: ill-conditioned); `tests/test_numerics.py` checks the result against an SVD on near-collinear
+#: and pure-noise minimal sets in float32 and float64.
 POLISH_STEPS = 2
 
 

@@ -414,8 +414,14 @@ def scan_match_diff(
     of every cell of the planned lattice, for `match_response`.
 
     Raises:
-        ValueError: as `scan_match`.
+        ValueError: as `scan_match`; and `params` with refinement passes or the split
+            covariance, whose lattices depend on κ (`match_response` of this Diff would not be
+            `scan_match`'s result).
     """
+    if params is not None and (params.refinement_passes or params.covariance == "split"):
+        raise ValueError("scan_match_diff evaluates one κ-free lattice, but the refinement "
+                         "passes depend on κ (and so does the split covariance): use "
+                         "refinement_passes=0 and covariance='response'")  # fmt: skip
     current, previous, mean, cov, params, sensor, chunk, code = prepare(
         current, previous, prior_mean, prior_cov, lattice_shape, params, sensor
     )

@@ -27,10 +27,9 @@ a heavy tail). Chains of L symmetric matches agree better with the direct symmet
 over the same scans than forward matches do — heading 0.067 → 0.054°, 0.100 → 0.086°,
 0.158 → 0.122° RMS for L = 2, 3, 6 — and their stated covariances fit the differences
 better (mean NEES 3.7 → 2.0, 5.3 → 3.1, 8.0 → 4.8). In 16 simulated 180-beam laser runs with
-the truth (`benchmarks/study_laser_window.py --symmetric`) the window filter's relation-style
+the truth the window filter's relation-style
 error falls 11.30 → 8.95 mm (k = 5, lags (1, 6)) and 8.73 → 5.53 mm (all six matches). On
-the Intel relations this did **not** make the pipeline more accurate (README, Intel section,
-session 18). It costs two matches;
+the Intel relations this did **not** make the pipeline more accurate. It costs two matches;
 the two directions run as one `vmap`ped batch.
 """
 
