@@ -205,3 +205,15 @@ def test_cli_reproduce_runs_each_reproduction_and_writes_an_index(tmp_path, monk
     with pytest.raises(SystemExit):
         cli.main(["--version"])
     assert capsys.readouterr().out.strip() == f"jaxego {jaxego.__version__}"
+
+
+def test_registration_study_refuses_bad_options_before_any_work(tmp_path, capsys):
+    for argv, message in [(["--variances", "-1"], "--variances must be finite and positive"),
+                          (["--variances", "nan"], "--variances must be finite and positive"),
+                          (["--variances", "a"], "--variances must be comma-separated"),
+                          (["--trials", "0"], "--trials must be at least 2"),
+                          (["--points", "2,10"], "--points must all be at least 3")]:  # fmt: skip
+        code = main(["registration-study", *argv, "--out", str(tmp_path / "o"), "--no-progress"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], (argv, err)
+    assert not (tmp_path / "o").exists()

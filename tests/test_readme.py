@@ -26,8 +26,8 @@ def test_quick_start_runs(index, tmp_path, monkeypatch):
     exec(compile(BLOCKS[index], f"README block {index}", "exec"), namespace)
     if "res" in namespace and hasattr(namespace["res"], "health"):  # laser odometry
         res = namespace["res"]
-        assert res.poses.shape == (200, 3) and np.all(np.isfinite(res.poses))
-        assert sum(res.health()["actions"].values()) == 199
+        assert res.poses.shape == (300, 3) and np.all(np.isfinite(res.poses))
+        assert sum(res.health()["actions"].values()) == 299
     elif "tuned" in namespace:  # tuning: the NLL falls
         tuned = namespace["tuned"]
         assert float(tuned.final_loss) < float(tuned.initial_loss)

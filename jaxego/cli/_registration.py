@@ -2,7 +2,10 @@
 
 import argparse
 import json
+import math
 from pathlib import Path
+
+from ._errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,6 +24,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _checked(args) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """The point counts and variances, or a `CommandError` naming the bad option."""
+    if args.trials < 2:
+        raise CommandError(f"--trials must be at least 2, got {args.trials}")
+    if args.workers is not None and args.workers < 1:
+        raise CommandError(f"--workers must be at least 1, got {args.workers}")
+    try:
+        points = tuple(int(x) for x in args.points.split(","))
+    except ValueError:
+        raise CommandError(f"--points must be comma-separated ints, got {args.points!r}") from None
+    if any(n < 3 for n in points):
+        raise CommandError(f"--points must all be at least 3, got {args.points!r}")
+    try:
+        variances = tuple(float(x) for x in args.variances.split(","))
+    except ValueError:
+        raise CommandError(f"--variances must be comma-separated numbers, got "
+                           f"{args.variances!r}") from None  # fmt: skip
+    if not all(math.isfinite(v) and v > 0 for v in variances):
+        raise CommandError(f"--variances must be finite and positive, got {args.variances!r}")
+    return points, variances
+
+
 def run(args: argparse.Namespace) -> dict:
     """Run the study, write figures/tables into `args.out`, return a summary dict."""
     import jax
@@ -31,11 +56,12 @@ def run(args: argparse.Namespace) -> dict:
     from ..experiments import registration_study, write_registration_tables
     from ..plot import plot_registration_study
 
+    points, variances = _checked(args)
     study = registration_study(
         jr.PRNGKey(args.seed),
         num_trials=args.trials,
-        point_counts=tuple(int(x) for x in args.points.split(",")),
-        pixel_variances=tuple(float(x) for x in args.variances.split(",")),
+        point_counts=points,
+        pixel_variances=variances,
         workers=args.workers,
         progress=not args.no_progress,
     )

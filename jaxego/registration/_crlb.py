@@ -1,5 +1,6 @@
 """Cramér–Rao lower bound for rigid registration with noisy points in both sets."""
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -34,6 +35,13 @@ def registration_crlb(
 
     Returns:
         The `(6, 6)` bound (rotation block first).
+
+    Raises:
+        ValueError: bad shapes. A runtime error (`eqx.error_if`, `EQX_ON_ERROR` decides how
+        it surfaces under `jit`/`vmap`) when the bound does not exist: fewer than 3 points in
+        the mask, non-finite points or covariances, covariances that are not positive
+        definite, a rotation that is not one, or points too close to collinear for the
+        information to be invertible.
     """
     src_points = check_points("src_points", src_points)
     n = src_points.shape[0]
@@ -49,4 +57,35 @@ def registration_crlb(
     s = propagated_lower(rotation, jnp.asarray(src_cov), jnp.asarray(dst_cov))
     valid = mask.astype(src_points.dtype)
     s = {(i, j): jnp.where(mask, v, 1.0 if i == j else 0.0) for (i, j), v in s.items()}
-    return psd_inv(normal_matrix(rotated, valid, inverse_lower(s)))
+    info = normal_matrix(rotated, valid, inverse_lower(s))
+    dtype = src_points.dtype
+    eps = jnp.finfo(dtype).eps
+    covs = jnp.concatenate([jnp.asarray(src_cov), jnp.asarray(dst_cov)])
+    both = jnp.concatenate([mask, mask])
+    eig = jnp.linalg.eigvalsh(jnp.where(both[:, None, None], 0.5 * (covs + jnp.swapaxes(covs, 1, 2)),
+                                        jnp.eye(3, dtype=dtype)))  # fmt: skip
+    rot = jnp.asarray(rotation, dtype)
+    ortho = jnp.max(jnp.abs(rot.T @ rot - jnp.eye(3, dtype=dtype))) < 1e3 * eps
+    ortho = ortho & (jnp.linalg.det(rot) > 0)
+    # the test is on the information with unit diagonal: rotation (rad) and translation
+    # (length) blocks differ in scale by the points' squared distances
+    d = jnp.sqrt(jnp.clip(jnp.diag(info), jnp.finfo(dtype).tiny))
+    ev = jnp.linalg.eigvalsh(0.5 * (info + info.T) / (d[:, None] * d[None, :]))
+    finite_in = jnp.all(jnp.where(mask[:, None], jnp.isfinite(src_points), True)) & jnp.all(
+        jnp.where(both[:, None, None], jnp.isfinite(covs), True))
+    index = jnp.select(
+        [jnp.sum(mask) < 3, ~finite_in, jnp.any(eig[:, 0] <= 0), ~ortho,
+         ~(jnp.all(jnp.isfinite(ev)) & (ev[0] > 1e3 * eps * ev[-1]))],
+        [1, 2, 3, 4, 5], 0)  # fmt: skip
+    info = eqx.branched_error_if(info, index > 0, index - 1, CRLB_ERRORS)
+    return psd_inv(info)
+
+
+#: why `registration_crlb` has no bound (the runtime error's message)
+CRLB_ERRORS = (
+    "registration_crlb: fewer than 3 points in the mask",
+    "registration_crlb: non-finite points or covariances",
+    "registration_crlb: a covariance is not positive definite",
+    "registration_crlb: rotation is not a rotation matrix",
+    "registration_crlb: the information is singular (collinear or coincident points)",
+)

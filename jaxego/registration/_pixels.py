@@ -181,7 +181,6 @@ def _check_initial(initial, dtype):
     return jax.lax.stop_gradient((rotation.astype(dtype), translation.astype(dtype)))
 
 
-@compiled
 def register_pixels(
     camera: StereoCamera,
     src_pixels: Float[Array, "n 3"],
@@ -219,12 +218,39 @@ def register_pixels(
         3D residual between the estimated points mapped by the motion and the triangulated
         destination points.
     """
+    # a Python-number variance is traced, not a static setting: a new value reuses the program
+    if isinstance(pixel_variance, (int, float)) and not isinstance(pixel_variance, bool):
+        dtype = jnp.asarray(src_pixels).dtype
+        pixel_variance = jnp.asarray(pixel_variance, dtype if jnp.issubdtype(dtype, jnp.floating)
+                                     else None)  # fmt: skip
+    return _register_pixels(camera, src_pixels, dst_pixels, pixel_variance, mask=mask,
+                            max_steps=max_steps, rtol=rtol, initial=initial, throw=throw)
+
+
+@compiled
+def _register_pixels(
+    camera: StereoCamera,
+    src_pixels: Float[Array, "n 3"],
+    dst_pixels: Float[Array, "n 3"],
+    pixel_variance: float | Float[Array, ""] | Float[Array, "3"],
+    *,
+    mask: Bool[Array, "n"] | None = None,
+    max_steps: int = 30,
+    rtol: float | None = None,
+    initial: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None,
+    throw: bool = True,
+) -> RegistrationSolution:
+    """`register_pixels` compiled (a traced variance)."""
     src_pixels = check_points("src_pixels", src_pixels)
     n = src_pixels.shape[0]
     dst_pixels = check_points("dst_pixels", dst_pixels, n)
     if src_pixels.dtype != dst_pixels.dtype:
         raise ValueError("src_pixels and dst_pixels must share a dtype")
     dtype = src_pixels.dtype
+    if jnp.asarray(camera.focal_px).dtype != dtype:
+        raise ValueError(f"the camera is {jnp.asarray(camera.focal_px).dtype} but the pixels are "
+                         f"{dtype}: build the camera in the pixels' dtype (after "
+                         "jax_enable_x64 for float64)")  # fmt: skip
     var = jnp.asarray(pixel_variance, dtype=dtype)
     if var.shape not in ((), (3,)):
         raise ValueError(f"pixel_variance must be a scalar or shape (3,), got {var.shape}")

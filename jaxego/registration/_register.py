@@ -1,5 +1,6 @@
 """`register`: rigid registration of corresponding 3D points, paper B §III–IV and beyond."""
 
+import math
 from typing import Literal
 
 import jax.numpy as jnp
@@ -107,12 +108,19 @@ def register(
 
     Raises:
         ValueError: bad shapes/dtypes, unknown objective or solver, a covariance-weighted
-            objective without covariances, the closed form with a non-Euclidean objective.
+            objective without covariances, the closed form with a non-Euclidean objective,
+            `max_steps` not a positive int, a negative or non-finite `rtol`/`atol`.
 
     References:
         Paper B (`shared/seeds/001_…`), §III (objectives) and §IV, Table 1 (solver).
     """
     obj = get_objective(objective)
+    if not (isinstance(max_steps, int) and not isinstance(max_steps, bool) and max_steps >= 1):
+        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol)
+                                    and tol >= 0):  # fmt: skip
+            raise ValueError(f"{name} must be a finite non-negative number, got {tol!r}")
     if solver not in ("auto", "closed_form", "paper", "joint", "newton"):
         raise ValueError(
             f"solver must be 'auto', 'closed_form', 'paper', 'joint' or 'newton', got {solver!r}"

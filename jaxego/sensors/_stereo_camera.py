@@ -119,10 +119,15 @@ class StereoCamera(eqx.Module):
             `(points (..., 3), covariances (..., 3, 3))`. A pixel triple with non-positive
             disparity yields the point `(0, 0, 0)` with covariance `UNKNOWN_POINT_VARIANCE·I`
             (finite, effectively ignored by weighted objectives); use `valid_disparity` to mask.
+
+        Raises:
+            A runtime error (`eqx.error_if`) for a negative or non-finite `pixel_variance`.
         """
         pixels = jnp.asarray(pixels)
         _check_last_axis(pixels, "pixels")
         var = jnp.broadcast_to(jnp.asarray(pixel_variance, dtype=pixels.dtype), (3,))
+        var = eqx.error_if(var, ~jnp.all(jnp.isfinite(var) & (var >= 0)),
+                           "triangulate: pixel_variance must be finite and non-negative")
         flat = pixels.reshape(-1, 3)
         points = jax.vmap(self._triangulate_one)(flat)
         jac = jax.vmap(jax.jacfwd(self._triangulate_one))(flat)

@@ -51,9 +51,16 @@ class ErrorStatistics(eqx.Module):
 def error_statistics(
     errors: Float[ArrayLike, " N"], mask: Bool[ArrayLike, " N"] | None = None
 ) -> ErrorStatistics:
-    """Statistics of the (masked) errors; an empty set gives zeros with `count == 0`."""
+    """Statistics of the (masked) errors; an empty set gives zeros with `count == 0`.
+
+    Raises:
+        A runtime error (`eqx.error_if`) when an error inside the mask is not finite: mask
+        out the missing ones.
+    """
     e = jnp.asarray(errors)
     m = jnp.ones(e.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    e = eqx.error_if(e, jnp.any(m & ~jnp.isfinite(e)),
+                     "error_statistics: an error inside the mask is not finite (mask it out)")
     n = jnp.sum(m, dtype=jnp.int32)
     nf = jnp.maximum(n, 1).astype(e.dtype)
     ez = jnp.where(m, e, 0.0)
