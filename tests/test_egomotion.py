@@ -208,6 +208,26 @@ def test_vmap_over_runs_equals_loop():
                                    rtol=1e-8, atol=1e-9)  # fmt: skip
 
 
+def test_a_bad_run_in_a_batch_is_flagged_not_raised():
+    """`throw=False`: a run whose odometry has a NaN step is flagged `invalid_prior` with
+    finite values; the other runs of the `vmap`ped batch are untouched."""
+    runs = [_run(seed=s, T=6, bump=False) for s in (1, 2)]
+    odo = jnp.stack([runs[0].odometry, runs[1].odometry.at[3, 0].set(jnp.nan)])
+    cov = jnp.stack([r.odometry_cov for r in runs])
+    prof = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *(r.profiles for r in runs))
+    fn = jax.jit(jax.vmap(lambda p, o, c: jaxego.run_egomotion(
+        p, o, c, sensor=jaxego.sensors.paper_a_omnistereo(), k=2, params=recommended_parameters(0.4),
+        lattice_shape=SHAPE, throw=False)))  # fmt: skip
+    sol = fn(prof, odo, cov)
+    codes = np.asarray(sol.result._value)
+    assert codes[0] == jaxego.RESULTS.successful._value
+    assert codes[1] == jaxego.RESULTS.invalid_prior._value
+    assert np.all(np.isfinite(np.asarray(sol.poses))) and np.all(np.isfinite(np.asarray(sol.covariances)))
+    one = _jitted("proposed", k=2)(runs[0].profiles, runs[0].odometry, runs[0].odometry_cov)
+    np.testing.assert_allclose(np.asarray(sol.poses[0]), np.asarray(one.poses), rtol=1e-9,
+                               atol=1e-9)  # fmt: skip
+
+
 def _check_trajectory_gradient(theta, sensor_of, **run_kw):
     """d loss / d θ = (κ, χ² level, a third parameter) of a trajectory loss through the whole
     run — matcher, local map or filter — against central differences. `sensor_of(θ)` builds

@@ -38,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._custom_types import ScalarLike
+from .._numerics import is_psd3
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 from ..scan_matching import (
@@ -96,6 +97,9 @@ class EgoMotionSolution(eqx.Module):
         actions: `(T,)` what each scan's step did with its match, an index into `ACTIONS`
             (`"matched"`, `"fused"`: odometry in the match's unconstrained directions,
             `"rematched"`: on a wider lattice, `"odometry"`: the match was skipped).
+        result: the run's `RESULTS` code: `invalid_prior` when (with `throw=False`) a step's
+            odometry or its covariance was not finite or not PSD — that step ran on a zero
+            motion with the median odometry covariance, and the run is not to be trusted.
         edge_mass, inlier_fraction, covariance_inflation: `(T,)` the diagnostics of each
             scan's (newest) match (see `MatchResult`).
     """
@@ -117,6 +121,7 @@ class EgoMotionSolution(eqx.Module):
     edge_mass: Float[Array, " T"]
     inlier_fraction: Float[Array, " T"]
     covariance_inflation: Float[Array, " T"]
+    result: RESULTS
 
 
 class ScanStep(eqx.Module):
@@ -468,6 +473,7 @@ def run_egomotion(
     chunk_size: int | None = None,
     progress: bool = False,
     checkpoint=None,
+    throw: bool = True,
 ) -> EgoMotionSolution:
     """Estimate the ego-motion of a sequence of range profiles (one `lax.scan`).
 
@@ -523,6 +529,8 @@ def run_egomotion(
         checkpoint: with `chunk_size`, an object with `load()` and `save(next_scan, carry,
             outputs)` (`pipelines.Checkpoint`): the run resumes from the last saved chunk
             and saves each finished one.
+        throw: `False` under `vmap`ped studies: a run with a non-finite or non-PSD odometry
+            step is flagged in `result` (finite values) instead of raising.
 
     Returns:
         `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
@@ -577,10 +585,23 @@ def run_egomotion(
     dtype = profiles.values.dtype
     odometry, odometry_cov = odometry.astype(dtype), odometry_cov.astype(dtype)
     none = jnp.zeros((t_scans, 1), bool)
-    _, odometry = check_motion_inputs(
-        jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
-        odometry, odometry_cov,
-    )  # fmt: skip
+    if throw:
+        _, odometry = check_motion_inputs(
+            jnp.zeros((t_scans, 1, 3), dtype), jnp.zeros((t_scans, 1, 3, 3), dtype), none,
+            odometry, odometry_cov,
+        )  # fmt: skip
+        result = RESULTS.successful
+    else:  # a flagged run with finite values: bad steps get a zero motion, a typical covariance
+        good = (jnp.all(jnp.isfinite(odometry), -1) & jnp.all(jnp.isfinite(odometry_cov), (-1, -2))
+                & is_psd3(odometry_cov))  # fmt: skip
+        good = good.at[0].set(True)
+        filler = jnp.where(good[:, None, None], odometry_cov, jnp.nan)
+        typical = jnp.nan_to_num(jnp.nanmedian(filler[1:], axis=0), nan=1.0)
+        typical = jnp.where(jnp.all(jnp.isfinite(typical)) & is_psd3(typical), typical,
+                            jnp.eye(3, dtype=dtype))  # fmt: skip
+        odometry = jnp.where(good[:, None], odometry, 0.0)
+        odometry_cov = jnp.where(good[:, None, None], odometry_cov, typical)
+        result = RESULTS.where(jnp.all(good), RESULTS.successful, RESULTS.invalid_prior)
     match_correlation = check_match_correlation(match_correlation)
     if robust_dof is not None and method != "proposed":
         raise ValueError("robust_dof is only supported for method='proposed'")
@@ -639,6 +660,7 @@ def run_egomotion(
         edge_mass=ys.edge_mass,
         inlier_fraction=ys.inlier_fraction,
         covariance_inflation=ys.covariance_inflation,
+        result=result,
     )
 
 
