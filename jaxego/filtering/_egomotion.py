@@ -38,7 +38,6 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._custom_types import ScalarLike
-from .._numerics import is_psd3
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 from ..scan_matching import (
@@ -56,6 +55,7 @@ from ._local_map_odometry import ACTIONS as ACTIONS, MATCHED, ODOMETRY, local_ma
 from ._window_filter import (
     check_match_correlation,
     check_motion_inputs,
+    flag_motion_inputs,
     check_robust,
     init_window,
     window_step,
@@ -592,16 +592,10 @@ def run_egomotion(
         )  # fmt: skip
         result = RESULTS.successful
     else:  # a flagged run with finite values: bad steps get a zero motion, a typical covariance
-        good = (jnp.all(jnp.isfinite(odometry), -1) & jnp.all(jnp.isfinite(odometry_cov), (-1, -2))
-                & is_psd3(odometry_cov))  # fmt: skip
-        good = good.at[0].set(True)
-        filler = jnp.where(good[:, None, None], odometry_cov, jnp.nan)
-        typical = jnp.nan_to_num(jnp.nanmedian(filler[1:], axis=0), nan=1.0)
-        typical = jnp.where(jnp.all(jnp.isfinite(typical)) & is_psd3(typical), typical,
-                            jnp.eye(3, dtype=dtype))  # fmt: skip
-        odometry = jnp.where(good[:, None], odometry, 0.0)
-        odometry_cov = jnp.where(good[:, None, None], odometry_cov, typical)
-        result = RESULTS.where(jnp.all(good), RESULTS.successful, RESULTS.invalid_prior)
+        *_, odometry, odometry_cov, result = flag_motion_inputs(
+            jnp.zeros((t_scans, 1, 3), dtype), jnp.broadcast_to(jnp.eye(3, dtype=dtype),
+                                                                (t_scans, 1, 3, 3)),
+            none, odometry, odometry_cov)  # fmt: skip
     match_correlation = check_match_correlation(match_correlation)
     if robust_dof is not None and method != "proposed":
         raise ValueError("robust_dof is only supported for method='proposed'")

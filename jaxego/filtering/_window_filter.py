@@ -64,6 +64,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._compiled import compiled
 from .._custom_types import ScalarLike
 from .._numerics import is_psd3, symmetrize, wrap_angle
+from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 
 #: reweighting passes of the robust update (see `window_step`)
@@ -403,7 +404,8 @@ def _parent_active(active: Bool[Array, " k"]) -> Bool[Array, " k"]:
 
 class WindowFilterSolution(eqx.Module):
     """Per-scan outputs of `window_filter` (leading axis: scan, `T`; row 0 is the first scan,
-    the identity with zero covariance)."""
+    the identity with zero covariance); `result` is the run's `RESULTS` code (`invalid_prior`
+    when `throw=False` replaced bad input)."""
 
     ego_motions: Float[Array, "T 3"]
     ego_covariances: Float[Array, "T 3 3"]
@@ -420,6 +422,7 @@ class WindowFilterSolution(eqx.Module):
     observation_nis: Float[Array, "T k1"]
     observation_weights: Float[Array, "T k1"]
     final_state: WindowState
+    result: RESULTS
 
 
 def check_motion_inputs(match_means, match_covariances, match_valid, odometry, odometry_cov):
@@ -439,6 +442,29 @@ def check_motion_inputs(match_means, match_covariances, match_valid, odometry, o
         "is not symmetric PSD"
     )  # fmt: skip
     return match_means, odometry
+
+
+def flag_motion_inputs(match_means, match_covariances, match_valid, odometry, odometry_cov):
+    """`check_motion_inputs` without raising: valid matches that are not finite or PSD are
+    marked invalid, odometry steps that are not are replaced by a zero motion with the median
+    good covariance. Returns the sanitised inputs and `RESULTS.invalid_prior` (or
+    `successful` when nothing was replaced)."""
+    finite = lambda x, axes: jnp.all(jnp.isfinite(x), axis=axes)  # noqa: E731
+    good_match = finite(match_means, -1) & finite(match_covariances, (-1, -2)) & is_psd3(
+        match_covariances)
+    bad_match = match_valid & ~good_match
+    good_odo = finite(odometry, -1) & finite(odometry_cov, (-1, -2)) & is_psd3(odometry_cov)
+    good_odo = good_odo.at[0].set(True)
+    eye = jnp.eye(3, dtype=odometry.dtype)
+    typical = jnp.nanmedian(jnp.where(good_odo[:, None, None], odometry_cov, jnp.nan)[1:], axis=0)
+    typical = jnp.where(jnp.all(jnp.isfinite(typical)) & is_psd3(typical), typical, eye)
+    match_means = jnp.where(good_match[..., None], match_means, 0.0)
+    match_covariances = jnp.where(good_match[..., None, None], match_covariances, eye)
+    odometry = jnp.where(good_odo[:, None], odometry, 0.0)
+    odometry_cov = jnp.where(good_odo[:, None, None], odometry_cov, typical)
+    clean = ~jnp.any(bad_match) & jnp.all(good_odo)
+    result = RESULTS.where(clean, RESULTS.successful, RESULTS.invalid_prior)
+    return match_means, match_covariances, match_valid & good_match, odometry, odometry_cov, result
 
 
 def check_match_correlation(rho):
@@ -501,6 +527,7 @@ def window_filter(
     robust_dof: ScalarLike | None = None,
     robust_scale: ScalarLike = 1.0,
     robust_iterations: int = ROBUST_ITERATIONS,
+    throw: bool = True,
 ) -> WindowFilterSolution:
     """Run the window filter over given matches (one `lax.scan`).
 
@@ -522,6 +549,9 @@ def window_filter(
             Gaussian update), checked.
         robust_scale: its c > 0, checked.
         robust_iterations: static reweighting passes (see `window_step`).
+        throw: `False` under `vmap`ped studies: a valid match or an odometry step that is
+            not finite or not PSD is left out (the match) or replaced by a zero motion with
+            the median covariance (the odometry), and `result` is `invalid_prior`.
 
     Returns:
         `WindowFilterSolution`.
@@ -548,9 +578,15 @@ def window_filter(
         raise ValueError(f"match_valid must be bool, got {got['match_valid'].dtype}")
     if t_steps < 1:
         raise ValueError("window_filter needs at least one scan (T ≥ 1), got T = 0")
-    match_means, odometry = check_motion_inputs(
-        match_means, match_covariances, match_valid, odometry, odometry_covariances
-    )
+    if throw:
+        match_means, odometry = check_motion_inputs(
+            match_means, match_covariances, match_valid, odometry, odometry_covariances
+        )
+        result = RESULTS.successful
+    else:
+        match_means, match_covariances, match_valid, odometry, odometry_covariances, result = (
+            flag_motion_inputs(match_means, match_covariances, match_valid, odometry,
+                               odometry_covariances))  # fmt: skip
     match_correlation = check_match_correlation(match_correlation)
     match_covariance_scales = check_match_covariance_scales(match_covariance_scales, k)
     robust_dof, robust_scale = check_robust(robust_dof, robust_scale)
@@ -596,4 +632,5 @@ def window_filter(
         observation_nis=outs.observation_nis,
         observation_weights=outs.observation_weights,
         final_state=final,
+        result=result,
     )

@@ -117,7 +117,7 @@ class StereoCamera(eqx.Module):
 
         Returns:
             `(points (..., 3), covariances (..., 3, 3))`. A pixel triple with non-positive
-            disparity yields the point `(0, 0, 0)` with covariance `UNKNOWN_POINT_VARIANCE·I`
+            disparity or a non-finite coordinate yields the point `(0, 0, 0)` with covariance `UNKNOWN_POINT_VARIANCE·I`
             (finite, effectively ignored by weighted objectives); use `valid_disparity` to mask.
 
         Raises:
@@ -132,7 +132,7 @@ class StereoCamera(eqx.Module):
         points = jax.vmap(self._triangulate_one)(flat)
         jac = jax.vmap(jax.jacfwd(self._triangulate_one))(flat)
         cov = jnp.einsum("nij,j,nkj->nik", jac, var, jac)
-        good = (flat[:, 0] - flat[:, 2]) > 0
+        good = self.valid_disparity(flat)
         eye = jnp.eye(3, dtype=pixels.dtype)
         points = jnp.where(good[:, None], points, 0.0)
         cov = jnp.where(good[:, None, None], cov, UNKNOWN_POINT_VARIANCE * eye)
@@ -140,9 +140,11 @@ class StereoCamera(eqx.Module):
         return points.reshape(lead + (3,)), cov.reshape(lead + (3, 3))
 
     def valid_disparity(self, pixels: Float[Array, "... 3"]) -> Bool[Array, "..."]:
-        """True where `u_left - u_right > 0` (the point triangulates in front of the camera)."""
+        """True where the pixels are finite and `u_left - u_right > 0` (the point triangulates
+        in front of the camera)."""
         pixels = jnp.asarray(pixels)
-        return (pixels[..., 0] - pixels[..., 2]) > 0
+        d = pixels[..., 0] - pixels[..., 2]
+        return jnp.all(jnp.isfinite(pixels), axis=-1) & jnp.isfinite(d) & (d > 0)
 
 
 def bumblebee(*, view_angle_deg: float = 45.0) -> StereoCamera:
