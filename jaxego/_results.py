@@ -51,6 +51,9 @@ class RESULTS(optx.RESULTS):
         "Fewer than `MatchParameters.min_inlier_fraction` of the common bearings agree within "
         "the χ² clip at the estimate: the profiles do not match there."
     )
+    numerical_overflow = (
+        "The estimate left the floating-point range: inputs too large for the dtype."
+    )
 
 
 #: the name of every result code, by its integer index (`result_index`)

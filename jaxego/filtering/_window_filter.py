@@ -467,6 +467,16 @@ def flag_motion_inputs(match_means, match_covariances, match_valid, odometry, od
     return match_means, match_covariances, match_valid & good_match, odometry, odometry_cov, result
 
 
+def _zeroed_where(flag, tree):
+    """`tree` with its non-finite floats zeroed where `flag` (a flagged, finite result)."""
+    def fix(a):
+        if not jnp.issubdtype(a.dtype, jnp.inexact):
+            return a
+        return jnp.where(flag, jnp.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0), a)
+
+    return jax.tree_util.tree_map(fix, tree)
+
+
 def check_match_correlation(rho):
     """ρ must lie in [0, 1): a `ValueError` for a concrete value, `eqx.error_if` when traced."""
     if isinstance(rho, jax.core.Tracer):
@@ -551,7 +561,8 @@ def window_filter(
         robust_iterations: static reweighting passes (see `window_step`).
         throw: `False` under `vmap`ped studies: a valid match or an odometry step that is
             not finite or not PSD is left out (the match) or replaced by a zero motion with
-            the median covariance (the odometry), and `result` is `invalid_prior`.
+            the median covariance (the odometry), and `result` is `invalid_prior`; an
+            estimate that overflows the dtype is zeroed and flagged `numerical_overflow`.
 
     Returns:
         `WindowFilterSolution`.
@@ -616,6 +627,14 @@ def window_filter(
     )  # fmt: skip
     first = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), probe)
     outs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+    # finite inputs far beyond the dtype's range overflow: said, not returned as NaN
+    overflow = ~(jnp.all(jnp.isfinite(outs.pose)) & jnp.all(jnp.isfinite(outs.pose_covariance)))
+    if throw:
+        outs = eqx.error_if(outs, overflow, "window_filter: the estimate left the "
+                            "floating-point range (inputs too large for the dtype)")  # fmt: skip
+    else:
+        result = RESULTS.where(overflow, RESULTS.numerical_overflow, result)
+        outs, final = _zeroed_where(overflow, outs), _zeroed_where(overflow, final)
     return WindowFilterSolution(
         ego_motions=outs.ego_motion,
         ego_covariances=outs.ego_covariance,
