@@ -233,3 +233,31 @@ def test_tum_reader_on_corrupt_files(data, tmp_path):
         assert str(e)
         return
     assert np.all(np.isfinite(np.asarray(traj.positions)))
+
+
+@jax.jit
+def _match_default(cur, prev, valid, mean, cov, sigma):
+    a = jaxego.RangeProfile(cur, valid, 0.0, STEP)
+    b = jaxego.RangeProfile(prev, valid, 0.0, STEP)
+    return jaxego.scan_match(a, b, mean, cov, sensor=jaxego.LaserSensor(sigma),
+                             lattice_shape=SHAPE, throw=False)  # fmt: skip
+
+
+def test_scan_match_is_unit_free():
+    """The default matcher on the same scans in millimetres and in metres: the same match,
+    scaled (the lattice, the gap rule and the likelihood carry no length unit)."""
+    rng = np.random.default_rng(3)
+    cur = RANGES + rng.normal(0, 10.0, M)
+    prev = np.roll(RANGES, 1) + rng.normal(0, 10.0, M)
+    valid = np.ones(M, bool)
+    mean = np.array([20.0, -10.0, STEP])
+    mm = _match_default(cur, prev, valid, mean, PRIOR, 10.0)
+    s = np.array([1e-3, 1e-3, 1.0])
+    m = _match_default(cur * 1e-3, prev * 1e-3, valid, mean * s, PRIOR * s[:, None] * s[None, :],
+                       10.0e-3)  # fmt: skip
+    assert int(mm.result._value) == int(m.result._value) == SUCCESS
+    np.testing.assert_allclose(np.asarray(m.mean), np.asarray(mm.mean) * s, rtol=1e-7,
+                               atol=1e-10)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(m.covariance),
+                               np.asarray(mm.covariance) * s[:, None] * s[None, :], rtol=1e-6,
+                               atol=1e-14)  # fmt: skip
