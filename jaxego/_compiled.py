@@ -1,16 +1,13 @@
 """`compiled`: a public entry point called eagerly runs as one compiled program.
 
 Called op by op, JAX re-traces and re-compiles every `lax.scan`/`while_loop`/`lax.map` body on
-each call (their closures are new objects each time). Measured, second and later eager calls
-before → after: `register(..., objective="ml")` 1.8 s → 1 ms, `register_pixels` 2.9 s → 2 ms,
-`scan_match` 1.3 s → 1 ms, `ransac_rigid` 0.43 s → 4 ms, `icp` 0.5 s → 2 ms, `window_filter`
-0.34 s → 3 ms, `predicted_view` 0.5 s → 1 ms (and `run_egomotion`, through its compiled chunk,
-4.7 s → 22 ms). `compiled` routes such calls through `equinox.filter_jit`: arrays are traced,
+each call (their closures are new objects each time), which costs seconds a call.
+`compiled` routes such calls through `equinox.filter_jit`: arrays are traced,
 every other argument (objective names, lattice shapes, solver settings, Python numbers) is
 static, and the compiled program is reused for the next call with the same shapes and static
 settings (~1 ms). Under the caller's own `jit`/`vmap`/`grad` the inner `jit` is inlined, so
-nothing changes there. Shape and dtype errors are raised while tracing, as before; value checks
-were already in-graph (`eqx.error_if`, result codes).
+nothing changes there. Shape and dtype errors are raised while tracing; value checks are
+in-graph (`eqx.error_if`, result codes).
 """
 
 import functools

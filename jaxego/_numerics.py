@@ -82,12 +82,10 @@ def materialize(tree, *, constant: bool = False):
     XLA's CPU backend fuses elementwise producers into their consumers: into a gather, which
     then evaluates them one gathered element at a time, unvectorised, and into every shifted
     slice that reads them, each recomputing the whole producer. `lax.optimization_barrier`
-    and a loop with an identity body are both removed before fusion (jax 0.9: the boundary
-    this function used to make silently vanished). What survives is a one-trip `fori_loop`
+    and a loop with an identity body are both removed before fusion. What survives is a one-trip `fori_loop`
     whose trip count and body depend on the data: the body adds a zero that XLA cannot fold,
-    one cheap pass over the arrays. Measured on the scan-match step (M = 360, 6 × 225 views,
-    float32, paired runs): the predicted view's fractional bins, read through three shifted
-    slices, materialised 1.18× faster; its gather indices 1.04×.
+    one cheap pass over the arrays (the predicted view's fractional bins, read through three
+    shifted slices, materialise faster this way).
 
     A loop with a data-dependent trip count cannot be reverse-differentiated, so float
     arrays are refused unless `constant=True`, which stops their gradient first (for

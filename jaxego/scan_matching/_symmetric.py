@@ -19,17 +19,9 @@ which claims no information from the second match (fused as independent, the cov
 would halve). Where one direction is flagged the other is used alone; where both are, the
 forward result (the prior, flagged) is returned.
 
-Measured on the Intel log's own scans (`benchmarks/study_laser_match_consistency.py
---symmetric` against the same script without it, 512 windows of moving scans, no ground
-truth): the forward and the inverted backward match of consecutive scans differ by 5.3 /
-1.6 mm and 0.064° RMS (stated σ_θ 0.019° each; NEES of the difference median 0.87, mean 4.0:
-a heavy tail). Chains of L symmetric matches agree better with the direct symmetric match
-over the same scans than forward matches do — heading 0.067 → 0.054°, 0.100 → 0.086°,
-0.158 → 0.122° RMS for L = 2, 3, 6 — and their stated covariances fit the differences
-better (mean NEES 3.7 → 2.0, 5.3 → 3.1, 8.0 → 4.8). In 16 simulated 180-beam laser runs with
-the truth the window filter's relation-style
-error falls 11.30 → 8.95 mm (k = 5, lags (1, 6)) and 8.73 → 5.53 mm (all six matches). On
-the Intel relations this did **not** make the pipeline more accurate. It costs two matches;
+The symmetric match's stated covariance fits the spread of chained matches better than the
+forward match's; on the Intel relations it does not make the laser pipeline more accurate.
+It costs two matches;
 the two directions run as one `vmap`ped batch.
 """
 
