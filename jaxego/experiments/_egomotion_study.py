@@ -1,4 +1,4 @@
-r"""Paper A's experiments (§IV, SPEC §A4): the corridor run with an injected odometry error
+r"""Paper A's experiments (§IV): the corridor run with an injected odometry error
 (its Fig. 11) and the complex-environment error table (its Table I), in simulation.
 
 Runs are vmapped in chunks; each finished chunk is saved to `out_dir/partial/` so an

@@ -1,4 +1,4 @@
-r"""Accuracy and consistency of the range-profile scan matcher (paper A §III, SPEC §A2).
+r"""Accuracy and consistency of the range-profile scan matcher (paper A §III).
 
 One vmapped kernel runs many simulated scan pairs of a `ScanScene` and reports the error, the
 estimated standard deviations and the NEES $e^T\Sigma_p^{-1}e$ (3 dof) of `scan_match`.

@@ -1,4 +1,4 @@
-"""Paper A's Kalman filter over a window of the last k scans (SPEC §A3)."""
+"""Paper A's Kalman filter over a window of the last k scans (paper A)."""
 
 from ._egomotion import (
     ACTIONS as ACTIONS,

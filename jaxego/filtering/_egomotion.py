@@ -1,4 +1,4 @@
-r"""`run_egomotion`: a whole run — scan matching and filtering — as one `lax.scan` (SPEC §A3–A4).
+r"""`run_egomotion`: a whole run — scan matching and filtering — as one `lax.scan` (paper A).
 
 Per scan $t$ the current range profile is matched against the previous ones kept in a
 history buffer, with priors from the filter (and odometry), then the window filter is updated.

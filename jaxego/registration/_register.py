@@ -112,7 +112,7 @@ def register(
             `max_steps` not a positive int, a negative or non-finite `rtol`/`atol`.
 
     References:
-        Paper B (`shared/seeds/001_…`), §III (objectives) and §IV, Table 1 (solver).
+        Paper B, §III (objectives) and §IV, Table 1 (solver).
     """
     obj = get_objective(objective)
     if not (isinstance(max_steps, int) and not isinstance(max_steps, bool) and max_steps >= 1):

@@ -1,4 +1,4 @@
-"""Range-profile scan matching with uncertainty (paper A §III, SPEC §A2)."""
+"""Range-profile scan matching with uncertainty (paper A §III)."""
 
 from ._baselines import (
     match_without_kalman_filter as match_without_kalman_filter,

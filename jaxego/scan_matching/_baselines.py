@@ -1,4 +1,4 @@
-r"""The comparison methods of paper A (SPEC §A2, "Baselines"), on the same kernel.
+r"""The comparison methods of paper A, on the same kernel.
 
 Both match the current profile against the last $K$ profiles at once, on one lattice placed
 around the prior pose of the current scan in the frame of the *latest* previous scan

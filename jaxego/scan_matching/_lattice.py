@@ -1,4 +1,4 @@
-r"""The candidate (x, y, θ) lattice of paper A's scan matcher (SPEC §A2.1).
+r"""The candidate (x, y, θ) lattice of paper A's scan matcher (paper A §III-B).
 
 The x-y part of the prior covariance $\Sigma$ is projected to its 2×2 marginal, whose
 principal axes at `n_sigma` standard deviations have full lengths

@@ -1,4 +1,4 @@
-r"""`scan_match`: one range-profile scan match with uncertainty (paper A §III, SPEC §A2).
+r"""`scan_match`: one range-profile scan match with uncertainty (paper A §III).
 
 Convention: `prior_mean` and the result are the pose $X_t^{(t-i)} = (x, y, \theta)$ of the
 *current* scan's frame in the *previous* scan's frame; bearings are in the robot frame,

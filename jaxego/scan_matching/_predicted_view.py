@@ -1,4 +1,4 @@
-r"""The predicted view of a previous range profile from a candidate position (SPEC §A2.2).
+r"""The predicted view of a previous range profile from a candidate position (paper A §III-C).
 
 Every valid reading $j$ of the previous profile is an obstacle point
 $o_j = r_j(\cos\phi_j, \sin\phi_j)$ in the previous scan's frame. Seen from a candidate

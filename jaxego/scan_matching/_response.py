@@ -1,4 +1,4 @@
-r"""Range-profile difference, response and its moments (SPEC §A2.3–A2.4, paper A eqs. 7–10).
+r"""Range-profile difference, response and its moments (paper A eqs. 7–10).
 
 For a θ candidate that shifts the predicted view by $m$ bins, each bearing with both readings
 present contributes the Mahalanobis difference
