@@ -1,4 +1,4 @@
-"""Paper A's Kalman filter over a window of the last k scans (paper A)."""
+"""Paper A's Kalman filter over a window of the last k scans, and whole ego-motion runs."""
 
 from ._egomotion import (
     ACTIONS as ACTIONS,

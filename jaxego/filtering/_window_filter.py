@@ -1,4 +1,4 @@
-r"""Paper A's Kalman filter over a window of the last k scans (paper A).
+r"""Paper A's Kalman filter over a window of the last k scans.
 
 State $S_t = (X_t^{(b)}, X_{t-1}^{(b)}, \dots, X_{t-k+1}^{(b)}) \in \mathbb R^{3k}$: slot $i$ is
 the pose of scan $t - i$ in the frame of the *basis* scan $b = t - k$, with covariance
