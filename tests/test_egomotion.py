@@ -262,6 +262,7 @@ def test_gradient_of_trajectory_loss_through_matcher_and_filter():
                                match_correlation=lambda theta: theta[2])  # fmt: skip
 
 
+@pytest.mark.heavy
 def test_gradient_through_the_local_map_run():
     """d loss / d (κ, χ² level, σ_D) through `method="local_map"` — the fused map's views,
     its gate and the matches — against finite differences."""

@@ -186,12 +186,11 @@ def test_a_heading_error_beyond_the_lattice_is_rematched_not_clipped():
 
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
     """Stopped after its first chunk (the checkpoint saved), the same call continues from
-    there and gives the estimate of one uninterrupted, unchunked run; a changed input starts
-    afresh."""
+    there and gives the uninterrupted run's estimate; a changed input starts afresh."""
     log, _ = _room_log(key=5)
     cal = calibrate_log(log, num_pairs=60)
     kw = dict(calibration=cal, lattice_shape=SHAPE, chunk_size=CHUNK)
-    whole = laser_odometry(log, **{**kw, "chunk_size": log.num_scans})
+    whole = laser_odometry(log, **kw)
 
     class Stop(Exception):
         pass

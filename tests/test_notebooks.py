@@ -113,6 +113,7 @@ def test_notebook_is_stored_executed_and_uses_the_current_api(path):
     assert _api_problems("\n".join(c.source for c in cells)) == []
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
 def test_notebook_executes(path):
     nb = nbformat.read(path, as_version=4)

@@ -408,6 +408,7 @@ def test_ml_beats_euclidean_and_paper_gn_rotation_error_is_unbiased_in_sign():
     assert r_err[2] < r_err[1] < r_err[0], r_err
 
 
+@pytest.mark.heavy
 def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
     """`solver="newton"` (ML): the closed-form gradient and Hessian of `_ml_newton` equal
     JAX's derivatives of the cost; the solve reaches the Gauss–Newton optimum (padded and
@@ -491,6 +492,7 @@ def test_newton_solver_reaches_the_joint_optimum_with_exact_derivatives():
         jaxego.register(*(x.astype(jnp.float32) for x in args), objective="ml", solver="newton")
 
 
+@pytest.mark.heavy
 @pytest.mark.usefixtures("raising_errors")
 def test_newton_solver_gradients_of_a_batch_raise_nothing():
     """`vmap` of `grad` through `solver="newton"` with `eqx.error_if` raising. Under `vmap`

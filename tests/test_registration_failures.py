@@ -133,6 +133,7 @@ def _nan_free_grad():
     return jax.jit(jax.grad(loss))
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("code", ["degenerate_points", "too_few_points", "nonfinite_data"])
 def test_gradients_are_nan_free_on_degenerate_input(code):
     src, dst, cov, _, mask = _case(code)

@@ -6,6 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxego
 from jaxego.geometry import se2_inverse
@@ -89,6 +90,7 @@ def _kappa_jacobian():
     return f, jax.jit(jax.jacrev(f))
 
 
+@pytest.mark.heavy
 def test_symmetric_match_derivative_in_kappa_matches_finite_differences():
     """Reverse-mode derivative of the symmetric mean and covariance in κ (through both
     directions' lattice passes and the midpoint) against central differences."""

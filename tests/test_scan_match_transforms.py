@@ -82,6 +82,7 @@ def test_jacfwd_equals_jacrev():
     assert tree_allclose(jf, jr_, rtol=1e-7, atol=1e-10)
 
 
+@pytest.mark.heavy
 def test_jit_equals_eager_and_vmap_equals_loop():
     params = jaxego.MatchParameters(min_common_bearings=8)
     pairs = [scan_pair("omni", seed=s) for s in range(3)]

@@ -84,6 +84,7 @@ def _step_errors(trajectory, truth):
     return 1e3 * np.linalg.norm(d_est[:, :3, 3] - d_gt[:, :3, 3], axis=1)
 
 
+@pytest.mark.heavy
 def test_rendered_lab_sequence_through_the_cli(lab_folder, tmp_path):
     """Rendered 10° lab stops (exact ground truth) → rectified folder → `jaxego
     stereo-odometry --objective all`: TUM files, one line per frame; every objective tracks
