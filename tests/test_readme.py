@@ -24,12 +24,10 @@ def test_quick_start_runs(index, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     namespace: dict = {}
     exec(compile(BLOCKS[index], f"README block {index}", "exec"), namespace)
-    # the laser block runs notebook 04's program (same excerpt, calibration and lattice): the
-    # notebook, executed last, reads it from the persistent cache
     if "res" in namespace and hasattr(namespace["res"], "health"):  # laser odometry
         res = namespace["res"]
-        assert res.poses.shape == (600, 3) and np.all(np.isfinite(res.poses))
-        assert sum(res.health()["actions"].values()) == 599
+        assert res.poses.shape == (300, 3) and np.all(np.isfinite(res.poses))
+        assert sum(res.health()["actions"].values()) == 299
     elif "tuned" in namespace:  # tuning: the NLL falls
         tuned = namespace["tuned"]
         assert float(tuned.final_loss) < float(tuned.initial_loss)
