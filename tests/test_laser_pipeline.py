@@ -182,7 +182,9 @@ def test_a_heading_error_beyond_the_lattice_is_rematched_not_clipped():
     d = np.angle(np.exp(1j * (res.poses[-1, 2] - truth[-1, 2] - (res.poses[0, 2] - truth[0, 2]))))
     assert abs(d) < math.radians(2.0), np.degrees(d)
     health = res.health()
-    assert health["actions"]["rematched"] >= 1 and 40 in health["first_scans"]["rematched"]
+    first = health["first_scans"]["rematched"]  # the first (up to 10) re-matched scans
+    assert health["actions"]["rematched"] == int(np.sum(actions[1:] == "rematched")) >= 1
+    assert first == sorted(first) and all(actions[i] == "rematched" for i in first)
 
 
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
