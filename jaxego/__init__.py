@@ -27,6 +27,8 @@ from .registration import (
     registration_crlb as registration_crlb,
 )
 from .scan_matching import (
+    CoarseToFine as CoarseToFine,
+    Exhaustive as Exhaustive,
     LatticeShape as LatticeShape,
     MatchParameters as MatchParameters,
     MatchResult as MatchResult,

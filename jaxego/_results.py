@@ -54,6 +54,11 @@ class RESULTS(optx.RESULTS):
     numerical_overflow = (
         "The estimate left the floating-point range: inputs too large for the dtype."
     )
+    search_unresolved = (
+        "The coarse-to-fine lattice search could not confine the response to its budget of "
+        "fine cells (`CoarseToFine.max_blocks`, `tolerance`); with `fallback='flag'` the match "
+        "carries the prior."
+    )
 
 
 #: the name of every result code, by its integer index (`result_index`)

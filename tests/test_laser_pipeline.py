@@ -261,7 +261,11 @@ def test_cli_refuses_bad_input_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
-def test_cli_run_writes_its_files_and_reports_what_each_scan_did(tmp_path, capsys):
+def test_cli_run_writes_its_files_and_reports_what_each_scan_did(tmp_path, capsys, monkeypatch):
+    # the lattice of the other runs here (one compiled pipeline); the CLI plans it otherwise
+    import jaxego.pipelines._laser_odometry as pipeline
+
+    monkeypatch.setattr(pipeline, "plan_laser_lattice", lambda *a, **k: SHAPE)
     log, truth = _room_log(key=7)
     src = tmp_path / "room.clf"
     io.write_carmen(src, log)

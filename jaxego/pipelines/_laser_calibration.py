@@ -252,6 +252,22 @@ def _calibration_parameters() -> MatchParameters:
     return MatchParameters(covariance="response", max_edge_mass=1.0, min_inlier_fraction=0.0)
 
 
+@eqx.filter_jit
+def _pair_matches(cur: RangeProfile, prev: RangeProfile, mu, cov, sensor, shape, params):
+    """`(N,)` batch of consecutive-pair matches and the range differences at each estimate.
+    Compiled once per lattice shape and bearing count: σ (`sensor`) is traced."""
+
+    def one(cur, prev, mu, c):
+        r = scan_match(cur, prev, mu, c, sensor=sensor, lattice_shape=shape, params=params,
+                       throw=False)  # fmt: skip
+        view = predicted_view(prev, r.mean[:2], r.mean[2], sensor=sensor, max_gap=params.max_gap,
+                              gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
+        both = cur.valid & view.valid
+        return r.mean, r.result == RESULTS.successful, cur.values - view.values, both
+
+    return jax.vmap(one)(cur, prev, mu, cov)
+
+
 def _match_pairs(log, pairs, poses, sigma, *, batch=64):
     """Match each `pairs[i]` scan against its predecessor with a broad prior around the
     odometry; returns `(motions (N, 3), ok (N,), range differences at the estimates)`."""
@@ -260,40 +276,30 @@ def _match_pairs(log, pairs, poses, sigma, *, batch=64):
     # broad: 20 % of the step plus ten σ, and 20 % of the turn plus 3°
     sd = np.stack([0.2 * d + 10 * sigma, 0.2 * d + 10 * sigma,
                    0.2 * np.abs(inc[:, 2]) + math.radians(3.0)], axis=1)  # fmt: skip
-    cov = jax.vmap(jnp.diag)(jnp.asarray(sd**2))
-    shape = plan_lattice(np.percentile(np.asarray(cov), 90, axis=0),
-                         bearing_step=log.bearing_step)  # fmt: skip
+    cov = np.asarray(jax.vmap(jnp.diag)(jnp.asarray(sd**2)))
+    shape = plan_lattice(np.percentile(cov, 90, axis=0), bearing_step=log.bearing_step)
     shape = dataclasses.replace(shape, n_u=min(shape.n_u, 9), n_v=min(shape.n_v, 9))
     prof = log.profiles()
-    sensor = LaserSensor(sigma)
+    dtype = prof.values.dtype
+    sensor = LaserSensor(jnp.asarray(sigma, dtype))
     params = _calibration_parameters()
     grid = (prof.bearing_min, prof.bearing_step)
-
-    @jax.jit
-    def match(cv, cok, pv, pok, mu, c):
-        cur, prev = RangeProfile(cv, cok, *grid), RangeProfile(pv, pok, *grid)
-        r = scan_match(cur, prev, mu, c, sensor=sensor, lattice_shape=shape, params=params,
-                       throw=False)  # fmt: skip
-        view = predicted_view(prev, r.mean[:2], r.mean[2], sensor=sensor, max_gap=params.max_gap,
-                              gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
-        both = cur.valid & view.valid
-        return r.mean, r.result._value == RESULTS.successful._value, cv - view.values, both
-
-    batched = jax.vmap(match)
     pad = -len(pairs) % batch
     j = np.r_[pairs, np.full(pad, pairs[-1])]
     mu = np.r_[inc, np.repeat(inc[-1:], pad, 0)]
-    c = np.concatenate([np.asarray(cov), np.repeat(np.asarray(cov)[-1:], pad, 0)])
-    dtype = prof.values.dtype
+    c = np.concatenate([cov, np.repeat(cov[-1:], pad, 0)])
     out = [[], [], []]
     for lo in range(0, len(j), batch):
         s = j[lo : lo + batch]
-        m, ok, diff, both = batched(prof.values[s], prof.valid[s], prof.values[s - 1],
-                                    prof.valid[s - 1], jnp.asarray(mu[lo : lo + batch], dtype),
-                                    jnp.asarray(c[lo : lo + batch], dtype))  # fmt: skip
+        cur = RangeProfile(prof.values[s], prof.valid[s], *grid)
+        prev = RangeProfile(prof.values[s - 1], prof.valid[s - 1], *grid)
+        m, ok, diff, both = _pair_matches(cur, prev, jnp.asarray(mu[lo : lo + batch], dtype),
+                                          jnp.asarray(c[lo : lo + batch], dtype), sensor, shape,
+                                          params)  # fmt: skip
+        ok = np.asarray(ok)
         out[0].append(np.asarray(m, np.float64))
-        out[1].append(np.asarray(ok))
-        out[2].append(np.asarray(diff)[np.asarray(both & ok[:, None])])
+        out[1].append(ok)
+        out[2].append(np.asarray(diff)[np.asarray(both) & ok[:, None]])
     n = len(pairs)
     return np.concatenate(out[0])[:n], np.concatenate(out[1])[:n], np.concatenate(out[2])
 

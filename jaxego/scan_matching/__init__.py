@@ -32,4 +32,5 @@ from ._response import (
     response_moments as response_moments,
     response_weights as response_weights,
 )
+from ._search import CoarseToFine as CoarseToFine, Exhaustive as Exhaustive
 from ._symmetric import symmetric_scan_match as symmetric_scan_match

@@ -37,11 +37,12 @@ from .._numerics import wrap_angle
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._checks import check_lattice, first_failure, prepare
-from ._evaluate import LatticeDiff, evaluate_lattice, response_energy
+from ._evaluate import LatticeDiff, evaluate_coarse_to_fine, evaluate_lattice, response_energy
 from ._lattice import Lattice, LatticeShape
 from ._parameters import TRACED_DOMAINS, MatchParameters, sanitize_parameters
 from ._predicted_view import predicted_view
 from ._response import chi2_threshold, lattice_floor, response_moments, response_weights
+from ._search import CoarseToFine
 
 #: the first lattice of each split-sample match: 5 × 5 positions and 5 orientations spread over
 #: the prior's 3σ ellipse, centred on the full match (then refined like it)
@@ -61,7 +62,8 @@ class MatchResult(eqx.Module):
             largest possible value, where a candidate is invalid).
         response: `(n_u, n_v, num_thetas)` normalised response weights (sum 1) on it.
         num_common_bearings: `(n_u, n_v, num_thetas)` bearings compared per candidate.
-        candidate_valid: `(n_u, n_v, num_thetas)` bool, enough common bearings.
+        candidate_valid: `(n_u, n_v, num_thetas)` bool, evaluated with enough common
+            bearings (the coarse-to-fine search leaves most cells out).
         num_valid_bearings: common bearings at the best candidate.
         lattice: the traced `Lattice` of the planned lattice.
         edge_mass: the response mass in the lattice's outermost cells (x-y rim, first and
@@ -71,6 +73,8 @@ class MatchResult(eqx.Module):
             for the baselines, which do not compute it).
         covariance_inflation: the split-sample factor $s \ge 1$ (1 with
             `covariance="response"`).
+        cells_evaluated: the first lattice's cell evaluations (all its cells, or the
+            coarse-to-fine search's coarse, fine and fallback ones).
         result: `RESULTS.successful`, or why the match fell back to the prior.
     """
 
@@ -86,6 +90,7 @@ class MatchResult(eqx.Module):
     edge_mass: Float[Array, ""]
     inlier_fraction: Float[Array, ""]
     covariance_inflation: Float[Array, ""]
+    cells_evaluated: Int[Array, ""]
     result: RESULTS
 
 
@@ -143,6 +148,7 @@ def finish_match(
     n_theta: int,
     moments: bool = True,
     throw: bool,
+    cells_evaluated: Int[Array, ""] | None = None,
 ) -> MatchResult:
     """Response, moments, best cell, flags and fallbacks of one lattice (the baselines and
     `match_response`; `scan_match` adds refinement and the split covariance)."""
@@ -178,6 +184,8 @@ def finish_match(
         edge_mass=jnp.where(ok, edge_mass(weights, n_theta), 0.0),
         inlier_fraction=0.0 * one,
         covariance_inflation=one,
+        cells_evaluated=jnp.asarray(diff.size if cells_evaluated is None else cells_evaluated,
+                                    jnp.int32),
         result=code,
     )
     if throw:
@@ -313,8 +321,14 @@ def scan_match(
     if params.refinement_passes:
         check_lattice(params.refinement_shape, current.num_bearings, params,
                       jnp.dtype(mean.dtype).itemsize)  # fmt: skip
-    e = evaluate_lattice(current, previous, mean, cov, code, lattice_shape, theta_scaled=False,
-                         sensor=sensor, params=params, chunk=chunk)  # fmt: skip
+    if isinstance(params.search, CoarseToFine):
+        e = evaluate_coarse_to_fine(current, previous, mean, cov, code, lattice_shape,
+                                    sensor=sensor, params=params, chunk=chunk,
+                                    search=params.search)  # fmt: skip
+        code = e.code
+    else:
+        e = evaluate_lattice(current, previous, mean, cov, code, lattice_shape,
+                             theta_scaled=False, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
     code = first_failure(
         code, RESULTS.where(jnp.any(e.valid), RESULTS.successful, RESULTS.no_valid_candidate)
     )
@@ -329,7 +343,8 @@ def scan_match(
         inflation = jnp.where(ok, inflation, 1.0)
         c = inflation * c
     base = finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice, mean,
-                        cov, code, params, n_theta=lattice_shape.n_theta, throw=False)  # fmt: skip
+                        cov, code, params, n_theta=lattice_shape.n_theta, throw=False,
+                        cells_evaluated=e.cells_evaluated)  # fmt: skip
     inliers = jnp.where(ok, inlier_fraction(current, previous, m, sensor=sensor, params=params),
                         0.0)  # fmt: skip
     rim = jnp.where(ok, edge_mass(weights, lattice_shape.n_theta), 0.0)
@@ -396,7 +411,7 @@ def _match_response(evaluated: LatticeDiff, kappa, *, throw: bool) -> MatchResul
     e = evaluated
     return finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice,
                         e.prior_mean, e.prior_cov, e.code, params, n_theta=e.n_theta,
-                        throw=throw)  # fmt: skip
+                        throw=throw, cells_evaluated=e.cells_evaluated)  # fmt: skip
 
 
 @compiled
@@ -418,6 +433,9 @@ def scan_match_diff(
             covariance, whose lattices depend on κ (`match_response` of this Diff would not be
             `scan_match`'s result).
     """
+    if params is not None and isinstance(params.search, CoarseToFine):
+        raise ValueError("scan_match_diff evaluates every cell, for any κ: use search=Exhaustive() "
+                         "(the coarse-to-fine region depends on κ)")  # fmt: skip
     if params is not None and (params.refinement_passes or params.covariance == "split"):
         raise ValueError("scan_match_diff evaluates one κ-free lattice, but the refinement "
                          "passes depend on κ (and so does the split covariance): use "

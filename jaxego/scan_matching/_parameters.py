@@ -16,6 +16,7 @@ from jaxtyping import Array, Bool, Float
 
 from ..sensors._models import _as_float
 from ._lattice import LatticeShape
+from ._search import CoarseToFine, Exhaustive
 
 #: the domain of every traced field: (description, test on an array, value that replaces an
 #: out-of-domain one inside `jit`)
@@ -75,6 +76,10 @@ class MatchParameters(eqx.Module):
             cells: each pass of a collapsed response shrinks the cells to 0.58 of the last.
         refinement_shape: `LatticeShape` of the refinement passes, `n_theta == 1`: its
             `theta_phases` orientations spread over the previous pass's θ uncertainty.
+        search: how the first lattice is searched: `Exhaustive()` (default, every cell) or
+            `CoarseToFine(...)` (the exhaustive answer to a tolerance from a fraction of the
+            cells; see `scan_matching.CoarseToFine`). Refinement and split-sample lattices
+            are small and always exhaustive.
         chunk_size: lattice positions evaluated per `lax.map` step (`None`: from the memory
             budget).
         memory_budget_bytes: bound on the kernel's working memory; lattices whose outputs
@@ -97,6 +102,7 @@ class MatchParameters(eqx.Module):
     cell_variance: bool = eqx.field(static=True, default=True)
     refinement_passes: int = eqx.field(static=True, default=6)
     refinement_shape: LatticeShape | None = eqx.field(static=True, default=DEFAULT_REFINEMENT)
+    search: Exhaustive | CoarseToFine = eqx.field(static=True, default=Exhaustive())
     chunk_size: int | None = eqx.field(static=True, default=None)
     memory_budget_bytes: int = eqx.field(static=True, default=256 * 2**20)
 
@@ -132,6 +138,9 @@ class MatchParameters(eqx.Module):
             self.refinement_shape is None or self.refinement_shape.n_theta != 1
         ):
             raise ValueError("refinement passes need a refinement_shape with n_theta == 1")
+        if not isinstance(self.search, (Exhaustive, CoarseToFine)):
+            raise ValueError(f"search must be Exhaustive() or CoarseToFine(...), got "
+                             f"{self.search!r}")  # fmt: skip
         if self.chunk_size is not None and (
             not isinstance(self.chunk_size, int) or self.chunk_size < 1
         ):

@@ -52,6 +52,34 @@ def _extend(x: Shaped[Array, " m"], h: int, circular: bool, fill) -> Shaped[Arra
     return jnp.concatenate([pad, x, pad])
 
 
+def _window_sums(
+    current_values, current_variance, current_valid, pv, pvar, pok, starts, tau, softness
+):
+    """Clipped-difference sums and common-bearing counts of a padded predicted view at the
+    static offsets `starts` (`pv[s : s + m]` against the current profile)."""
+    m = current_values.shape[0]
+
+    def clipped_sums(soft_clip: bool):
+        sums = []
+        for s in starts:
+            both = pok[s : s + m] & current_valid
+            d = (current_values - pv[s : s + m]) ** 2 / (current_variance + pvar[s : s + m])
+            d = clip_difference(d, tau, softness) if soft_clip else jnp.minimum(d, tau)
+            sums.append(jnp.sum(jnp.where(both, d, 0.0)))
+        return jnp.stack(sums)
+
+    sums = jax.lax.cond(softness > 0, lambda: clipped_sums(True), lambda: clipped_sums(False))
+    if tuple(starts) == tuple(range(pv.shape[0] - m + 1)):
+        # every offset: the counts are a correlation of two 0/1 sequences, one convolution
+        # (exact in float32 below 2^24 bearings) instead of separate reductions
+        lhs = pok.astype(jnp.float32)[None, None, :]
+        rhs = current_valid.astype(jnp.float32)[None, None, :]
+        counts = jnp.round(jax.lax.conv_general_dilated(lhs, rhs, (1,), "VALID")[0, 0])
+        return sums, counts.astype(jnp.int32)
+    counts = [jnp.sum(pok[s : s + m] & current_valid, dtype=jnp.int32) for s in starts]
+    return sums, jnp.stack(counts)
+
+
 def shifted_differences(
     current_values: Float[Array, "m"],
     current_variance: Float[Array, "m"],
@@ -64,7 +92,9 @@ def shifted_differences(
     circular: bool,
     tau: Float[Array, ""],
     softness: Float[Array, ""],
-) -> tuple[Float[Array, "n_theta"], Int[Array, "n_theta"]]:
+    first_shift: Int[Array, ""] | None = None,
+    num_shifts: int | None = None,
+) -> tuple[Float[Array, " num_shifts"], Int[Array, " num_shifts"]]:
     r"""Sum of clipped differences and count of common bearings for every θ shift.
 
     Shift $m = -h..h$ ($n_\theta = 2h + 1$) compares current bearing $i$ with predicted bin
@@ -72,31 +102,40 @@ def shifted_differences(
     padded predicted view reduced at once, so nothing of size n_θ × M is materialised and,
     under `vmap` over lattice positions, every shift is one vectorised pass over positions.
 
+    With `first_shift` $j$ (traced, in $[0, n_\theta - $ `num_shifts` $]$) and `num_shifts`
+    $c$ (static) only the shifts $m = j - h, \dots, j + c - 1 - h$ are evaluated (a block of
+    the coarse-to-fine search).
+
     Returns:
-        `(sums, counts)`, each `(n_theta,)`.
+        `(sums, counts)`, each `(n_theta,)` (or `(num_shifts,)`).
     """
     m = current_values.shape[0]
     h = (n_theta - 1) // 2
     pv = _extend(predicted_values, h, circular, 1.0)
     pvar = _extend(predicted_variance, h, circular, 1.0)
     pok = _extend(predicted_valid, h, circular, False)
+    count = n_theta
+    if first_shift is not None:
+        count = n_theta if num_shifts is None else num_shifts
+        size = m + count - 1
+        pv, pvar, pok = (jax.lax.dynamic_slice(a, (first_shift,), (size,)) for a in (pv, pvar, pok))
+    return _window_sums(current_values, current_variance, current_valid, pv, pvar, pok,
+                        range(count), tau, softness)  # fmt: skip
 
-    def clipped_sums(soft_clip: bool):
-        sums = []
-        for s in range(n_theta):
-            both = pok[s : s + m] & current_valid
-            d = (current_values - pv[s : s + m]) ** 2 / (current_variance + pvar[s : s + m])
-            d = clip_difference(d, tau, softness) if soft_clip else jnp.minimum(d, tau)
-            sums.append(jnp.sum(jnp.where(both, d, 0.0)))
-        return jnp.stack(sums)
 
-    sums = jax.lax.cond(softness > 0, lambda: clipped_sums(True), lambda: clipped_sums(False))
-    # the common-bearing counts are a correlation of two 0/1 sequences: one convolution
-    # (exact in float32 below 2^24 bearings) instead of n_θ separate reductions
-    lhs = pok.astype(jnp.float32)[None, None, :]
-    rhs = current_valid.astype(jnp.float32)[None, None, :]
-    counts = jax.lax.conv_general_dilated(lhs, rhs, (1,), "VALID")[0, 0]
-    return sums, jnp.round(counts).astype(jnp.int32)
+def strided_differences(
+    current_values, current_variance, current_valid, predicted_values, predicted_variance,
+    predicted_valid, *, n_theta: int, shifts: tuple[int, ...], circular: bool, tau, softness,
+) -> tuple[Float[Array, " num_shifts"], Int[Array, " num_shifts"]]:
+    """`shifted_differences` at the listed shift indices only (static, in `[0, n_theta)`):
+    the coarse lattice of the coarse-to-fine search."""
+    m = current_values.shape[0]
+    h = (n_theta - 1) // 2
+    pv = _extend(predicted_values, h, circular, 1.0)
+    pvar = _extend(predicted_variance, h, circular, 1.0)
+    pok = _extend(predicted_valid, h, circular, False)
+    return _window_sums(current_values, current_variance, current_valid, pv, pvar, pok, shifts,
+                        tau, softness)
 
 
 def response_weights(
