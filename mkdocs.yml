@@ -48,6 +48,7 @@ nav:
       - Rendered stereo: examples/05_rendered_stereo.ipynb
   - Reproductions: reproductions.md
   - Results on real logs: results/laser-logs.md
+  - Coarse-to-fine search: results/scan-match.md
   - Performance: performance.md
   - Data and licences: data.md
   - Test suite: test-suite.md

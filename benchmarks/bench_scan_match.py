@@ -3,14 +3,20 @@
 jaxego's `scan_match` vmapped over the 6 previous profiles (one jit call: the work of one
 window-filter step) against a plain vectorised NumPy implementation of the same kernel
 (predicted view by scatter-min, surface interpolation, θ shifts, clipped Diff, response,
-moments), measured in this run; then the throughput of a vmapped batch of steps, and the cost
-as M, the lattice cells and k double (should be ~2× each).
+moments), measured in this run; then the throughput of a vmapped batch of steps, the cost
+as M, the lattice cells and k double (should be ~2× each), and the coarse-to-fine search
+(`CoarseToFine`) against the exhaustive lattice: cells evaluated, time split, the largest
+difference of the answers, and a wide search (±1 m, ±30° at 50 mm and 1° cells).
 
 Usage: python benchmarks/bench_scan_match.py [--dtype float64|float32] [--repeats 7]
+       [--section all|step|search] [--markdown docs/results/scan-match.md]
 """
+
+import dataclasses
 
 import argparse
 import math
+from pathlib import Path
 
 import _timing
 import jax
@@ -119,6 +125,8 @@ def main():
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--section", default="all", choices=["all", "step", "search"])
+    ap.add_argument("--markdown", default=None, help="also write the search table here")
     args = ap.parse_args()
     dtype = jnp.dtype(args.dtype)
     print("environment:", _timing.environment(), "dtype", args.dtype)
@@ -145,6 +153,10 @@ def main():
         t = _timing.median_time(lambda: jax.block_until_ready(fn(*arg)), repeats=args.repeats)
         return t, c, pairs
 
+    if args.section in ("all", "search"):
+        search_section(args, dtype)
+    if args.section == "search":
+        return
     shape = jaxego.LatticeShape(15, 15, 31)
     t, c, pairs = compiled(360, shape, 6)
     print(f"\n1. one step: M=360, lattice 15×15×31 = {shape.num_cells} cells, k+1 = 6 profiles "
@@ -153,8 +165,7 @@ def main():
     cur_v = np.asarray(pairs.current.values[0], np.float64)
     cur_ok = np.asarray(pairs.current.valid[0])
     lat = jax.vmap(lambda mu, S: jaxego.scan_matching.lattice_positions(
-        mu, S, shape, bearing_step=2 * math.pi / 360, spacing=jnp.asarray(50.0),
-        n_sigma=jnp.asarray(1.0)))(pairs.prior_mean, pairs.prior_cov)  # fmt: skip
+        mu, S, shape, bearing_step=2 * math.pi / 360))(pairs.prior_mean, pairs.prior_cov)  # fmt: skip
     tau = float(jaxego.scan_matching.chi2_threshold(jnp.asarray(0.99)))
 
     def numpy_all():
@@ -184,6 +195,92 @@ def main():
     rows.append(("k ×2 (6 profiles)", compiled(180, base_shape, 6)[0]))
     for name, tt in rows:
         print(f"   {name:20s} {tt * 1e3:8.2f} ms   ratio to base {tt / t0:5.2f}")
+
+
+def search_section(args, dtype):
+    """Coarse-to-fine against exhaustive on the paper step and on a wide search."""
+    pairs, sensor = make_step(jr.PRNGKey(0), 360, None, 6)
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    pairs = jax.tree_util.tree_map(cast, pairs)
+    sensor = jax.tree_util.tree_map(cast, sensor)
+    paper = jaxego.LatticeShape(15, 15, 31)
+    # ±1 m and ±30° at the paper's cells (50 mm, one 1° bearing bin): 41 × 41 × 61
+    wide = jaxego.LatticeShape(41, 41, 61, spacing=50.0, rule="fixed")
+    lines = []
+
+    def out(text=""):
+        print(text)
+        lines.append(text)
+
+    out(f"environment: {_timing.environment()}, dtype {args.dtype}")
+    out()
+    out("| lattice | matcher | search | cells evaluated (median per match; outcomes) | time per step "
+        "(6 matches) | ratio to exhaustive | max mean difference / σ (successful matches) | "
+        "max covariance difference / (σᵢσⱼ) |")  # fmt: skip
+    out("|---|---|---|---|---|---|---|---|")
+    results = {}
+    for lat_name, shape in (("paper 15×15×31", paper), ("wide 41×41×61", wide)):
+        for m_name, base in (("first lattice only", jaxego.MatchParameters(
+                covariance="response", refinement_passes=0)), ("default", jaxego.MatchParameters())):  # fmt: skip
+            fns, res = {}, {}
+            # under vmap a batched fallback would run for every match (a select), so the
+            # vmapped step flags instead; the sequential step (lax.map) falls back
+            for s_name, search, batched in (
+                    ("exhaustive", jaxego.Exhaustive(), True),
+                    ("coarse-to-fine (vmap, flag)", jaxego.CoarseToFine(fallback="flag"), True),
+                    ("coarse-to-fine (lax.map, fallback)", jaxego.CoarseToFine(), False),
+                    ("coarse only (+1 block)", jaxego.CoarseToFine(max_blocks=1,
+                                                                   fallback="flag"), True)):  # fmt: skip
+                params = dataclasses.replace(base, search=search).astype(dtype)
+                one = lambda c, p, mu, S, params=params, shape=shape: jaxego.scan_match(  # noqa: E731
+                    c, p, mu, S, sensor=sensor, lattice_shape=shape, params=params, throw=False)
+                # six matches of six simulated pairs (each current against its previous)
+                if batched:
+                    fn = jax.jit(jax.vmap(one))
+                else:
+                    fn = jax.jit(lambda *a, one=one: jax.lax.map(lambda b: one(*b), a))
+                arg = (pairs.current, pairs.previous, pairs.prior_mean, pairs.prior_cov)
+                res[s_name] = jax.block_until_ready(fn(*arg))
+                fns[s_name] = lambda fn=fn, arg=arg: jax.block_until_ready(fn(*arg))
+            times = _timing.interleaved_medians(fns, repeats=args.repeats)
+            ref = res["exhaustive"]
+            sd = np.sqrt(np.diagonal(np.asarray(ref.covariance, np.float64), axis1=1, axis2=2))
+            for s_name in fns:
+                r = res[s_name]
+                # the answers compared where both are answers (a flagged match is the prior)
+                both = (np.asarray(r.result._value) == 0) & (np.asarray(ref.result._value) == 0)
+                dm = np.max(np.abs(np.asarray(r.mean - ref.mean, np.float64)) / sd, axis=1)
+                c0, c1 = np.asarray(ref.covariance, np.float64), np.asarray(r.covariance, np.float64)
+                dc = np.max(np.abs(c1 - c0) / np.sqrt(np.einsum("bii,bjj->bij", c0, c0)),
+                            axis=(1, 2))  # fmt: skip
+                dm = float(np.max(dm[both], initial=0.0))
+                dc = float(np.max(dc[both], initial=0.0))
+                cells = int(np.median(np.asarray(r.cells_evaluated)))
+                flagged = int(np.sum(np.asarray(r.result._value)
+                                     == jaxego.RESULTS.search_unresolved._value))
+                n_ok = int(np.sum(np.asarray(r.result._value) == 0))
+                outcome = f"({n_ok} of 6 successful" + (f", {flagged} unresolved)"
+                                                        if flagged else ")")
+                same = s_name != "coarse only (+1 block)"
+                out(f"| {lat_name} | {m_name} | {s_name} | {cells} of {shape.num_cells} {outcome} | "
+                    f"{times[s_name] * 1e3:.1f} ms | {times['exhaustive'] / times[s_name]:.2f}× | "
+                    f"{dm:.1e} | {dc:.1e} |" if same else
+                    f"| {lat_name} | {m_name} | {s_name} | {cells} of {shape.num_cells} {outcome} | "
+                    f"{times[s_name] * 1e3:.1f} ms | {times['exhaustive'] / times[s_name]:.2f}× | "
+                    "(not an answer) | |")  # fmt: skip
+            results[(lat_name, m_name)] = times
+    base_step = results[("paper 15×15×31", "default")]["exhaustive"]
+    wide_ctf = results[("wide 41×41×61", "default")]["coarse-to-fine (vmap, flag)"]
+    out()
+    out(f"wide search, coarse-to-fine, against today's default paper step (exhaustive): "
+        f"{wide_ctf / base_step:.2f}× its time (target ≤ 2×)")  # fmt: skip
+    if args.markdown:
+        Path(args.markdown).write_text(
+            "# Coarse-to-fine lattice search\n\nWritten by `python benchmarks/bench_scan_match.py "
+            "--section search --markdown docs/results/scan-match.md`: one step of 6 matches "
+            "(M = 360, omnistereo), `jit(vmap)`, medians of interleaved runs on the machine "
+            "named below; the coarse-to-fine rows are compared with the exhaustive lattice's "
+            "answer in the same run.\n\n" + "\n".join(lines) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

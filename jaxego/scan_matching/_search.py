@@ -54,7 +54,20 @@ class Exhaustive(eqx.Module):
 
 
 class CoarseToFine(eqx.Module):
-    r"""Coarse-to-fine search of the first lattice (module docs).
+    r"""Coarse-to-fine search of the first lattice: the exhaustive answer to a tolerance from
+    a fraction of the cells.
+
+    The lattice is cut into blocks of `block` cells; each block is evaluated once at its
+    centre, with the block's extent as cell variance (so the coarse response stands for the
+    whole block); the `max_blocks` blocks of lowest coarse energy are evaluated at full
+    resolution, every other cell is left out. The region is accepted when no block outside
+    it has a coarse energy within $\log(1/\varepsilon)$ of the best block's and the evaluated
+    cells next to a cell left out carry less than $\varepsilon$ of the response; otherwise
+    the whole lattice is evaluated (`fallback="exhaustive"`, a `lax.cond`) or the match is
+    flagged `search_unresolved` (`fallback="flag"`). Under `vmap` a batched `lax.cond`
+    evaluates both branches: use `fallback="flag"` there and count the flags. The choice of
+    blocks carries no gradient; within the region the response is differentiable as the
+    exhaustive lattice's.
 
     Attributes:
         block: `(b_u, b_v, b_θ)` fine cells per block along the lattice's major and minor
