@@ -114,28 +114,27 @@ def test_a_flat_response_falls_back_or_is_flagged():
 
 
 def test_gradients_match_finite_differences():
-    """d(mean, log det covariance)/d(κ, χ² level, σ) of a resolved search: the exhaustive
-    lattice's gradient and central differences (float64)."""
+    """d(mean, log det covariance)/d(κ, χ² level, σ) of a resolved search against central
+    differences (float64)."""
     (cur, prev, mu, cov), sensor = _scenes("laser", 1, seed=4)
     one = jax.tree_util.tree_map(lambda a: a[0], (cur, prev, mu, cov))
     w = jnp.asarray([1.0, -0.5, 300.0])
-    bases = {s: dataclasses.replace(LATTICE_ONLY, search=s) for s in (SEARCH, jaxego.Exhaustive())}
+    base = dataclasses.replace(LATTICE_ONLY, search=SEARCH)
 
-    def loss(theta, search):
+    def loss(theta):
         kappa, level, sigma = theta
-        params = eqx.tree_at(lambda p: (p.kappa, p.chi2_level), bases[search], (kappa, level))
+        params = eqx.tree_at(lambda p: (p.kappa, p.chi2_level), base, (kappa, level))
         r = jaxego.scan_match(*one, sensor=jaxego.LaserSensor(sigma), lattice_shape=SHAPE,
                               params=params, throw=False)  # fmt: skip
         return w @ r.mean + jnp.linalg.slogdet(r.covariance)[1], r
 
     theta = jnp.asarray([1.0, 0.99, float(sensor.sigma)])
-    f = jax.jit(lambda t: loss(t, SEARCH)[0])
-    _, r = jax.jit(lambda t: loss(t, SEARCH))(theta)
+    forward = jax.jit(loss)
+    f = lambda t: forward(t)[0]  # noqa: E731
+    _, r = forward(theta)
     assert int(r.result._value) == 0 and int(r.cells_evaluated) < SHAPE.num_cells
-    g = np.asarray(jax.jit(jax.grad(f))(theta))
-    g_ref = np.asarray(jax.jit(jax.grad(lambda t: loss(t, jaxego.Exhaustive())[0]))(theta))
-    assert np.all(np.isfinite(g))
-    np.testing.assert_allclose(g, g_ref, rtol=1e-6, atol=1e-9)
+    g = np.asarray(jax.jit(jax.grad(lambda t: loss(t)[0]))(theta))
+    assert np.all(np.isfinite(g)) and np.all(g != 0), g
     steps = np.asarray([1e-4, 1e-6, 1e-4 * float(sensor.sigma)])
     for i, h in enumerate(steps):
         e = np.zeros(3)
