@@ -73,7 +73,7 @@ def _batched(kind, search, base="lattice"):
     return jax.jit(jax.vmap(one))
 
 
-@pytest.mark.parametrize("kind", ["omni", "laser"])
+@pytest.mark.parametrize("kind", [pytest.param("omni", marks=pytest.mark.heavy), "laser"])
 def test_same_answer_as_the_exhaustive_lattice_from_fewer_cells(kind):
     (cur, prev, mu, cov), _ = _scenes(kind, 12, seed=1 if kind == "omni" else 2)
     ref = _batched(kind, jaxego.Exhaustive())(cur, prev, mu, cov)
@@ -113,6 +113,7 @@ def test_a_flat_response_falls_back_or_is_flagged():
     assert np.all(np.isfinite(np.asarray(flag.covariance)))
 
 
+@pytest.mark.heavy  # compile-heavy: `pytest -m heavy`
 def test_gradients_match_finite_differences():
     """d(mean, log det covariance)/d(κ, χ² level, σ) of a resolved search against central
     differences (float64)."""

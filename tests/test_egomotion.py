@@ -82,6 +82,7 @@ def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method)
         np.testing.assert_array_equal(np.asarray(sol.match_used).sum(1), [0] + [1] * 8)
 
 
+@pytest.mark.heavy  # compile-heavy: `pytest -m heavy`
 def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     run = _run()
     args = (run.profiles, run.odometry, run.odometry_cov)

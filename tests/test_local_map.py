@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import pytest
 
 import jaxego
 from jaxego import sim
@@ -222,6 +223,7 @@ def test_fused_reference_and_local_map_refuse_bad_input():
     assert math.isclose(LOCAL_MAP_GATE, 9.0)
 
 
+@pytest.mark.heavy  # compile-heavy: `pytest -m heavy`
 def test_local_map_first_match_is_a_plain_scan_match():
     """Scan 1's local map holds scan 0 alone, so its ego-motion is `scan_match`'s; the later
     ones match the fused map and stay close to the truth."""

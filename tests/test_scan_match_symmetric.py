@@ -39,6 +39,7 @@ def _problem():
     return cur, prev, truth, sensor, mean, cov, params, shape, sym
 
 
+@pytest.mark.heavy  # compile-heavy: `pytest -m heavy`
 def test_symmetric_match_is_the_midpoint_of_both_directions_and_inversion_symmetric():
     """The symmetric estimate is the midpoint (in the forward estimate's frame) of the forward
     match and the inverted match of the swapped scans from the inverted prior, its covariance
