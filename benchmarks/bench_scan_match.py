@@ -272,7 +272,7 @@ def search_section(args, dtype):
     base_step = results[("paper 15×15×31", "default")]["exhaustive"]
     wide_ctf = results[("wide 41×41×61", "default")]["coarse-to-fine (vmap, flag)"]
     out()
-    out(f"wide search, coarse-to-fine, against today's default paper step (exhaustive): "
+    out(f"wide search, coarse-to-fine, against the default matcher's paper step (exhaustive): "
         f"{wide_ctf / base_step:.2f}× its time (target ≤ 2×)")  # fmt: skip
     if args.markdown:
         Path(args.markdown).write_text(
