@@ -33,6 +33,14 @@ def room_world(seed: int = 3):
     return sim.cluttered_room(jr.PRNGKey(seed), clear_path=path)
 
 
+def sensor_settings(kind: str):
+    """`(sensor, simulate_range_profile keywords)` of the suite's `"omni"` or `"laser"` scans."""
+    if kind == "omni":
+        return omni_sensor(), dict(num_bearings=OMNI_M, dropout=0.05, outlier_fraction=0.03)
+    return laser_sensor(), dict(num_bearings=LASER_M, bearing_min=LASER_MIN,
+                                bearing_step=LASER_STEP, dropout=0.05)  # fmt: skip
+
+
 @functools.cache
 def scan_pair(kind: str = "omni", seed: int = 0, motion=(180.0, 40.0, 0.06)):
     """A simulated pair `(current, previous, truth, sensor)` in the cluttered room."""
@@ -41,13 +49,7 @@ def scan_pair(kind: str = "omni", seed: int = 0, motion=(180.0, 40.0, 0.06)):
     k1, k2 = jr.split(jr.PRNGKey(seed))
     start = jnp.asarray([-2000.0, -1500.0, 0.3])
     truth = jnp.asarray(motion)
-    if kind == "omni":
-        sensor = omni_sensor()
-        kw = dict(num_bearings=OMNI_M, dropout=0.05, outlier_fraction=0.03)
-    else:
-        sensor = laser_sensor()
-        kw = dict(num_bearings=LASER_M, bearing_min=LASER_MIN, bearing_step=LASER_STEP,
-                  dropout=0.05)  # fmt: skip
+    sensor, kw = sensor_settings(kind)
     prev = sim.simulate_range_profile(k1, world, start, sensor, **kw)
     cur = sim.simulate_range_profile(
         k2, world, jaxego.geometry.se2_compose(start, truth), sensor, **kw

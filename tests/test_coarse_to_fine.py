@@ -18,15 +18,7 @@ from jaxego import RESULTS, CoarseToFine, LatticeShape, MatchParameters
 from jaxego.geometry import se2_compose
 from jaxego.sim import simulate_range_profile
 
-from ._scan_problems import (
-    LASER_M,
-    LASER_MIN,
-    LASER_STEP,
-    OMNI_M,
-    laser_sensor,
-    omni_sensor,
-    room_world,
-)
+from ._scan_problems import room_world, sensor_settings
 
 SHAPE = LatticeShape(9, 9, 9, n_sigma=3.0)
 #: the first lattice alone (the refinement and split lattices are exhaustive either way)
@@ -37,13 +29,7 @@ SEARCH = CoarseToFine()
 def _scenes(kind, n, seed=0):
     """`n` random pairs (random start, random motion, a prior around it) in the room."""
     world = room_world()
-    if kind == "omni":
-        sensor = omni_sensor()
-        kw = dict(num_bearings=OMNI_M, dropout=0.05, outlier_fraction=0.03)
-    else:
-        sensor = laser_sensor()
-        kw = dict(num_bearings=LASER_M, bearing_min=LASER_MIN, bearing_step=LASER_STEP,
-                  dropout=0.05)  # fmt: skip
+    sensor, kw = sensor_settings(kind)
     rng = np.random.default_rng(seed)
     cov = jnp.diag(jnp.asarray([70.0, 50.0, 0.06]) ** 2)
     out = []
