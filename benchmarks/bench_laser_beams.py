@@ -70,7 +70,7 @@ def main():
         compiled = []
         for _ in range(2):
             t0 = time.perf_counter()
-            laser_odometry(log, noise=res.noise)
+            laser_odometry(log, calibration=res.calibration)
             compiled.append(time.perf_counter() - t0)
         per_scan = statistics.median(compiled) / log.num_scans * 1e3
         rows[beams] = per_scan

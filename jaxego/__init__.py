@@ -17,6 +17,11 @@ from . import (
 from ._results import RESULTS as RESULTS
 from .filtering import (
     EgoMotionSolution as EgoMotionSolution,
+    FilterSettings as FilterSettings,
+    LocalMap as LocalMap,
+    WindowFilter as WindowFilter,
+    WithoutKalman as WithoutKalman,
+    WithoutUncertainty as WithoutUncertainty,
     run_egomotion as run_egomotion,
     window_filter as window_filter,
 )

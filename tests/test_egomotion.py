@@ -34,19 +34,29 @@ def _run(seed=0, T=9, bump=True):
 SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 
+def _method(name, k=3, match_lags=None, symmetric=False, map_scans=None):
+    if name == "proposed":
+        return jaxego.WindowFilter(k=k, match_lags=match_lags, symmetric_matches=symmetric)
+    if name == "without_kalman":
+        return jaxego.WithoutKalman(k=k)
+    if name == "local_map":
+        return jaxego.LocalMap() if map_scans is None else jaxego.LocalMap(map_scans=map_scans)
+    return jaxego.WithoutUncertainty()
+
+
 @functools.cache
-def _jitted(method, k=3, match_lags=None, symmetric=False, map_scans=None):
+def _jitted(name, k=3, match_lags=None, symmetric=False, map_scans=None):
     # notebook 03 builds the "proposed" and "without_uncertainty" runs of `_run()` exactly so
     # (the sensor made inside the lambda, the same argument names): the suite compiles each
     # program once for both. Keep the two alike.
-    params = recommended_parameters(0.4) if method != "without_uncertainty" else (
+    params = recommended_parameters(0.4) if name != "without_uncertainty" else (
         jaxego.MatchParameters.paper()
     )
+    method = _method(name, k, match_lags, symmetric, map_scans)
     return jax.jit(
         lambda profiles, odo, cov: jaxego.run_egomotion(
-            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
-            params=params, method=method, lattice_shape=SHAPE, match_lags=match_lags,
-            symmetric_matches=symmetric, map_scans=map_scans,
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), method=method,
+            params=params, lattice_shape=SHAPE,
         )
     )  # fmt: skip
 
@@ -119,7 +129,7 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
 
 
 def test_symmetric_matches_in_the_whole_run():
-    """`symmetric_matches=True` routes every match through `symmetric_scan_match`: the first
+    """`WindowFilter(symmetric_matches=True)` routes every match through `symmetric_scan_match`: the first
     ego-motion (one match, from the odometry prior) is that match's mean, not the forward
     match's; the run still removes the injected odometry error."""
     run = _run()
@@ -146,17 +156,18 @@ def _jitted_robust(k=3, match_lags=(1, 4)):
     params = recommended_parameters(0.4)
     return jax.jit(
         lambda nu, c, profiles, odo, cov: jaxego.run_egomotion(
-            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
-            params=params, lattice_shape=SHAPE, match_lags=match_lags, robust_dof=nu,
-            robust_scale=c,
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
+            method=jaxego.WindowFilter(k=k, match_lags=match_lags, settings=jaxego.FilterSettings(
+                robust_dof=nu, robust_scale=c)),
+            params=params, lattice_shape=SHAPE,
         )
     )  # fmt: skip
 
 
 def test_robust_update_in_the_whole_run():
-    """`robust_dof` reaches the window filter: ν = ∞ is the Gaussian run (one compiled
-    program for both), a finite ν reweights the newest match (weights in (0, (ν + 3)/ν])
-    and still removes the injected odometry error; the baselines refuse it."""
+    """`FilterSettings.robust_dof` reaches the window filter: ν = ∞ is the Gaussian run (one
+    compiled program for both), a finite ν reweights the newest match (weights in
+    (0, (ν + 3)/ν]) and still removes the injected odometry error; a bad ν is refused."""
     run = _run()
     args = (run.profiles, run.odometry, run.odometry_cov)
     gauss = _jitted("proposed", match_lags=(1, 4))(*args)
@@ -174,9 +185,10 @@ def test_robust_update_in_the_whole_run():
     err = np.array(t.poses[-1] - run.true_relative[-1])
     dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
     assert np.linalg.norm(err[:2]) < 0.6 * np.linalg.norm(dead[-1, :2]), err
-    with pytest.raises(ValueError, match="robust_dof is only supported"):
-        jaxego.run_egomotion(*args, sensor=jaxego.sensors.paper_a_omnistereo(), k=3,
-                             method="without_kalman", lattice_shape=SHAPE, robust_dof=3.0)
+    with raises_bad_input("robust_dof must lie in"):
+        jaxego.run_egomotion(*args, sensor=jaxego.sensors.paper_a_omnistereo(),
+                             method=jaxego.WindowFilter(settings=jaxego.FilterSettings(
+                                 robust_dof=-1.0)), lattice_shape=SHAPE)  # fmt: skip
 
 
 def test_missing_scan_is_skipped_and_reported():
@@ -217,8 +229,8 @@ def test_a_bad_run_in_a_batch_is_flagged_not_raised():
     cov = jnp.stack([r.odometry_cov for r in runs])
     prof = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *(r.profiles for r in runs))
     fn = jax.jit(jax.vmap(lambda p, o, c: jaxego.run_egomotion(
-        p, o, c, sensor=jaxego.sensors.paper_a_omnistereo(), k=2, params=recommended_parameters(0.4),
-        lattice_shape=SHAPE, throw=False)))  # fmt: skip
+        p, o, c, sensor=jaxego.sensors.paper_a_omnistereo(), method=jaxego.WindowFilter(k=2),
+        params=recommended_parameters(0.4), lattice_shape=SHAPE, throw=False)))  # fmt: skip
     sol = fn(prof, odo, cov)
     codes = np.asarray(sol.result._value)
     assert codes[0] == jaxego.RESULTS.successful._value
@@ -229,10 +241,10 @@ def test_a_bad_run_in_a_batch_is_flagged_not_raised():
                                atol=1e-9)  # fmt: skip
 
 
-def _check_trajectory_gradient(theta, sensor_of, **run_kw):
+def _check_trajectory_gradient(theta, sensor_of, method_of):
     """d loss / d θ = (κ, χ² level, a third parameter) of a trajectory loss through the whole
     run — matcher, local map or filter — against central differences. `sensor_of(θ)` builds
-    the sensor; entries of `run_kw` that are callables are evaluated at θ."""
+    the sensor; `method_of(θ)` the estimator."""
     run = _run(seed=3, T=5, bump=False)
 
     def loss(theta):
@@ -241,10 +253,9 @@ def _check_trajectory_gradient(theta, sensor_of, **run_kw):
         params = jaxego.MatchParameters(kappa=theta[0], chi2_level=theta[1], clip_softness=0.5,
                                         kappa_rule="likelihood", cell_variance=True,
                                         covariance="response", refinement_passes=0)
-        kw = {n: (v(theta) if callable(v) else v) for n, v in run_kw.items()}
         sol = jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
-                                   sensor=sensor_of(theta), params=params,
-                                   lattice_shape=jaxego.LatticeShape(5, 5, 5), **kw)  # fmt: skip
+                                   sensor=sensor_of(theta), method=method_of(theta),
+                                   params=params, lattice_shape=jaxego.LatticeShape(5, 5, 5))  # fmt: skip
         e = sol.poses[1:] - run.true_relative[1:]
         return jnp.sum(e[:, :2] ** 2) + 1e4 * jnp.sum(e[:, 2] ** 2)  # fmt: skip
 
@@ -258,18 +269,20 @@ def _check_trajectory_gradient(theta, sensor_of, **run_kw):
 
 def test_gradient_of_trajectory_loss_through_matcher_and_filter():
     # d loss / d (κ, χ² level, the filter's match correlation ρ) against finite differences
-    _check_trajectory_gradient(jnp.asarray([0.4, 0.99, 0.2]),
-                               lambda theta: jaxego.sensors.paper_a_omnistereo(), k=2,
-                               match_correlation=lambda theta: theta[2])  # fmt: skip
+    _check_trajectory_gradient(
+        jnp.asarray([0.4, 0.99, 0.2]), lambda theta: jaxego.sensors.paper_a_omnistereo(),
+        lambda theta: jaxego.WindowFilter(k=2, settings=jaxego.FilterSettings(
+            match_correlation=theta[2])),
+    )  # fmt: skip
 
 
 @pytest.mark.heavy
 def test_gradient_through_the_local_map_run():
-    """d loss / d (κ, χ² level, σ_D) through `method="local_map"` — the fused map's views,
-    its gate and the matches — against finite differences."""
+    """d loss / d (κ, χ² level, σ_D) through `LocalMap` — the fused map's views, its gate
+    and the matches — against finite differences."""
     _check_trajectory_gradient(jnp.asarray([0.4, 0.99, 1.0]),
                                lambda theta: jaxego.OmniStereoSensor(150.0, 300.0, theta[2]),
-                               method="local_map", map_scans=3)  # fmt: skip
+                               lambda theta: jaxego.LocalMap(map_scans=3))  # fmt: skip
 
 
 @pytest.mark.usefixtures("raising_errors")
@@ -280,17 +293,25 @@ def test_bad_input():
     with raises_bad_input("strictly increasing"):
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
                              timestamps=np.array([0, 1, 2, 2, 3, 4, 5, 6, 7.0]), **kw)  # fmt: skip
-    with raises_bad_input("method must be one of"):
+    with raises_bad_input("method must be an AbstractEgoMotionMethod or one of"):
         jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, method="icp", **kw)
-    with raises_bad_input("window size k"):
-        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=0, **kw)
+    for make in (jaxego.WindowFilter, jaxego.WithoutKalman):
+        with raises_bad_input("window size k"):
+            make(k=0)
     for lags in ((1, 3), (0, 4), (4, 4), (1.0, 4), (1, 5), ()):
         with raises_bad_input("match_lags must be"):
-            jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=3,
-                                 match_lags=lags, **kw)  # fmt: skip
-    with raises_bad_input("match_lags are only supported"):
-        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov, k=3, match_lags=(1, 4),
-                             method="without_kalman", **kw)  # fmt: skip
+            jaxego.WindowFilter(k=3, match_lags=lags)
+    assert jaxego.WindowFilter(k=3, match_lags=(4, 1)).match_lags == (1, 4)  # sorted
+    with pytest.raises(TypeError):  # a baseline holds no window-filter settings
+        jaxego.WithoutKalman(k=3, match_lags=(1, 4))
+    for bad in (dict(observation_model="icp"), dict(fuse_odometry=1),
+                dict(robust_iterations=0)):  # fmt: skip
+        with raises_bad_input("observation_model|fuse_odometry|robust_iterations"):
+            jaxego.FilterSettings(**bad)
+    with raises_bad_input("match_correlation must lie in"):
+        jaxego.run_egomotion(run.profiles, run.odometry, run.odometry_cov,
+                             method=jaxego.WindowFilter(settings=jaxego.FilterSettings(
+                                 match_correlation=1.0)), **kw)  # fmt: skip
     with raises_bad_input("odometry must be"):
         jaxego.run_egomotion(run.profiles, run.odometry[:-1], run.odometry_cov, **kw)
     with pytest.raises(Exception, match="not symmetric PSD"):
@@ -308,8 +329,9 @@ def _jitted_keyframes(k=3):
     params = recommended_parameters(0.4)
     return jax.jit(
         lambda profiles, odo, cov, distance, angle: jaxego.run_egomotion(
-            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(), k=k,
-            params=params, lattice_shape=SHAPE, keyframes=(distance, angle),
+            profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
+            method=jaxego.WindowFilter(k=k, keyframes=(distance, angle)), params=params,
+            lattice_shape=SHAPE,
         )
     )  # fmt: skip
 
@@ -355,9 +377,7 @@ def test_keyframes_hold_the_window_while_the_robot_stands_still():
     assert np.all(np.isfinite(np.asarray(sol.covariances)))
     with pytest.raises(Exception, match="keyframe thresholds must be finite"):  # traced
         _jitted_keyframes()(run.profiles, run.odometry, cov, -1.0, 0.05)
-    kw = dict(sensor=jaxego.sensors.paper_a_omnistereo(), lattice_shape=SHAPE)
     with raises_bad_input("keyframe thresholds must be finite"):
-        jaxego.run_egomotion(run.profiles, run.odometry, cov, keyframes=(-1.0, 0.1), **kw)
-    with raises_bad_input("only supported for method='proposed'"):
-        jaxego.run_egomotion(run.profiles, run.odometry, cov, keyframes=(1.0, 0.1),
-                             method="without_kalman", **kw)  # fmt: skip
+        jaxego.WindowFilter(keyframes=(-1.0, 0.1))
+    with raises_bad_input("keyframes must be"):
+        jaxego.WindowFilter(keyframes=(1.0, 0.1, 2.0))

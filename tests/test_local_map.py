@@ -212,14 +212,11 @@ def test_fused_reference_and_local_map_refuse_bad_input():
     with raises_bad_input("stacked RangeProfile"):
         fused_reference(jaxego.RangeProfile(history.values[0], history.valid[0], LASER_MIN,
                                             LASER_STEP), _rel(poses)[:1], sensor=laser_sensor())  # fmt: skip
-    odo = jnp.zeros((4, 3))
-    cov = jnp.tile(jnp.eye(3), (4, 1, 1))
-    kw = dict(sensor=laser_sensor(), lattice_shape=jaxego.LatticeShape(3, 3, 3))
-    with raises_bad_input("map_scans is only supported for method='local_map'"):
-        jaxego.run_egomotion(history, odo, cov, map_scans=5, **kw)
+    with pytest.raises(TypeError):  # only the local map has a map
+        jaxego.WindowFilter(map_scans=5)
     for bad in (0, 2.5, True):
         with raises_bad_input("map_scans must be a positive int"):
-            jaxego.run_egomotion(history, odo, cov, method="local_map", map_scans=bad, **kw)
+            jaxego.LocalMap(map_scans=bad)
     assert math.isclose(LOCAL_MAP_GATE, 9.0)
 
 
@@ -236,8 +233,9 @@ def test_local_map_first_match_is_a_plain_scan_match():
     # the likelihood response refined below the 3° cells, without the split covariance
     params = jaxego.MatchParameters(covariance="response", refinement_passes=3)
     shape = jaxego.plan_lattice(cov[1], bearing_step=LASER_STEP, n_sigma=2.0, spacing=50.0)
-    sol = jaxego.run_egomotion(profiles, odo, cov, sensor=laser_sensor(), method="local_map",
-                               map_scans=3, lattice_shape=shape, params=params)  # fmt: skip
+    sol = jaxego.run_egomotion(profiles, odo, cov, sensor=laser_sensor(),
+                               method=jaxego.LocalMap(map_scans=3), lattice_shape=shape,
+                               params=params)  # fmt: skip
     one = jaxego.scan_match(
         jaxego.RangeProfile(profiles.values[1], profiles.valid[1], LASER_MIN, LASER_STEP),
         jaxego.RangeProfile(profiles.values[0], profiles.valid[0], LASER_MIN, LASER_STEP),

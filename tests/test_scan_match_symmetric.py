@@ -134,14 +134,9 @@ def eqx_replace(params, kappa):
     return eqx.tree_at(lambda p: p.kappa, params, jnp.asarray(kappa, jnp.float64))
 
 
-def test_symmetric_matches_only_for_the_proposed_method():
-    cur, prev, _, sensor, *_ = _problem()
-    profiles = jaxego.RangeProfile(jnp.stack([prev.values, cur.values]),
-                                   jnp.stack([prev.valid, cur.valid]), cur.bearing_min,
-                                   cur.bearing_step)  # fmt: skip
-    odo, odo_cov = jnp.zeros((2, 3)), jnp.broadcast_to(jnp.eye(3), (2, 3, 3))
-    with raises_bad_input("symmetric_matches"):
-        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor,
-                             method="without_uncertainty", symmetric_matches=True)  # fmt: skip
+def test_symmetric_matches_only_for_the_window_filter():
+    with pytest.raises(TypeError):  # the baselines hold no such setting
+        jaxego.WithoutUncertainty(symmetric_matches=True)
     with raises_bad_input("symmetric_matches must be a bool"):
-        jaxego.run_egomotion(profiles, odo, odo_cov, sensor=sensor, symmetric_matches=1)
+        jaxego.WindowFilter(symmetric_matches=1)
+    assert jaxego.WindowFilter(symmetric_matches=True).symmetric_matches

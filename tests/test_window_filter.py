@@ -10,6 +10,7 @@ from scipy.stats import chi2
 
 from jaxego import sim
 from jaxego.filtering import (
+    FilterSettings,
     fit_innovation_t,
     fit_match_covariance_scales,
     innovation_consistency,
@@ -57,7 +58,8 @@ def _synthetic(T=11, k=3, seed=0, drop=()):
 @functools.cache
 def _filter(k, fuse=False, model="se2"):
     return jax.jit(
-        lambda *a: window_filter(*a, k=k, fuse_odometry=fuse, observation_model=model)
+        lambda *a: window_filter(*a, k=k, settings=FilterSettings(observation_model=model,
+                                                               fuse_odometry=fuse))
     )
 
 
@@ -248,7 +250,8 @@ def _inflated(mc, mv, k, rho):
 
 @functools.cache
 def _filter_rho(k):
-    return jax.jit(lambda rho, *a: window_filter(*a, k=k, match_correlation=rho))
+    return jax.jit(lambda rho, *a: window_filter(
+        *a, k=k, settings=FilterSettings(match_correlation=rho)))
 
 
 def test_match_correlation_equals_reference_with_inflated_match_covariances():
@@ -277,14 +280,16 @@ def test_match_correlation_outside_its_range_is_refused():
     poses, mm, mc, mv, odo, oc = _synthetic(T=5, k=2)
     for rho in (-0.1, 1.0, float("nan")):
         with pytest.raises(ValueError, match=r"match_correlation must lie in \[0, 1\)"):
-            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, match_correlation=rho)
+            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
+                          settings=FilterSettings(match_correlation=rho))
         with pytest.raises(Exception, match=r"match_correlation must lie in \[0, 1\)"):
             _filter_rho(2)(jnp.asarray(rho), *map(jnp.asarray, (mm, mc, mv, odo, oc)))
 
 
 @functools.cache
 def _filter_scales(k):
-    return jax.jit(lambda s, *a: window_filter(*a, k=k, match_covariance_scales=s))
+    return jax.jit(lambda s, *a: window_filter(
+        *a, k=k, settings=FilterSettings(match_covariance_scales=s)))
 
 
 def test_match_covariance_scales_equal_reference_with_scaled_covariances():
@@ -331,7 +336,7 @@ def test_bad_match_covariance_scales_are_refused():
     for scales in ([1.0, 1.0, 0.0], [1.0, -2.0, 1.0], [1.0, float("nan"), 1.0], [1.0, 1.0]):
         with pytest.raises(Exception, match=match):
             window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
-                          match_covariance_scales=jnp.asarray(scales))  # fmt: skip
+                          settings=FilterSettings(match_covariance_scales=jnp.asarray(scales)))
 
 
 def _outlier_run(T=80, k=3, fraction=0.08, seed=3):
@@ -348,7 +353,8 @@ def _outlier_run(T=80, k=3, fraction=0.08, seed=3):
 
 @functools.cache
 def _filter_robust(k):
-    return jax.jit(lambda nu, c, *a: window_filter(*a, k=k, robust_dof=nu, robust_scale=c))
+    return jax.jit(lambda nu, c, *a: window_filter(
+        *a, k=k, settings=FilterSettings(robust_dof=nu, robust_scale=c)))
 
 
 def test_robust_update_down_weights_outlying_matches():
@@ -402,8 +408,8 @@ def test_bad_robust_parameters_are_refused():
     match = r"robust_dof must lie in \(0, inf\] and robust_scale in \(0, inf\)"
     for dof, c in [(0.0, 1.0), (-1.0, 1.0), (float("nan"), 1.0), (3.0, 0.0), (3.0, np.inf)]:
         with pytest.raises(ValueError, match=match):
-            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2, robust_dof=dof,
-                          robust_scale=c)  # fmt: skip
+            window_filter(*map(jnp.asarray, (mm, mc, mv, odo, oc)), k=2,
+                          settings=FilterSettings(robust_dof=dof, robust_scale=c))
         with pytest.raises(Exception, match=match):
             _filter_robust(2)(jnp.asarray(dof), jnp.asarray(c),
                               *map(jnp.asarray, (mm, mc, mv, odo, oc)))  # fmt: skip

@@ -42,7 +42,7 @@ def _numbers(text: str, kind, expected: str, count: int | None = None) -> tuple:
 
 
 def lags_setting(text: str) -> tuple[int, ...] | str:
-    """`--lags` text → `laser_match_lags`' spec: `"ends"` and `"all"` as they are, `"1,6"` →
+    """`--lags` text → `window_match_lags`' spec: `"ends"` and `"all"` as they are, `"1,6"` →
     `(1, 6)` (raises `argparse.ArgumentTypeError` for anything else)."""
     if text in ("ends", "all"):
         return text
@@ -74,7 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "handling), proposed (paper A's window filter), or the paper's "
                         "comparison methods")  # fmt: skip
     p.add_argument("--k", type=positive_int, default=5,
-                   help="the proposed method's window (default 5, the paper's)")  # fmt: skip
+                   help="the window of proposed and without_kalman (default 5, the paper's)")  # fmt: skip
     p.add_argument("--lags", type=str, default=None, metavar="ends|all|L1,L2,...",
                    help="the proposed method's matches: 'ends' (default: the newest and the "
                         "oldest scan), 'all' (the paper's k + 1), or lags such as 1,2,6")  # fmt: skip
@@ -107,9 +107,11 @@ def _plan(args) -> dict:
     if args.method != "local_map" and args.map_scans is not None:
         raise CommandError("--map-scans needs --method local_map")
     try:
-        lags = lags_setting(args.lags or "ends")
+        method = _method(args)
     except argparse.ArgumentTypeError as err:
         raise CommandError(f"--lags: {err}") from None
+    except ValueError as err:
+        raise CommandError(str(err)) from None
     if rel_path is not None and not Path(rel_path).is_file():
         raise CommandError(f"{rel_path}: no such relations file")
     if args.output is not None and not args.output.parent.is_dir():
@@ -119,8 +121,27 @@ def _plan(args) -> dict:
                        else Path("reproduce_out/laser_odometry"))  # fmt: skip
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out}: is a file, not a folder")
-    return dict(log=Path(log_path), relations=rel_path, out=out, lags=lags,
+    return dict(log=Path(log_path), relations=rel_path, out=out, method=method,
                 output=args.output or out / "trajectory.txt")  # fmt: skip
+
+
+def _method(args):
+    """The `run_egomotion` method the options name (`ValueError` for options that do not
+    fit it)."""
+    from ..filtering import LocalMap, WindowFilter, WithoutKalman, egomotion_method
+    from ..pipelines import window_match_lags
+
+    if args.method == "proposed":
+        lags = window_match_lags(lags_setting(args.lags or "ends"), args.k)
+        try:
+            return WindowFilter(k=args.k, match_lags=lags)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+    if args.method == "without_kalman":
+        return WithoutKalman(k=args.k)
+    if args.method == "local_map" and args.map_scans is not None:
+        return LocalMap(map_scans=args.map_scans)
+    return egomotion_method(args.method)
 
 
 def _write_atomic(path: Path, data: bytes | str) -> None:
@@ -138,14 +159,10 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from .. import io, trajectory
-    from ..pipelines import laser_match_lags, laser_odometry, trajectory_figure
+    from ..pipelines import laser_odometry, trajectory_figure
 
     log = io.read_carmen(plan["log"], on_error=args.on_error)
     relations = io.read_relations(plan["relations"]) if plan["relations"] else None
-    try:
-        lags = laser_match_lags(plan["lags"], args.k, args.method)
-    except ValueError as err:
-        raise CommandError(f"--lags: {err}") from None
     for r in log.reports:
         print(f"{plan['log']}: {r}")
     if args.scans:
@@ -164,8 +181,7 @@ def run(args: argparse.Namespace) -> dict:
         (out / name).unlink(missing_ok=True)
     plan["output"].unlink(missing_ok=True)
     try:
-        res = laser_odometry(log, method=args.method, k=args.k, match_lags=lags,
-                             map_scans=args.map_scans, chunk_size=args.chunk,
+        res = laser_odometry(log, method=plan["method"], chunk_size=args.chunk,
                              progress=not args.no_progress, checkpoint=checkpoint)  # fmt: skip
     except KeyboardInterrupt:
         if checkpoint.is_file():

@@ -19,7 +19,15 @@ from jaxtyping import PRNGKeyArray
 
 from .._custom_types import PRNGKeys
 from .._numerics import wrap_angle
-from ..filtering import plan_egomotion_lattice, run_egomotion
+from ..filtering import (
+    AbstractEgoMotionMethod,
+    FilterSettings,
+    WindowFilter,
+    WithoutKalman,
+    WithoutUncertainty,
+    plan_egomotion_lattice,
+    run_egomotion,
+)
 from ..geometry import se2_between
 from ..scan_matching import LatticeShape, MatchParameters
 from ..sensors import paper_a_omnistereo
@@ -62,6 +70,20 @@ def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
     return recommended_parameters(kappa)
 
 
+def study_method(name: str, k: int = 5, match_correlation=0.0) -> AbstractEgoMotionMethod:
+    """The studies' estimator of each of paper A's methods: `WindowFilter` with window `k`
+    and match correlation ρ for `"proposed"`, `WithoutKalman(k)` for `"without_kalman"`,
+    `WithoutUncertainty()` for `"without_uncertainty"`."""
+    if name == "proposed":
+        return WindowFilter(k=k, settings=FilterSettings(match_correlation=match_correlation))
+    if name == "without_kalman":
+        return WithoutKalman(k=k)
+    if name == "without_uncertainty":
+        return WithoutUncertainty()
+    raise ValueError(f"method must be 'proposed', 'without_kalman' or 'without_uncertainty', "
+                     f"got {name!r}")  # fmt: skip
+
+
 def corridor_experiment(
     key: PRNGKeyArray, *, num_steps: int = 14, step: float = 115.0, k: int = 5,
     bump_step: int = 5, bump=(0.0, 90.0, 0.05), num_bearings: int = 360, n_sigma: float = 4.5,
@@ -87,8 +109,8 @@ def corridor_experiment(
             spacing=50.0,
         )
         sol = run_egomotion(
-            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,
-            params=params, method=method, lattice_shape=shape,
+            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(),
+            method=study_method(method, k), params=params, lattice_shape=shape,
         )  # fmt: skip
         out[method] = np.asarray(sol.poses)
         out[method + " cov"] = np.asarray(sol.covariances)
@@ -131,9 +153,9 @@ def room_trials(
     def one(key):
         run = _room_run(key, world, num_steps, num_bearings)
         sol = run_egomotion(
-            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(), k=k,
-            params=params, method=method, lattice_shape=lattice_shape,
-            match_correlation=match_correlation,
+            run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(),
+            method=study_method(method, k, match_correlation), params=params,
+            lattice_shape=lattice_shape,
         )  # fmt: skip
         true_ego = se2_between(run.true_poses[:-1], run.true_poses[1:])
         e = sol.ego_motions[1:] - true_ego

@@ -2,12 +2,20 @@
 
 from ._egomotion import (
     ACTIONS as ACTIONS,
-    LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
-    METHODS as METHODS,
     EgoMotionSolution as EgoMotionSolution,
     plan_egomotion_lattice as plan_egomotion_lattice,
     run_egomotion as run_egomotion,
 )
+from ._methods import (
+    LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
+    AbstractEgoMotionMethod as AbstractEgoMotionMethod,
+    LocalMap as LocalMap,
+    WindowFilter as WindowFilter,
+    WithoutKalman as WithoutKalman,
+    WithoutUncertainty as WithoutUncertainty,
+    egomotion_method as egomotion_method,
+)
+from ._settings import FilterSettings as FilterSettings
 from ._local_map_odometry import (
     LocalMapStep as LocalMapStep,
     fuse_degenerate as fuse_degenerate,

@@ -1,34 +1,31 @@
 r"""`run_egomotion`: a whole run — scan matching and filtering — as one `lax.scan` (paper A).
 
 Per scan $t$ the current range profile is matched against the previous ones kept in a
-history buffer, with priors from the filter (and odometry), then the window filter is updated.
-Three methods (static `method`):
+history buffer, with priors from the estimator (and odometry), then the estimator is
+updated. Which estimator is a Module (`_methods`): `WindowFilter` (paper A's proposed
+method), its baselines `WithoutUncertainty` (ref. [7]) and `WithoutKalman` (ref. [8]), or
+`LocalMap` (beyond the paper).
 
-- `"proposed"` (paper A): $k + 1$ matches per scan against scans $t-1 \dots t-k-1$, each with
-  its prior $\ominus X_{t-1-j} \oplus (X_{t-1} \oplus u_t)$ and covariance from the filter
-  state and the odometry covariance, fused by `window_step`.
-- `"without_uncertainty"` (ref. [7]): the lattice pose minimising the summed Diff against the
-  last 5 profiles, at their poses from the method's own accumulated estimates, the lattice
-  around dead reckoning; poses are accumulated (covariance: the odometry's, propagated).
-- `"without_kalman"` (ref. [8]): the response-weighted pose and covariance of the summed Diff
-  against the last k profiles; accumulated with covariance propagation.
-- `"local_map"` (beyond the paper): one match a scan, against a local map — the last
-  `map_scans` profiles fused into one reference on scan t-1's grid at their estimated poses
+- `WindowFilter`: $k + 1$ matches per scan against scans $t-1 \dots t-k-1$, each with its
+  prior $\ominus X_{t-1-j} \oplus (X_{t-1} \oplus u_t)$ and covariance from the filter state
+  and the odometry covariance, fused by `window_step`. With keyframes, a scan enters the
+  window and the history only once its estimated motion from the last keyframe reaches a
+  threshold; with `match_lags` only some of the window's matches are computed (the others
+  are masked observations).
+- `WithoutUncertainty`: the lattice pose minimising the summed Diff against the last 5
+  profiles, at their poses from the method's own accumulated estimates, the lattice around
+  dead reckoning; poses are accumulated (covariance: the odometry's, propagated).
+- `WithoutKalman`: the response-weighted pose and covariance of the summed Diff against
+  the last k profiles; accumulated with covariance propagation.
+- `LocalMap`: one match a scan, against a local map — the last `map_scans` profiles fused
+  into one reference on scan t-1's grid at their estimated poses
   (`scan_matching.fused_reference`) — with the odometry prior; accumulated with covariance
   propagation (a sequential scan-to-map matcher).
-
-Beyond the paper, the proposed method can keep *keyframes* (`keyframes=(distance, angle)`): a
-scan enters the window and the history only once its estimated motion from the last keyframe
-reaches either threshold; the others are matched against the keyframes and get a pose.
-
-The proposed method can also compute only some of the window's matches (`match_lags`, beyond
-the paper): e.g. `k = 5` with lags `(1, 6)` keeps the paper's window, and with it the baseline
-of six scans that the match against the scan leaving the window bridges, at the cost of two
-matches a scan instead of six; the left-out positions are masked observations.
 
 Conventions: `odometry[t]` is the motion from scan t-1 to scan t in frame t-1 (row 0 unused);
 poses are relative to the first scan's frame (pose 0 is the identity, with zero covariance).
 """
+
 
 
 import equinox as eqx
@@ -52,21 +49,15 @@ from ..scan_matching import (
 )
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._local_map_odometry import ACTIONS as ACTIONS, MATCHED, ODOMETRY, local_map_step
-from ._window_filter import (
-    check_match_correlation,
-    check_motion_inputs,
-    flag_motion_inputs,
-    check_robust,
-    init_window,
-    window_step,
+from ._methods import (
+    WITHOUT_UNCERTAINTY_SCANS,
+    AbstractEgoMotionMethod,
+    LocalMap,
+    WindowFilter,
+    WithoutUncertainty,
+    egomotion_method,
 )
-
-METHODS = ("proposed", "without_uncertainty", "without_kalman", "local_map")
-#: number of previous profiles of paper A's ref. [7]
-WITHOUT_UNCERTAINTY_SCANS = 5
-#: default number of scans in the `"local_map"` method's map: chosen in simulation by the
-#: one-standard-error rule (`benchmarks/study_laser_window.py --local-map`; README)
-LOCAL_MAP_SCANS = 26
+from ._window_filter import check_motion_inputs, flag_motion_inputs, init_window, window_step
 
 
 class EgoMotionSolution(eqx.Module):
@@ -75,8 +66,9 @@ class EgoMotionSolution(eqx.Module):
     Attributes:
         ego_motions: `(T, 3)` $X_t^{(t-1)}$ as estimated at time t (row 0 zero).
         ego_covariances: `(T, 3, 3)`.
-        window_ego_motions: `(T, k, 3)` for the proposed method, entry i = the *revised*
-            $X_{t-i}^{(t-i-1)}$ at time t (zero where not in the window; zeros for baselines).
+        window_ego_motions: `(T, k, 3)` for `WindowFilter`, entry i = the *revised*
+            $X_{t-i}^{(t-i-1)}$ at time t (zero where not in the window; zeros for the other
+            methods). `k` is the method's (`AbstractEgoMotionMethod.k`).
         poses: `(T, 3)` global poses in the first scan's frame.
         covariances: `(T, 3, 3)`.
         match_results: `(T, k + 1)` RESULTS code of each match (against scan t-1-j).
@@ -84,16 +76,17 @@ class EgoMotionSolution(eqx.Module):
         initialised_from_odometry: `(T,)` the filter's new slot came from odometry (its
             initialising match failed) — or, for the baselines, the match failed.
         keyframes: `(T,)` the scan entered the window and the match history (always, unless
-            `run_egomotion(keyframes=...)` is given; scan 0 is one).
-        innovation_nis: `(T,)` the window filter's normalised innovation squared of each
-            step (proposed method; 0 for the baselines and for scans that are not keyframes).
+            the `WindowFilter` has keyframes; scan 0 is one).
+        innovation_nis: `(T,)` the estimator's normalised innovation squared of each step
+            (`WindowFilter`; `LocalMap`: the match against the odometry prior; 0 for the
+            baselines and for scans that are not keyframes).
         innovation_dof: `(T,)` its degrees of freedom; `sum(nis) / sum(dof)` ≈ 1 for
             consistent match covariances (see `window_step`).
         observation_nis: `(T, k + 1)` per fused observation (entry j < k: the match against
             scan t-1-j; entry k: the odometry), its normalised innovation squared under the
             stated covariances (0 where not fused; the input of `fit_innovation_t`).
         observation_weights: `(T, k + 1)` the robust update's weights (ones without
-            `robust_dof`).
+            `FilterSettings.robust_dof`).
         actions: `(T,)` what each scan's step did with its match, an index into `ACTIONS`
             (`"matched"`, `"fused"`: odometry in the match's unconstrained directions,
             `"rematched"`: on a wider lattice, `"odometry"`: the match was skipped).
@@ -147,24 +140,6 @@ class ScanStep(eqx.Module):
     covariance_inflation: Float[Array, ""]
 
 
-def check_match_lags(match_lags, k: int, method: str) -> tuple[int, ...] | None:
-    """`match_lags` validated and sorted (see `run_egomotion`); `None` stays `None`."""
-    if match_lags is None:
-        return None
-    if method != "proposed":
-        raise ValueError("match_lags are only supported for method='proposed'")
-    lags = tuple(match_lags)
-    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in lags):
-        raise ValueError(f"match_lags must be ints, got {match_lags!r}")
-    lags = tuple(sorted(int(v) for v in lags))
-    if not lags or len(set(lags)) != len(lags) or lags[0] < 1 or lags[-1] != k + 1:
-        raise ValueError(
-            f"match_lags must be distinct lags in 1..k+1 = 1..{k + 1} including {k + 1} (the "
-            f"match that initialises the new slot), got {match_lags!r}"
-        )
-    return lags
-
-
 def _compose_cov(a, ca, b, cb):
     j1 = jax.jacfwd(se2_compose, argnums=0)(a, b)
     j2 = jax.jacfwd(se2_compose, argnums=1)(a, b)
@@ -172,38 +147,39 @@ def _compose_cov(a, ca, b, cb):
     return se2_compose(a, b), 0.5 * (c + c.T)
 
 
-def initial_carry(first_values, first_valid, *, k: int, method: str, keyframes=None,
-                  map_scans: int = LOCAL_MAP_SCANS):
+def initial_carry(first_values, first_valid, method: AbstractEgoMotionMethod):
     """The scan carry before scan 1: an empty window (or zero poses) and a history holding
-    scan 0 (private tuple; see `egomotion_steps`); with `keyframes`, also the odometry since
+    scan 0 (private tuple; see `egomotion_steps`); with keyframes, also the odometry since
     the last keyframe (zero), the previous scan's global pose (the identity) and whether it
     was a keyframe (scan 0 is).
     """
     dtype = first_values.dtype
-    depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS, map_scans if method == "local_map" else 1)
+    k = method.k
+    map_scans = method.map_scans if isinstance(method, LocalMap) else 1
+    depth = max(k + 1, WITHOUT_UNCERTAINTY_SCANS, map_scans)
     m = first_values.shape[0]
     hist = (jnp.ones((depth, m), dtype).at[0].set(first_values),
             jnp.zeros((depth, m), bool).at[0].set(first_valid),
             jnp.zeros((depth,), bool).at[0].set(True))  # fmt: skip
-    if method == "proposed":
-        if keyframes is not None:
+    if isinstance(method, WindowFilter):
+        if method.keyframes is not None:
             zero3, zero33 = jnp.zeros((3,), dtype), jnp.zeros((3, 3), dtype)
             return (init_window(k, dtype), hist, zero3, zero33, zero3, jnp.asarray(True))
         return (init_window(k, dtype), hist)
     return (jnp.zeros((depth, 3), dtype), jnp.zeros((3, 3), dtype), hist)
 
 
-def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape,
-                    observation_model="se2", fuse_odometry=False,
-                    match_correlation=0.0, keyframes=None, match_lags=None,
-                    robust_dof=None, robust_scale=1.0, symmetric=False,
-                    map_scans=LOCAL_MAP_SCANS):  # fmt: skip
+def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod, params,
+                    lattice_shape):  # fmt: skip
     """`lax.scan` of `run_egomotion`'s per-scan body over `xs = (values, valid, odometry,
     odometry_cov)` from `carry` (`initial_carry` or a previous chunk's): `(carry, ys)`.
+    `method` as checked by `run_egomotion` (traced settings as arrays).
     """
+    k = method.k
     dtype = xs[0].dtype
     match_kw = dict(sensor=sensor, lattice_shape=lattice_shape, params=params, throw=False)
-    match = symmetric_scan_match if symmetric else scan_match
+    window = isinstance(method, WindowFilter)
+    match = symmetric_scan_match if window and method.symmetric_matches else scan_match
 
     def push(hist, cur_v, cur_ok):
         hv, hok, hex_ = hist
@@ -227,7 +203,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                      res.inlier_fraction, res.covariance_inflation)  # fmt: skip
         return (jnp.concatenate([g[None], gposes[:-1]]), gc, push(hist, cur_v, cur_ok)), y
 
-    if method == "proposed":
+    if window:
+        match_lags = method.match_lags
 
         def priors(state, u, uc):
             def f(flat, u):
@@ -291,12 +268,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 newest = jax.tree_util.tree_map(lambda a: a[0], res)
             else:
                 means, covs, ok, codes, newest = sparse_matches(state, hist, mean, cov, cur)
-            new, out = window_step(
-                state, means, covs, ok, u, uc,
-                observation_model=observation_model, fuse_odometry=fuse_odometry,
-                match_correlation=match_correlation, robust_dof=robust_dof,
-                robust_scale=robust_scale,
-            )  # fmt: skip
+            new, out = window_step(state, means, covs, ok, u, uc, method.settings)
             action = jnp.where(out.initialised_from_odometry, ODOMETRY, MATCHED)
             y = ScanStep(out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                          out.pose_covariance, codes, out.used[: k + 1],
@@ -306,9 +278,9 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                          newest.covariance_inflation)  # fmt: skip
             return (new, push(hist, cur_v, cur_ok)), y
 
-        if keyframes is not None:
+        if method.keyframes is not None:
             every_scan = body
-            min_distance, min_angle = (jnp.asarray(v, dtype) for v in keyframes)
+            min_distance, min_angle = (jnp.asarray(v, dtype) for v in method.keyframes)
 
             def body(carry, x):  # noqa: F811 — the keyframe variant wraps the per-scan body
                 state, hist, u_acc, uc_acc, prev_pose, prev_was_key = carry
@@ -338,14 +310,14 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                 )  # fmt: skip
                 return (state, hist, u_acc, uc_acc, y.pose, is_key), y
 
-    elif method == "local_map":
+    elif isinstance(method, LocalMap):
 
         def body(carry, x):
             gposes, gcov, hist = carry  # global poses of scans t-1, t-2, ... (depth,)
             cur_v, cur_ok, u, uc = x
             cur = RangeProfile(cur_v, cur_ok, *grid)
             hv, hok, hex_ = hist
-            n = map_scans
+            n = method.map_scans
             # the pose of scan t-1 in the frame of each scan of the map
             rel = se2_between(gposes[:n], gposes[0][None])
             ref = fused_reference(RangeProfile(hv[:n], hok[:n], *grid), rel, sensor=sensor,
@@ -361,10 +333,9 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
                               nis=step.innovation_nis)  # fmt: skip
 
     else:
-        num_prev = WITHOUT_UNCERTAINTY_SCANS if method == "without_uncertainty" else k
-        fn = match_without_uncertainty if method == "without_uncertainty" else (
-            match_without_kalman_filter
-        )
+        unc = isinstance(method, WithoutUncertainty)
+        num_prev = WITHOUT_UNCERTAINTY_SCANS if unc else k
+        fn = match_without_uncertainty if unc else match_without_kalman_filter
 
         def body(carry, x):
             gposes, gcov, hist = carry  # global poses of scans t-1, t-2, ... (depth,)
@@ -387,7 +358,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, k, params, method, lattice_shape
 
 _steps_jit = eqx.filter_jit(
     lambda carry, xs, config: egomotion_steps(carry, xs, **config)
-)
+)  # `config`: arrays traced, the rest (the method's static settings, shapes) static
 
 
 def _run_chunked(carry, xs, config, chunk_size, progress, checkpoint=None):
@@ -456,19 +427,9 @@ def run_egomotion(
     odometry_cov: Float[Array, "T 3 3"],
     *,
     sensor: AbstractSensorModel,
-    k: int = 5,
+    method: "AbstractEgoMotionMethod | str" = WindowFilter(),
     params: MatchParameters | None = None,
-    method: str = "proposed",
     lattice_shape: LatticeShape | None = None,
-    observation_model: str = "se2",
-    fuse_odometry: bool = False,
-    match_correlation: ScalarLike = 0.0,
-    keyframes: tuple[ScalarLike, ScalarLike] | None = None,
-    match_lags: tuple[int, ...] | None = None,
-    robust_dof: ScalarLike | None = None,
-    robust_scale: ScalarLike = 1.0,
-    symmetric_matches: bool = False,
-    map_scans: int | None = None,
     timestamps: Float[ArrayLike, " T"] | None = None,
     chunk_size: int | None = None,
     progress: bool = False,
@@ -482,45 +443,13 @@ def run_egomotion(
         odometry: `(T, 3)` motion from scan t-1 to scan t in frame t-1 (row 0 zero).
         odometry_cov: `(T, 3, 3)` its covariance (sets the matcher's priors).
         sensor: the range-profile sensor model.
-        k: static window size (paper: 5).
+        method: the estimator, with its settings: `WindowFilter(k=5)` (default, paper A's
+            proposed method), `WithoutUncertainty()`, `WithoutKalman(k)` or
+            `LocalMap(map_scans)`; or one of their names `"proposed"`,
+            `"without_uncertainty"`, `"without_kalman"`, `"local_map"` (default settings).
         params: matcher parameters (see `MatchParameters`).
-        method: static, `"proposed"`, `"without_uncertainty"`, `"without_kalman"` or
-            `"local_map"` (beyond the paper: one match a scan against the last `map_scans`
-            profiles fused into a local map, see the module docs).
         lattice_shape: static lattice; default `plan_egomotion_lattice(odometry_cov)`
             (needs a concrete `odometry_cov`; pass it explicitly under `jit`/`vmap`).
-        observation_model: `"se2"` or `"linear"` (proposed method).
-        fuse_odometry: also fuse odometry in the filter (proposed method).
-        match_correlation: traced ρ ∈ [0, 1) of the filter's equicorrelated-match model
-            (proposed method; 0 = the paper's independent matches): the m matches fused in a
-            step have their covariances inflated by 1 + (m − 1)ρ.
-            `experiments.calibrate_match_correlation` chooses ρ from simulated runs.
-        keyframes: `None` (every scan enters the window: the paper), or `(min_distance,
-            min_angle)` (the profiles' length unit, radians; proposed method): a scan enters
-            the window and the match history only once its estimated motion from the last
-            keyframe reaches either; the scans in between are matched against the keyframes
-            (prior: the odometry composed since the last keyframe) and get a pose, but do not
-            move the window — so standing still or creeping adds no drift. With keyframes,
-            `ego_motions[t]` is the filter's motion from scan t-1 when that is a keyframe,
-            else the motion between the estimated poses of scans t-1 and t;
-            `ego_covariances[t]` is the covariance of scan t's motion from its keyframe, and
-            `window_ego_motions` are between keyframes. Thresholds (0, 0) make every scan a
-            keyframe (the same results as `None`).
-        match_lags: static; `None` (the paper): all k + 1 matches a scan. Or a tuple of
-            distinct lags ℓ ∈ 1..k + 1 that includes k + 1 (proposed method): only the
-            matches against scans t − ℓ are computed, the others are masked observations
-            (`match_results` says `not_matched`). The match against the scan leaving the
-            window (ℓ = k + 1) initialises the new slot, hence required. Cost is per match,
-            so `k=5, match_lags=(1, 6)` costs about what `k=1` does.
-        robust_dof: `None` (static; the paper's Gaussian filter), or the traced ν ∈ (0, ∞]
-            of the window filter's Student-t update (proposed method; see `window_step` and
-            `fit_innovation_t`; ν = ∞ runs the Gaussian update in the same compiled program).
-        robust_scale: the traced c > 0 of that update.
-        symmetric_matches: static (proposed method): each match is
-            `scan_matching.symmetric_scan_match` — both scans in turn as the current one,
-            the midpoint of the two estimates — at twice the matching cost (beyond the paper).
-        map_scans: static, the `"local_map"` method's number of scans in the map (the
-            newest previous scan and `map_scans − 1` older ones; default `LOCAL_MAP_SCANS`).
         timestamps: optional `(T,)` scan times, checked to increase strictly.
         chunk_size: `None` (default): one `lax.scan`, pure (works under `jit`/`vmap`/`grad`).
             An int: a host loop over compiled chunks of that many scans, carrying the filter
@@ -536,20 +465,14 @@ def run_egomotion(
         `EgoMotionSolution`. Failed matches are skipped (`match_used`), never NaN.
 
     Raises:
-        ValueError: shapes, unknown method, k < 1, fewer than 2 scans, non-increasing
-            timestamps, match_lags that are not distinct ints in 1..k + 1 including
-            k + 1 (or given with a baseline method), a chunk_size that is not a positive int,
-            a match_correlation
-            outside [0, 1), keyframe thresholds that are not two non-negative numbers (or
-            keyframes with a baseline method), a map_scans that is not a positive int (or
-            given with another method than `"local_map"`).
+        ValueError: shapes, an unknown method name, fewer than 2 scans, non-increasing
+            timestamps, a chunk_size that is not a positive int, the `WindowFilter`'s
+            settings out of range (`FilterSettings.checked`; its own checks run when it
+            is made).
         EquinoxRuntimeError: non-finite odometry, or an odometry covariance that is not
             symmetric PSD (value checks, `eqx.error_if`).
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not isinstance(k, int) or k < 1:
-        raise ValueError(f"window size k must be a positive int, got {k!r}")
+    method = egomotion_method(method)
     if not isinstance(profiles, RangeProfile) or profiles.values.ndim != 2:
         raise ValueError("profiles must be a stacked RangeProfile with values (T, num_bearings)")
     t_scans = profiles.values.shape[0]
@@ -563,16 +486,6 @@ def run_egomotion(
         )
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
-    match_lags = check_match_lags(match_lags, k, method)
-    if not isinstance(symmetric_matches, bool):
-        raise ValueError(f"symmetric_matches must be a bool, got {symmetric_matches!r}")
-    if symmetric_matches and method != "proposed":
-        raise ValueError("symmetric_matches are only supported for method='proposed'")
-    if map_scans is not None and method != "local_map":
-        raise ValueError("map_scans is only supported for method='local_map'")
-    map_scans = LOCAL_MAP_SCANS if map_scans is None else map_scans
-    if not isinstance(map_scans, int) or isinstance(map_scans, bool) or map_scans < 1:
-        raise ValueError(f"map_scans must be a positive int, got {map_scans!r}")
     if timestamps is not None:
         ts = np.asarray(timestamps, np.float64)
         if ts.shape != (t_scans,) or not np.all(np.diff(ts) > 0):
@@ -596,39 +509,14 @@ def run_egomotion(
             jnp.zeros((t_scans, 1, 3), dtype), jnp.broadcast_to(jnp.eye(3, dtype=dtype),
                                                                 (t_scans, 1, 3, 3)),
             none, odometry, odometry_cov)  # fmt: skip
-    match_correlation = check_match_correlation(match_correlation)
-    if robust_dof is not None and method != "proposed":
-        raise ValueError("robust_dof is only supported for method='proposed'")
-    robust_dof, robust_scale = check_robust(robust_dof, robust_scale)
-    if robust_dof is not None:  # arrays: traced, one compiled chunk serves every (ν, c)
-        robust_dof = jnp.asarray(robust_dof, profiles.values.dtype)
-        robust_scale = jnp.asarray(robust_scale, profiles.values.dtype)
-    if keyframes is not None:
-        if method != "proposed":
-            raise ValueError("keyframes are only supported for method='proposed'")
-        if len(keyframes) != 2:
-            raise ValueError(f"keyframes must be (min_distance, min_angle), got {keyframes!r}")
-        message = "keyframe thresholds must be finite and ≥ 0"
-        if not any(isinstance(v, jax.core.Tracer) for v in keyframes):
-            kf = np.asarray(keyframes, np.float64)
-            if not np.all(np.isfinite(kf) & (kf >= 0)):
-                raise ValueError(f"{message}, got {keyframes!r}")
-        # traced thresholds: one compiled chunk serves every setting
-        keyframes = tuple(jnp.asarray(v, profiles.values.dtype) for v in keyframes)
-        if any(isinstance(v, jax.core.Tracer) for v in keyframes):
-            kf = jnp.stack(keyframes)
-            bad = ~jnp.all(jnp.isfinite(kf) & (kf >= 0))
-            keyframes = (eqx.error_if(keyframes[0], bad, message), keyframes[1])
+    if isinstance(method, WindowFilter):  # traced settings as arrays: one program serves all
+        method = WindowFilter(method.k, method.settings.checked(method.k, dtype),
+                              method.checked_keyframes(dtype), method.match_lags,
+                              method.symmetric_matches)  # fmt: skip
     grid = (profiles.bearing_min, profiles.bearing_step)
-    config = dict(grid=grid, sensor=sensor, k=k, params=params, method=method,
-                  lattice_shape=lattice_shape, observation_model=observation_model,
-                  fuse_odometry=fuse_odometry,
-                  match_correlation=match_correlation, keyframes=keyframes,
-                  match_lags=match_lags, robust_dof=robust_dof,
-                  robust_scale=robust_scale, symmetric=symmetric_matches,
-                  map_scans=map_scans)  # fmt: skip
-    carry0 = initial_carry(profiles.values[0], profiles.valid[0], k=k, method=method,
-                           keyframes=keyframes, map_scans=map_scans)  # fmt: skip
+    config = dict(grid=grid, sensor=sensor, method=method, params=params,
+                  lattice_shape=lattice_shape)  # fmt: skip
+    carry0 = initial_carry(profiles.values[0], profiles.valid[0], method)
     xs = (profiles.values[1:], profiles.valid[1:], odometry[1:], odometry_cov[1:])
     if chunk_size is None:  # compiled once (an eager scan would re-trace on every call)
         _, ys = _steps_jit(carry0, xs, config)

@@ -4,8 +4,8 @@ For a Kalman filter the innovations $\nu_t$ with their covariances $S_t$ factori
 likelihood of all observations: $\log p(z_{1:T}) = \sum_t \log \mathcal N(\nu_t; 0, S_t)$
 (`WindowFilterSolution.innovation_log_likelihood`). It needs no ground truth, and through the
 filter it is differentiable in any covariance parameter. `fit_match_covariance_scales`
-maximises it over one factor per lag of the window (`window_filter(...,
-match_covariance_scales=s)`): a matcher whose stated covariances are too small for its
+maximises it over one factor per lag of the window
+(`FilterSettings(match_covariance_scales=s)`): a matcher whose stated covariances are too small for its
 long-baseline matches, say, gets the factors that make its innovations consistent.
 
 Only the factors' ratios move the estimate when odometry is not fused (a common factor
@@ -13,6 +13,7 @@ scales every covariance of the filter alike); their overall level is what makes 
 reported covariances consistent.
 """
 
+import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -20,6 +21,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
+from ._settings import FilterSettings
 from ._window_filter import window_filter
 
 
@@ -48,7 +50,7 @@ def fit_match_covariance_scales(
     odometry_covariances: Float[Array, "T 3 3"],
     *,
     k: int,
-    fuse_odometry: bool = False,
+    settings: FilterSettings = FilterSettings(),
     max_steps: int = 100,
 ) -> MatchScaleFit:
     """Maximum-likelihood per-lag factors on the match covariances (host-side entry point).
@@ -58,7 +60,8 @@ def fit_match_covariance_scales(
     `window_filter`, e.g. the matches recorded from a run. Every lag with a valid match is
     fitted: the matches against t-1 … t-k through their innovations, the one that
     initialises the new slot through the prediction's covariance in S. Lags without a match
-    keep the factor 1.
+    keep the factor 1. The other `settings` of the filter are held fixed (their
+    `match_covariance_scales` is replaced).
 
     Raises:
         ValueError: the shapes of `window_filter`, or no lag with a fused match.
@@ -73,8 +76,8 @@ def fit_match_covariance_scales(
 
     def total(log_free):
         scales = jnp.ones((k + 1,), log_free.dtype).at[free].set(jnp.exp(log_free))
-        sol = window_filter(*args, k=k, fuse_odometry=fuse_odometry,
-                            match_covariance_scales=scales)  # fmt: skip
+        with_scales = dataclasses.replace(settings, match_covariance_scales=scales)
+        sol = window_filter(*args, k=k, settings=with_scales)
         return jnp.sum(sol.innovation_log_likelihood)
 
     dtype = jnp.result_type(match_means)

@@ -1,8 +1,8 @@
 r"""A heavy-tailed model of the window filter's observations, fitted to its own innovations.
 
-Real scan matches have heavier tails than their stated Gaussian covariances: on the Intel log
-8–26 % of the window filter's updates lie beyond their $\chi^2$ 99 % quantile, while the
-median update is at or below its expected size (`innovation_consistency`). A Student-t model
+Real scan matches have heavier tails than their stated Gaussian covariances: on real logs
+many more of the window filter's updates than 1 % lie beyond their $\chi^2$ 99 % quantile,
+while the median update is at or below its expected size (`innovation_consistency`). A Student-t model
 describes this with two numbers. With the stated covariances, each fused observation $i$ (a
 3-vector) has the normalised innovation squared $d_i = \nu_i^T S_{ii}^{-1} \nu_i$
 (`WindowStep.observation_nis`), $\chi^2(3)$ when the covariances are right. If instead the
@@ -11,7 +11,8 @@ $d_i / (3c) \sim F(3, \nu)$; `fit_innovation_t` finds $(\nu, c)$ by maximum like
 (`optimistix.BFGS` on their logarithms). No ground truth is used: the fit needs only the
 filter's innovations on the data, e.g. a pilot run over part of a log.
 
-The window filter uses the fit with `robust_dof=ν, robust_scale=c` (`window_step`): each
+The window filter uses the fit with `FilterSettings(robust_dof=ν, robust_scale=c)`
+(`window_step`): each
 observation's covariance is divided by its t weight $w_i = (\nu + 3) / (\nu + d_i / c)$,
 the model's expected precision factor given $d_i$ (the E-step of the t model's EM), from the
 same statistic the fit used; `robust_iterations > 1` recomputes $d_i$ from the reweighted

@@ -62,13 +62,11 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._compiled import compiled
-from .._custom_types import ScalarLike
 from .._numerics import is_psd3, symmetrize, wrap_angle
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
+from ._settings import FilterSettings
 
-#: reweighting passes of the robust update (see `window_step`)
-ROBUST_ITERATIONS = 1
 
 
 class WindowState(eqx.Module):
@@ -147,14 +145,7 @@ def window_step(
     match_valid: Bool[Array, " k1"],
     odometry: Float[Array, "3"],
     odometry_covariance: Float[Array, "3 3"],
-    *,
-    observation_model: str = "se2",
-    fuse_odometry: bool = False,
-    match_correlation: ScalarLike = 0.0,
-    match_covariance_scales: Float[ArrayLike, " k1"] | None = None,
-    robust_dof: ScalarLike | None = None,
-    robust_scale: ScalarLike = 1.0,
-    robust_iterations: int = ROBUST_ITERATIONS,
+    settings: FilterSettings = FilterSettings(),
 ) -> tuple[WindowState, WindowStep]:
     """One filter step for a new scan (see the module docstring).
 
@@ -165,42 +156,28 @@ def window_step(
         match_valid: `(k + 1,)` which matches exist and succeeded.
         odometry: motion from scan t-1 to scan t in frame t-1.
         odometry_covariance: its covariance.
-        observation_model: static, `"se2"` or `"linear"`.
-        fuse_odometry: static, also fuse the odometry as an observation.
-        match_correlation: traced ρ ∈ [0, 1): the common correlation of the step's matches;
-            each of the m used match covariances is inflated by 1 + (m − 1)ρ (0: the paper's
-            independent matches; see the module docstring).
-        match_covariance_scales: traced `(k + 1,)` positive factors on the match covariances,
-            entry j for the match against scan t-1-j (`None`: ones, the matcher's own
-            covariances), e.g. fitted by maximising the run's `innovation_log_likelihood`.
-        robust_dof: `None` (static): the paper's Gaussian update. Else the traced degrees of
-            freedom ν ∈ (0, ∞] of a Student-t model of the observations: each observation's
+        settings: the update's `FilterSettings` (the paper's Gaussian update with
+            independent matches by default). With `robust_dof`, each observation's
             covariance is divided by its weight (ν + 3) / (ν + d_i / c), with d_i its
             normalised innovation squared under the stated covariances — the statistic that
-            `filtering.fit_innovation_t` fits ν and c to; ν = ∞ is the Gaussian update.
-        robust_scale: traced c > 0 of that model (the t scale matrix is c S).
-        robust_iterations: static reweighting passes (default 1, the weights of the stated
-            innovations). More passes recompute d_i from the reweighted S (iteratively
-            reweighted least squares); on the Intel log that fixed point needs ~50 passes
-            to settle its weights to 0.02.
+            `fit_innovation_t` fits ν and c to; more `robust_iterations` recompute d_i from
+            the reweighted S (iteratively reweighted least squares).
 
     Returns:
         `(new_state, step_outputs)`.
     """
     k = state.poses.shape[0]
     dtype = state.poses.dtype
-    if observation_model not in ("se2", "linear"):
-        raise ValueError(f"observation_model must be 'se2' or 'linear', got {observation_model!r}")
     n = jnp.sum(state.active)  # active slots before the step
-    if match_covariance_scales is not None:
-        scales = jnp.asarray(match_covariance_scales, dtype)
+    if settings.match_covariance_scales is not None:
+        scales = jnp.asarray(settings.match_covariance_scales, dtype)
         if scales.shape != (k + 1,):
             raise ValueError(f"match_covariance_scales must be ({k + 1},), got {scales.shape}")
         match_covariances = match_covariances * scales[:, None, None]
     # equicorrelated matches: inflate each of the m fused covariances by 1 + (m - 1)ρ
     num_fused = jnp.sum(match_valid & (jnp.arange(k + 1) <= n))
     extra = jnp.maximum(num_fused - 1, 0).astype(dtype)
-    inflation = 1.0 + jnp.asarray(match_correlation, dtype) * extra
+    inflation = 1.0 + jnp.asarray(settings.match_correlation, dtype) * extra
     match_covariances = match_covariances * inflation
     full = n == k
     old = state.poses
@@ -247,7 +224,7 @@ def window_step(
 
     z_rel = match_means[: k - 1]
     r_rel = match_covariances[: k - 1]
-    if observation_model == "linear":
+    if settings.observation_model == "linear":
         # compose each relative match into an observation of slot 0 (H = [I 0 ... 0])
         slots = _blocks(pred, k)[1:]
         comp = jax.vmap(se2_compose)(slots, z_rel)
@@ -264,7 +241,7 @@ def window_step(
     z = jnp.concatenate([z_rel, match_means[k - 1][None], odometry[None]])
     r = jnp.concatenate([r_rel, match_covariances[k - 1][None], odometry_covariance[None]])
     used = jnp.concatenate(
-        [rel_valid, direct_valid[None], jnp.asarray([fuse_odometry]) & active[:1]]
+        [rel_valid, direct_valid[None], jnp.asarray([settings.fuse_odometry]) & active[:1]]
     )
     h = observe(pred)
     jac = jax.jacfwd(observe)(pred).reshape(3 * (k + 1), 3 * k)
@@ -297,11 +274,11 @@ def window_step(
     dof = 3 * jnp.sum(used).astype(jnp.int32)
     log_likelihood = -0.5 * (nis + log_det + dof.astype(dtype) * jnp.log(2.0 * jnp.pi))
     weights = jnp.ones((k + 1,), dtype)
-    if robust_dof is not None:  # Student-t weights of the blocks' normalised innovations
-        nu_t = jnp.asarray(robust_dof, dtype)
-        c_t = jnp.asarray(robust_scale, dtype)
+    if settings.robust_dof is not None:  # Student-t weights of the blocks' normalised innovations
+        nu_t = jnp.asarray(settings.robust_dof, dtype)
+        c_t = jnp.asarray(settings.robust_scale, dtype)
         d = block_nis
-        for _ in range(robust_iterations):
+        for _ in range(settings.robust_iterations):
             # (ν + 3) / (ν + d / c), written so that ν = ∞ gives exactly 1 (the Gaussian)
             weights = jnp.where(used, 1.0 / (1.0 + (d / c_t - 3.0) / (nu_t + 3.0)), 1.0)
             r_big, gain, _, d, _ = solve_update(r / weights[:, None, None])
@@ -477,50 +454,6 @@ def _zeroed_where(flag, tree):
     return jax.tree_util.tree_map(fix, tree)
 
 
-def check_match_correlation(rho):
-    """ρ must lie in [0, 1): a `ValueError` for a concrete value, `eqx.error_if` when traced."""
-    if isinstance(rho, jax.core.Tracer):
-        bad = ~((rho >= 0) & (rho < 1))
-        return eqx.error_if(rho, bad, "match_correlation must lie in [0, 1)")
-    value = float(np.asarray(rho))
-    if not 0.0 <= value < 1.0:
-        raise ValueError(f"match_correlation must lie in [0, 1), got {value}")
-    return rho
-
-
-def check_match_covariance_scales(scales, k: int):
-    """`(k + 1,)` positive finite factors (`None` stays `None`): a `ValueError` for the shape
-    or for concrete bad values, `eqx.error_if` when traced."""
-    if scales is None:
-        return None
-    scales = jnp.asarray(scales)
-    if scales.shape != (k + 1,):
-        raise ValueError(f"match_covariance_scales must have shape ({k + 1},), got {scales.shape}")
-    bad = ~jnp.all(jnp.isfinite(scales) & (scales > 0))
-    message = "match_covariance_scales must be positive and finite"
-    if isinstance(scales, jax.core.Tracer):
-        return eqx.error_if(scales, bad, message)
-    if bool(bad):
-        raise ValueError(f"{message}, got {np.asarray(scales)}")
-    return scales
-
-
-def check_robust(dof, scale):
-    """ν ∈ (0, ∞] and c ∈ (0, ∞) of the Student-t update (`dof=None`: Gaussian, unchecked):
-    a `ValueError` for concrete values, `eqx.error_if` when traced."""
-    if dof is None:
-        return None, scale
-    message = "robust_dof must lie in (0, inf] and robust_scale in (0, inf)"
-    if isinstance(dof, jax.core.Tracer) or isinstance(scale, jax.core.Tracer):
-        d, c = jnp.asarray(dof), jnp.asarray(scale)
-        bad = ~((d > 0) & ~jnp.isnan(d) & (c > 0) & jnp.isfinite(c))
-        return eqx.error_if(d, bad, message), c
-    d, c = float(np.asarray(dof)), float(np.asarray(scale))
-    if not (d > 0 and c > 0 and np.isfinite(c)):
-        raise ValueError(f"{message}, got {d} and {c}")
-    return dof, scale
-
-
 @compiled
 def window_filter(
     match_means: Float[Array, "T k1 3"],
@@ -530,13 +463,7 @@ def window_filter(
     odometry_covariances: Float[Array, "T 3 3"],
     *,
     k: int,
-    observation_model: str = "se2",
-    fuse_odometry: bool = False,
-    match_correlation: ScalarLike = 0.0,
-    match_covariance_scales: Float[ArrayLike, " k1"] | None = None,
-    robust_dof: ScalarLike | None = None,
-    robust_scale: ScalarLike = 1.0,
-    robust_iterations: int = ROBUST_ITERATIONS,
+    settings: FilterSettings = FilterSettings(),
     throw: bool = True,
 ) -> WindowFilterSolution:
     """Run the window filter over given matches (one `lax.scan`).
@@ -549,16 +476,8 @@ def window_filter(
         odometry: `(T, 3)` motion from scan t-1 to t in frame t-1 (row 0 unused).
         odometry_covariances: `(T, 3, 3)`.
         k: static window size (≥ 1).
-        observation_model: `"se2"` (exact EKF) or `"linear"` (the paper's I/0 form).
-        fuse_odometry: also fuse odometry as an observation.
-        match_correlation: traced ρ of the equicorrelated-match inflation (see
-            `window_step`; 0 = independent matches).
-        match_covariance_scales: traced `(k + 1,)` positive factors on the covariances of
-            the matches against scans t-1-j (`None`: ones); checked positive and finite.
-        robust_dof: the Student-t update's ν ∈ (0, ∞] (see `window_step`; `None`: the
-            Gaussian update), checked.
-        robust_scale: its c > 0, checked.
-        robust_iterations: static reweighting passes (see `window_step`).
+        settings: the update's `FilterSettings`; its numbers are checked (ρ ∈ [0, 1),
+            positive finite covariance scales of shape `(k + 1,)`, ν ∈ (0, ∞], c > 0).
         throw: `False` under `vmap`ped studies: a valid match or an odometry step that is
             not finite or not PSD is left out (the match) or replaced by a zero motion with
             the median covariance (the odometry), and `result` is `invalid_prior`; an
@@ -598,9 +517,9 @@ def window_filter(
         match_means, match_covariances, match_valid, odometry, odometry_covariances, result = (
             flag_motion_inputs(match_means, match_covariances, match_valid, odometry,
                                odometry_covariances))  # fmt: skip
-    match_correlation = check_match_correlation(match_correlation)
-    match_covariance_scales = check_match_covariance_scales(match_covariance_scales, k)
-    robust_dof, robust_scale = check_robust(robust_dof, robust_scale)
+    if not isinstance(settings, FilterSettings):
+        raise ValueError(f"settings must be a FilterSettings, got {type(settings).__name__}")
+    settings = settings.checked(k)
     dtype = match_means.dtype
     state0 = init_window(k, dtype)
     # matches against scans before scan 0 do not exist
@@ -610,13 +529,7 @@ def window_filter(
 
     def body(state, xs):
         mm, mc, mv, u, uc = xs
-        new, out = window_step(
-            state, mm, mc, mv, u, uc, observation_model=observation_model,
-            fuse_odometry=fuse_odometry, match_correlation=match_correlation,
-            match_covariance_scales=match_covariance_scales, robust_dof=robust_dof,
-            robust_scale=robust_scale, robust_iterations=robust_iterations,
-        )  # fmt: skip
-        return new, out
+        return window_step(state, mm, mc, mv, u, uc, settings)
 
     xs = (match_means[1:], match_covariances[1:], valid[1:], odometry[1:], odometry_covariances[1:])
     final, outs = jax.lax.scan(body, state0, xs)

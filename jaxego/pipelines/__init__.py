@@ -12,10 +12,10 @@ from ._laser_odometry import (
     CONSISTENCY_BAND as CONSISTENCY_BAND,
     Checkpoint as Checkpoint,
     LaserOdometryResult as LaserOdometryResult,
-    laser_match_lags as laser_match_lags,
     laser_odometry as laser_odometry,
     plan_laser_lattice as plan_laser_lattice,
     trajectory_figure as trajectory_figure,
+    window_match_lags as window_match_lags,
 )
 from ._stereo_odometry import (
     Drift as Drift,

@@ -5,13 +5,13 @@ not look at ground truth:
 
 1. **Calibration on the log itself** (`calibrate_log`): the odometry source (line poses or
    `ODOM` at an estimated latency), the laser's σ and the odometry noise model.
-2. **Method** (default `"local_map"`): each scan is matched against a local map of the last
+2. **Method** (default `LocalMap()`): each scan is matched against a local map of the last
    `map_scans` scans, with the odometry as the prior; a response on the lattice's rim is
    re-matched on wider lattices, a match that does not agree is skipped for the odometry, and
    in a match's unconstrained directions (a corridor) the odometry is used
    (`filtering._local_map_odometry`). The matcher is `scan_match`'s default: the likelihood
-   of the calibrated σ, refined below the cells, with a split-sample covariance. The paper's
-   window filter (`"proposed"`, paper A) and its comparison methods stay available.
+   of the calibrated σ, refined below the cells, with a split-sample covariance. Paper A's
+   window filter (`WindowFilter`) and its comparison methods stay available.
 3. **Lattice** (`plan_laser_lattice`): `plan_lattice`'s unit-free rule on the 90th
    percentile of the log's odometry covariances, two θ phases a bearing step.
 4. **Run** in compiled chunks (`checkpoint` makes it resumable), then the estimated poses are
@@ -31,9 +31,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..filtering import ACTIONS, EgoMotionSolution, InnovationConsistency, innovation_consistency
-from ..filtering import run_egomotion
-from ..filtering._egomotion import check_match_lags
+from ..filtering import (
+    ACTIONS,
+    AbstractEgoMotionMethod,
+    EgoMotionSolution,
+    InnovationConsistency,
+    LocalMap,
+    egomotion_method,
+    innovation_consistency,
+    run_egomotion,
+)
 from ..geometry import se2_compose
 from ..io import CarmenLog, increments
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice
@@ -41,9 +48,6 @@ from ..sensors import LaserSensor
 from .._results import result_name
 from ._laser_calibration import LogCalibration, calibrate_log, scan_poses
 
-METHODS = ("local_map", "proposed", "without_kalman", "without_uncertainty")
-#: the paper's window; with `match_lags="ends"` it costs two matches a scan
-WINDOW_K = 5
 #: the consistency band of the innovations: Σ NIS / Σ dof outside it is reported
 CONSISTENCY_BAND = (0.5, 2.0)
 
@@ -110,7 +114,7 @@ class LaserOdometryResult(eqx.Module):
         solution: the `EgoMotionSolution` (the first scan's grid frame).
         calibration: the `LogCalibration` used.
         lattice_shape: the lattice used.
-        method: the method, static.
+        method: the `AbstractEgoMotionMethod` that ran.
         seconds: wall time (calibration and compilation included), static.
     """
 
@@ -120,7 +124,7 @@ class LaserOdometryResult(eqx.Module):
     solution: EgoMotionSolution
     calibration: LogCalibration
     lattice_shape: LatticeShape = eqx.field(static=True)
-    method: str = eqx.field(static=True)
+    method: AbstractEgoMotionMethod
     seconds: float = eqx.field(static=True)
 
     def innovation_consistency(self) -> InnovationConsistency:
@@ -164,13 +168,10 @@ class LaserOdometryResult(eqx.Module):
 def laser_odometry(
     log: CarmenLog,
     *,
-    method: str = "local_map",
+    method: AbstractEgoMotionMethod | str = LocalMap(),
     calibration: LogCalibration | None = None,
     params: MatchParameters | None = None,
     lattice_shape: LatticeShape | None = None,
-    k: int = WINDOW_K,
-    match_lags: tuple[int, ...] | str | None = "ends",
-    map_scans: int | None = None,
     chunk_size: int = 512,
     progress: bool = False,
     checkpoint: str | Path | None = None,
@@ -179,34 +180,25 @@ def laser_odometry(
 
     Args:
         log: from `jaxego.io.read_carmen` (any laser message; metres).
-        method: `"local_map"` (default), `"proposed"` (paper A's window filter, `k` and
-            `match_lags`), `"without_kalman"` or `"without_uncertainty"` (the paper's
-            comparisons).
+        method: the estimator (`run_egomotion`'s): `LocalMap()` (default), or e.g.
+            `WindowFilter(k=5, match_lags=(1, 6))` (paper A's window filter with two matches
+            a scan, see `window_match_lags`), or a method's name.
         calibration: default `calibrate_log(log)`.
         params: the matcher (default `MatchParameters()`).
         lattice_shape: default `plan_laser_lattice`.
-        k: the window of `"proposed"` (default 5, the paper's).
-        match_lags: which of the window's k + 1 matches `"proposed"` computes: `"ends"`
-            (default: the newest and the oldest scan), `"all"`/`None` (the paper's), or lags.
-        map_scans: scans in the `"local_map"` method's map (default
-            `filtering.LOCAL_MAP_SCANS`).
         chunk_size: scans per compiled chunk.
         progress: a tqdm bar of the scans.
         checkpoint: a file for the run's progress: a run interrupted after some chunks
             continues from there when called again with the same inputs; removed at the end.
 
     Raises:
-        ValueError: fewer than 2 scans, an unknown method, or options that do not fit it.
+        ValueError: fewer than 2 scans, or an unknown method.
     """
     if log.num_scans < 2:
         raise ValueError(f"need at least 2 scans, got {log.num_scans}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if map_scans is not None and method != "local_map":
-        raise ValueError("map_scans is only supported for method='local_map'")
+    method = egomotion_method(method)
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
-    lags = laser_match_lags(match_lags, k, method)
     start = time.perf_counter()
     calibration = calibrate_log(log) if calibration is None else calibration
     poses = scan_poses(log, calibration.source, calibration.mount)
@@ -219,15 +211,13 @@ def laser_odometry(
     dtype = prof.values.dtype
     saver = None
     if checkpoint is not None:
-        settings = dict(method=method, k=k, lags=lags, map_scans=map_scans, chunk=chunk_size,
-                        calibration=repr(calibration), params=repr(params),
+        settings = dict(method=repr(method), chunk=chunk_size, calibration=repr(calibration), params=repr(params),
                         lattice=repr(lattice_shape))  # fmt: skip
         saver = Checkpoint(checkpoint, _fingerprint(log, settings))
     sol = run_egomotion(prof, jnp.asarray(inc, dtype), jnp.asarray(cov, dtype), sensor=sensor,
-                        k=k, params=params, method=method, lattice_shape=lattice_shape,
+                        method=method, params=params, lattice_shape=lattice_shape,
                         timestamps=log.timestamps, chunk_size=min(chunk_size, log.num_scans - 1),
-                        match_lags=lags, progress=progress, map_scans=map_scans,
-                        checkpoint=saver)  # fmt: skip
+                        progress=progress, checkpoint=saver)  # fmt: skip
     est = np.asarray(sol.poses, np.float64)
     origin = poses[0]
     est = np.asarray(se2_compose(jnp.asarray(origin)[None], jnp.asarray(est)), np.float64)
@@ -241,28 +231,20 @@ def laser_odometry(
                                time.perf_counter() - start)  # fmt: skip
 
 
-def laser_match_lags(
-    match_lags: tuple[int, ...] | str | None, k: int, method: str = "proposed"
-) -> tuple[int, ...] | None:
-    """`run_egomotion`'s `match_lags` for `laser_odometry`, validated.
-
-    `"ends"` → `(1, k + 1)`: the newest scan and the scan leaving the window, two matches a
-    scan whatever k (for k = 1 that is all of them: `None`). `"all"` or `None` → `None`, all
-    k + 1 matches (the paper). A tuple of lags is checked as `run_egomotion` checks it. The
-    other methods take none: `None` for them.
+def window_match_lags(spec: tuple[int, ...] | str | None, k: int) -> tuple[int, ...] | None:
+    """`WindowFilter.match_lags` from a short spec: `"ends"` → `(1, k + 1)`, the newest scan
+    and the scan leaving the window, two matches a scan whatever k (for k = 1 that is all of
+    them: `None`); `"all"` or `None` → `None`, all k + 1 matches (the paper); a tuple of
+    lags as it is (checked by `WindowFilter`).
 
     Raises:
-        ValueError: an unknown word, or lags that `run_egomotion` would refuse.
+        ValueError: an unknown word.
     """
-    if method != "proposed":
-        return None
-    if isinstance(match_lags, str):
-        if match_lags not in ("ends", "all"):
-            raise ValueError(f"match_lags must be 'ends', 'all', None or lags, got {match_lags!r}")
-        if match_lags == "all" or k == 1:
-            return None
-        match_lags = (1, k + 1)
-    return check_match_lags(match_lags, k, method)
+    if isinstance(spec, str):
+        if spec not in ("ends", "all"):
+            raise ValueError(f"match lags must be 'ends', 'all', None or lags, got {spec!r}")
+        return None if spec == "all" or k == 1 else (1, k + 1)
+    return None if spec is None else tuple(spec)
 
 
 def trajectory_figure(path: str | Path, result: LaserOdometryResult, *, title: str = "",
@@ -281,7 +263,7 @@ def trajectory_figure(path: str | Path, result: LaserOdometryResult, *, title: s
     ax.plot(result.odometry_poses[:, 0], result.odometry_poses[:, 1], lw=0.6, color="0.6",
             label="odometry")  # fmt: skip
     ax.plot(result.poses[:, 0], result.poses[:, 1], lw=0.8, color="C0",
-            label=f"jaxego ({result.method})")  # fmt: skip
+            label=f"jaxego ({type(result.method).__name__})")  # fmt: skip
     skipped = np.asarray(result.solution.actions) == ACTIONS.index("odometry")
     if skipped.any():
         ax.plot(result.poses[skipped, 0], result.poses[skipped, 1], "x", ms=3, color="C3",

@@ -27,7 +27,7 @@ fused readings are more precise, but they share readings with the previous refer
 no information is claimed from them), and the older scans' poses are taken as exact — they
 are the estimates of the run so far, which is what makes this a scan-to-map matcher: the
 current scan is registered to the map's frame, and drift accumulates only as the map is
-renewed. `run_egomotion(method="local_map", map_scans=N)` runs it over a sequence.
+renewed. `run_egomotion(method=LocalMap(map_scans=N))` runs it over a sequence.
 """
 
 import jax
