@@ -12,9 +12,8 @@ Usage: python benchmarks/bench_scan_match.py [--dtype float64|float32] [--repeat
        [--section all|step|search] [--markdown docs/results/scan-match.md]
 """
 
-import dataclasses
-
 import argparse
+import dataclasses
 import math
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import jax.random as jr
 import numpy as np
 
 import jaxego
-from jaxego import sim
+from jaxego import result_index, sim
 
 
 def numpy_step(cur_v, cur_ok, prev_v, prev_ok, positions, theta_c, n_theta, bf, sigma, tau,
@@ -248,7 +247,7 @@ def search_section(args, dtype):
             for s_name in fns:
                 r = res[s_name]
                 # the answers compared where both are answers (a flagged match is the prior)
-                both = (np.asarray(r.result._value) == 0) & (np.asarray(ref.result._value) == 0)
+                both = (np.asarray(result_index(r.result)) == 0) & (np.asarray(result_index(ref.result)) == 0)
                 dm = np.max(np.abs(np.asarray(r.mean - ref.mean, np.float64)) / sd, axis=1)
                 c0, c1 = np.asarray(ref.covariance, np.float64), np.asarray(r.covariance, np.float64)
                 dc = np.max(np.abs(c1 - c0) / np.sqrt(np.einsum("bii,bjj->bij", c0, c0)),
@@ -256,9 +255,9 @@ def search_section(args, dtype):
                 dm = float(np.max(dm[both], initial=0.0))
                 dc = float(np.max(dc[both], initial=0.0))
                 cells = int(np.median(np.asarray(r.cells_evaluated)))
-                flagged = int(np.sum(np.asarray(r.result._value)
-                                     == jaxego.RESULTS.search_unresolved._value))
-                n_ok = int(np.sum(np.asarray(r.result._value) == 0))
+                flagged = int(np.sum(np.asarray(result_index(r.result))
+                                     == result_index(jaxego.RESULTS.search_unresolved)))
+                n_ok = int(np.sum(np.asarray(result_index(r.result)) == 0))
                 outcome = f"({n_ok} of 6 successful" + (f", {flagged} unresolved)"
                                                         if flagged else ")")
                 same = s_name != "coarse only (+1 block)"

@@ -22,6 +22,7 @@ import numpy as np
 from bench_registration import batched_ml
 
 import jaxego
+from jaxego import result_index
 from jaxego.experiments import paper_b_motion
 from jaxego.sim import simulate_stereo_pair
 
@@ -44,7 +45,7 @@ def main():
     new = jax.block_until_ready(newton(*args))
     t2 = time.perf_counter()
     print(f"first calls (compile + run): joint {t1 - t0:.1f} s, newton {t2 - t1:.1f} s")
-    codes = lambda s: np.bincount(np.asarray(s.result._value)).tolist()  # noqa: E731
+    codes = lambda s: np.bincount(np.asarray(result_index(s.result))).tolist()  # noqa: E731
     steps = lambda s: np.bincount(np.asarray(s.num_steps)).tolist()  # noqa: E731
     print("result codes: joint", codes(old), "newton", codes(new))
     print("steps (histogram): joint", steps(old), "newton", steps(new))

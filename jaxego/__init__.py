@@ -14,7 +14,7 @@ from . import (
     sim as sim,
     trajectory as trajectory,
 )
-from ._results import RESULTS as RESULTS
+from ._results import RESULTS as RESULTS, result_index as result_index, result_name as result_name
 from .filtering import (
     EgoMotionSolution as EgoMotionSolution,
     FilterSettings as FilterSettings,
@@ -36,7 +36,7 @@ from .scan_matching import (
     Exhaustive as Exhaustive,
     LatticeShape as LatticeShape,
     MatchParameters as MatchParameters,
-    MatchResult as MatchResult,
+    MatchSolution as MatchSolution,
     match_without_kalman_filter as match_without_kalman_filter,
     match_without_uncertainty as match_without_uncertainty,
     plan_lattice as plan_lattice,

@@ -45,7 +45,7 @@ def jitted_register(objective: str, solver: str):
 def jitted_register_pixels():
     return jax.jit(
         lambda ps, pd, var, mask: jaxego.register_pixels(
-            CAMERA, ps, pd, var, mask=mask, throw=False
+            ps, pd, var, camera=CAMERA, mask=mask, throw=False
         )
     )
 

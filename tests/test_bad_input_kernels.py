@@ -72,4 +72,4 @@ def test_register_pixels_refuses_a_camera_of_another_dtype():
     cam32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if eqx.is_inexact_array(x) else x, cam)
     px = jnp.asarray([[100.0, 120.0, 90.0]] * 5) + jnp.arange(5.0)[:, None]
     with pytest.raises(ValueError, match="the camera is float32 but the pixels are float64"):
-        jaxego.register_pixels(cam32, px, px, 0.5)
+        jaxego.register_pixels(px, px, 0.5, camera=cam32)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import RESULTS, CoarseToFine, LatticeShape, MatchParameters
+from jaxego import RESULTS, CoarseToFine, LatticeShape, MatchParameters, result_index
 from jaxego.geometry import se2_compose
 from jaxego.sim import simulate_range_profile
 
@@ -64,8 +64,8 @@ def test_same_answer_as_the_exhaustive_lattice_from_fewer_cells(kind):
     (cur, prev, mu, cov), _ = _scenes(kind, 12, seed=1 if kind == "omni" else 2)
     ref = _batched(kind, jaxego.Exhaustive())(cur, prev, mu, cov)
     got = _batched(kind, SEARCH)(cur, prev, mu, cov)
-    np.testing.assert_array_equal(np.asarray(got.result._value), np.asarray(ref.result._value))
-    ok = np.asarray(ref.result._value) == 0
+    np.testing.assert_array_equal(np.asarray(result_index(got.result)), np.asarray(result_index(ref.result)))
+    ok = np.asarray(result_index(ref.result)) == 0
     assert ok.sum() >= 8
     sd = np.sqrt(np.diagonal(np.asarray(ref.covariance), axis1=1, axis2=2))
     assert np.max(np.abs(np.asarray(got.mean - ref.mean)) / sd) < 0.01
@@ -94,7 +94,7 @@ def test_a_flat_response_falls_back_or_is_flagged():
     np.testing.assert_allclose(np.asarray(got.covariance), np.asarray(ref.covariance), atol=1e-9)
     assert np.all(np.asarray(got.cells_evaluated) > SHAPE.num_cells)  # coarse + fine + all
     flag = _batched("omni", CoarseToFine(fallback="flag"), paper)(cur, prev, mu, cov)
-    assert np.all(np.asarray(flag.result._value) == RESULTS.search_unresolved._value)
+    assert np.all(np.asarray(result_index(flag.result)) == result_index(RESULTS.search_unresolved))
     np.testing.assert_allclose(np.asarray(flag.mean), np.asarray(mu))
     assert np.all(np.isfinite(np.asarray(flag.covariance)))
 
@@ -119,7 +119,7 @@ def test_gradients_match_finite_differences():
     forward = jax.jit(loss)
     f = lambda t: forward(t)[0]  # noqa: E731
     _, r = forward(theta)
-    assert int(r.result._value) == 0 and int(r.cells_evaluated) < SHAPE.num_cells
+    assert int(result_index(r.result)) == 0 and int(r.cells_evaluated) < SHAPE.num_cells
     g = np.asarray(jax.jit(jax.grad(lambda t: loss(t)[0]))(theta))
     assert np.all(np.isfinite(g)) and np.all(g != 0), g
     steps = np.asarray([1e-4, 1e-6, 1e-4 * float(sensor.sigma)])

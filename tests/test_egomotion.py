@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import sim
+from jaxego import result_index, sim
 from jaxego.experiments import recommended_parameters, study_room
 from jaxego.filtering import plan_egomotion_lattice
 
@@ -118,8 +118,8 @@ def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     np.testing.assert_array_equal(np.asarray(ends.innovation_dof), [0, 0, 3, 3] + [3] * 5)
     assert np.all(np.asarray(ends.innovation_nis)[2:] > 0)
     codes = np.asarray(ends.match_results)
-    np.testing.assert_array_equal(codes[4:, 1:3], jaxego.RESULTS.not_matched._value)
-    np.testing.assert_array_equal(codes[4:, [0, 3]], jaxego.RESULTS.successful._value)
+    np.testing.assert_array_equal(codes[4:, 1:3], result_index(jaxego.RESULTS.not_matched))
+    np.testing.assert_array_equal(codes[4:, [0, 3]], result_index(jaxego.RESULTS.successful))
     # it still removes the injected odometry error, and the final pose is inside its covariance
     err = np.array(ends.poses[-1] - run.true_relative[-1])
     dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]) - run.true_relative)
@@ -200,7 +200,7 @@ def test_missing_scan_is_skipped_and_reported():
     assert np.all(np.isfinite(np.asarray(sol.poses)))
     assert bool(sol.initialised_from_odometry[4])
     assert int(sol.match_used[4].sum()) == 0
-    assert np.all(np.asarray(sol.match_results[4]) == jaxego.RESULTS.too_few_bearings._value)
+    assert np.all(np.asarray(sol.match_results[4]) == result_index(jaxego.RESULTS.too_few_bearings))
     # later scans do not match against the empty one (j = 0 at t = 5)
     assert not bool(sol.match_used[5, 0])
     err = np.linalg.norm(np.asarray(sol.poses[-1, :2] - run.true_relative[-1, :2]))
@@ -232,9 +232,9 @@ def test_a_bad_run_in_a_batch_is_flagged_not_raised():
         p, o, c, sensor=jaxego.sensors.paper_a_omnistereo(), method=jaxego.WindowFilter(k=2),
         params=recommended_parameters(0.4), lattice_shape=SHAPE, throw=False)))  # fmt: skip
     sol = fn(prof, odo, cov)
-    codes = np.asarray(sol.result._value)
-    assert codes[0] == jaxego.RESULTS.successful._value
-    assert codes[1] == jaxego.RESULTS.invalid_prior._value
+    codes = np.asarray(result_index(sol.result))
+    assert codes[0] == result_index(jaxego.RESULTS.successful)
+    assert codes[1] == result_index(jaxego.RESULTS.invalid_prior)
     assert np.all(np.isfinite(np.asarray(sol.poses))) and np.all(np.isfinite(np.asarray(sol.covariances)))
     one = _jitted("proposed", k=2)(runs[0].profiles, runs[0].odometry, runs[0].odometry_cov)
     np.testing.assert_allclose(np.asarray(sol.poses[0]), np.asarray(one.poses), rtol=1e-9,

@@ -14,16 +14,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 import jaxego
-from jaxego import io
+from jaxego import io, result_index
 from jaxego.io import ParseError
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow,
                 HealthCheck.function_scoped_fixture], derandomize=True)  # fmt: skip
-SUCCESS = jaxego.RESULTS.successful._value
+SUCCESS = result_index(jaxego.RESULTS.successful)
 
 #: special values a corrupt input holds
 SPECIAL = st.sampled_from([np.nan, np.inf, -np.inf, -1.0, 0.0, 1e30, -1e-30])
@@ -70,7 +69,7 @@ def test_register_flags_bad_points_and_covariances(data):
     mask = np.array(data.draw(st.lists(st.booleans(), min_size=N, max_size=N)))
     for sol in _register_all(src, dst, src_cov, dst_cov, mask):
         assert _finite(sol)
-        if int(sol.result._value) == SUCCESS:
+        if int(result_index(sol.result)) == SUCCESS:
             used = mask[:, None]
             assert np.all(np.isfinite(np.where(used, src, 0))) and mask.sum() >= 3
 
@@ -105,7 +104,7 @@ def test_scan_match_flags_bad_profiles_priors_and_sensors(data):
     sigma = data.draw(st.sampled_from([10.0, 0.0, -1.0, np.nan, np.inf]))
     res = _match(cur, prev, valid, mean, cov, sigma)
     assert _finite(res)
-    if int(res.result._value) == SUCCESS:
+    if int(result_index(res.result)) == SUCCESS:
         assert np.isfinite(sigma) and sigma > 0
         assert np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))
 
@@ -132,7 +131,7 @@ def test_window_filter_flags_bad_matches_and_odometry(data):
     means = _corrupt(data, means)
     sol = _filter(means, covs, valid, odo, odo_cov)
     assert _finite(sol.poses) and _finite(sol.covariances)
-    if int(sol.result._value) == SUCCESS:
+    if int(result_index(sol.result)) == SUCCESS:
         assert np.all(np.isfinite(odo[1:])) and np.all(np.isfinite(means[valid]))
 
 
@@ -255,7 +254,7 @@ def test_scan_match_is_unit_free():
     s = np.array([1e-3, 1e-3, 1.0])
     m = _match_default(cur * 1e-3, prev * 1e-3, valid, mean * s, PRIOR * s[:, None] * s[None, :],
                        10.0e-3)  # fmt: skip
-    assert int(mm.result._value) == int(m.result._value) == SUCCESS
+    assert int(result_index(mm.result)) == int(result_index(m.result)) == SUCCESS
     np.testing.assert_allclose(np.asarray(m.mean), np.asarray(mm.mean) * s, rtol=1e-7,
                                atol=1e-10)  # fmt: skip
     np.testing.assert_allclose(np.asarray(m.covariance),

@@ -6,6 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxego import result_index
+
 README = Path(__file__).parent.parent / "README.md"
 BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), re.S)
 
@@ -37,6 +39,6 @@ def test_quick_start_runs(index, tmp_path, monkeypatch):
         np.testing.assert_allclose(np.asarray(sol.rotation), np.asarray(namespace["R"]), atol=1e-9)
     elif "res" in namespace:  # one scan match: within 4σ of the truth
         res, pair = namespace["res"], namespace["pair"]
-        assert int(res.result._value) == 0
+        assert int(result_index(res.result)) == 0
         e = np.asarray(res.mean - pair.truth)
         assert float(e @ np.linalg.solve(np.asarray(res.covariance), e)) < 16.0

@@ -325,7 +325,8 @@ def test_register_pixels_from_an_initial_motion():
     default = jitted_register_pixels()(s.pixels_src, s.pixels_dst, jnp.asarray(0.5), s.mask)
     f = jax.jit(
         lambda r, t: jaxego.register_pixels(
-            CAMERA, s.pixels_src, s.pixels_dst, 0.5, mask=s.mask, initial=(r, t), throw=False
+            s.pixels_src, s.pixels_dst, 0.5, camera=CAMERA, mask=s.mask, initial=(r, t),
+            throw=False,
         )
     )
     guess_r = 1.001 * np.asarray(jaxego.geometry.so3_exp(jnp.radians(jnp.array([2.0, -1.0, 1.5]))))
@@ -341,10 +342,10 @@ def test_register_pixels_from_an_initial_motion():
     assert bad.result == jaxego.RESULTS.nonfinite_data
     assert np.all(np.isfinite(bad.rotation)) and np.all(np.isfinite(bad.covariance))
     with raises_bad_input("initial must be a pair"):
-        jaxego.register_pixels(CAMERA, s.pixels_src, s.pixels_dst, 0.5, initial=(jnp.eye(3),))
+        jaxego.register_pixels(s.pixels_src, s.pixels_dst, 0.5, camera=CAMERA, initial=(jnp.eye(3),))
     with raises_bad_input("initial must be"):
         jaxego.register_pixels(
-            CAMERA, s.pixels_src, s.pixels_dst, 0.5, initial=(jnp.eye(4), jnp.zeros(3))
+            s.pixels_src, s.pixels_dst, 0.5, camera=CAMERA, initial=(jnp.eye(4), jnp.zeros(3))
         )
 
 

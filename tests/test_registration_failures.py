@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import RESULTS
+from jaxego import RESULTS, result_index
 
 from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
 from .helpers import raises_bad_input
@@ -83,10 +83,10 @@ def test_result_codes_are_finite_and_one_bad_trial_never_breaks_a_batch(solver):
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[args for _, args in cases])
     sols = jax.vmap(jitted_register(*solver))(*batch)
     for i, (name, _) in enumerate(cases):
-        assert sols.result._value[i] == getattr(RESULTS, name)._value, (
+        assert result_index(sols.result)[i] == result_index(getattr(RESULTS, name)), (
             solver,
             name,
-            sols.result._value[i],
+            result_index(sols.result)[i],
         )
     for leaf in jax.tree.leaves(sols):
         assert np.all(np.isfinite(np.asarray(leaf))), solver
@@ -156,7 +156,7 @@ def test_register_pixels_flags_bad_pixels_and_variance():
     for leaf in jax.tree.leaves(sol):
         assert np.all(np.isfinite(np.asarray(leaf)))
     with raises_bad_input(r"pixel_variance must be a scalar or shape \(3,\)"):
-        jaxego.register_pixels(CAMERA, s.pixels_src, s.pixels_dst, jnp.ones(4))
+        jaxego.register_pixels(s.pixels_src, s.pixels_dst, jnp.ones(4), camera=CAMERA)
 
 
 def test_iteration_cap_keeps_the_last_iterate():

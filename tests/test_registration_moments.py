@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import RESULTS
+from jaxego import RESULTS, result_index
 from jaxego.registration._closed_form import solve_closed_form
 from jaxego.registration._objectives import Euclidean, get_objective
 from jaxego.registration._problem import make_problem
@@ -73,7 +73,7 @@ def test_moments_match_numpy_references(offset):
         s, d = src[i][mask[i]], dst[i][mask[i]]
         r, t = kabsch_numpy(s, d)
         v = d - s @ r.T - t
-        assert sol.result._value[i] == RESULTS.successful._value
+        assert result_index(sol.result)[i] == result_index(RESULTS.successful)
         np.testing.assert_allclose(sol.rotation[i], r, atol=1e-11 if offset == 0 else 1e-9)
         np.testing.assert_allclose(sol.translation[i], t, atol=1e-7 if offset == 0 else 1e-2)
         np.testing.assert_allclose(sol.cost[i], (v * v).sum(), rtol=1e-9 if offset == 0 else 1e-5)
@@ -100,10 +100,10 @@ def test_moments_equal_the_general_path_including_failures():
     mask[7, 2:] = False  # two points
     args = jnp.asarray(src), jnp.asarray(dst), jnp.asarray(mask)
     fast, slow = _moments()(*args), _general()(*args)
-    codes = [int(c) for c in fast.result._value]
-    assert codes == [int(c) for c in slow.result._value]
-    assert codes[4:] == [RESULTS.degenerate_points._value, RESULTS.nonfinite_data._value,
-                         RESULTS.successful._value, RESULTS.too_few_points._value]  # fmt: skip
+    codes = [int(c) for c in result_index(fast.result)]
+    assert codes == [int(c) for c in result_index(slow.result)]
+    assert codes[4:] == [result_index(RESULTS.degenerate_points), result_index(RESULTS.nonfinite_data),
+                         result_index(RESULTS.successful), result_index(RESULTS.too_few_points)]  # fmt: skip
     for name in ["rotation", "quaternion", "translation", "cost", "residual", "num_steps"]:
         a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(slow, name))
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=name)
@@ -157,7 +157,7 @@ def test_moments_gradients_match_finite_differences_and_are_nan_free():
         (s, jnp.asarray(dst[1]).at[0, 0].set(jnp.nan), m),
     ]:
         sol = _moments()(src_[None], dst_[None], m_[None])
-        assert sol.result._value[0] != RESULTS.successful._value
+        assert result_index(sol.result)[0] != result_index(RESULTS.successful)
         g = grad(dst_.ravel(), src_, m_)  # through the fallback: finite (zero), never NaN
         assert np.all(np.isfinite(np.asarray(g)))
 

@@ -103,7 +103,7 @@ def test_register_pixels_gradient_matches_finite_differences():
 
     def loss(px_dst_flat):
         sol = jaxego.register_pixels(
-            CAMERA, p.pixels_src, px_dst_flat.reshape(-1, 3), 0.5, mask=p.mask, throw=False
+            p.pixels_src, px_dst_flat.reshape(-1, 3), 0.5, camera=CAMERA, mask=p.mask, throw=False
         )
         return jnp.sum(sol.translation * jnp.array([1.0, -2.0, 0.5])) + 1e3 * sol.rotation[0, 1]
 

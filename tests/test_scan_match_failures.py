@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import RESULTS
+from jaxego import RESULTS, result_index
 
-from .helpers import raises_bad_input
 from ._scan_problems import OMNI_M, jitted_scan_match, omni_sensor, prior_for, scan_pair
+from .helpers import raises_bad_input
 
 SHAPE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
 PARAMS = dict(min_common_bearings=8)
@@ -163,8 +163,8 @@ def test_one_bad_trial_does_not_break_a_batch():
     cov = jnp.stack([cases[n][3] for n in names])
     fn = jax.jit(jax.vmap(jitted_scan_match(SHAPE), in_axes=(0, 0, 0, 0, None, None)))
     res = fn(cur, prev, mean, cov, omni_sensor(), jaxego.MatchParameters(**PARAMS))
-    codes = [cases[n][4]._value for n in names]
-    np.testing.assert_array_equal(np.asarray(res.result._value), codes)
+    codes = [result_index(cases[n][4]) for n in names]
+    np.testing.assert_array_equal(np.asarray(result_index(res.result)), codes)
     single = jitted_scan_match(SHAPE)(*cases["successful"][:4], omni_sensor(),
                                       jaxego.MatchParameters(**PARAMS))  # fmt: skip
     np.testing.assert_allclose(np.asarray(res.mean[0]), np.asarray(single.mean), rtol=1e-12)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxego
-from jaxego import io, sim, stereo
+from jaxego import io, result_index, sim, stereo
 from jaxego.cli import main
 from jaxego.pipelines import end_to_end_drift, run_stereo_sequence, sequence_features
 
@@ -124,7 +124,7 @@ def test_icp_fallback_below_the_match_threshold(lab_folder):
     run = run_stereo_sequence(sequence, features=features, step_params=params)
     steps = run.odometry.steps
     assert np.all(np.asarray(steps.used_icp)) and np.all(np.asarray(steps.num_inliers) > 200)
-    assert np.all(np.asarray(steps.result._value) == jaxego.RESULTS.successful._value)
+    assert np.all(np.asarray(result_index(steps.result)) == result_index(jaxego.RESULTS.successful))
     truth = np.asarray(io.read_tum(root / "groundtruth.txt").matrices(), np.float64)[:3]
     true_motion = np.linalg.inv(truth[1:]) @ truth[:-1]  # X_t = M X_{t-1}, metres
     err = np.asarray(steps.translation) - 1e3 * true_motion[:, :3, 3]

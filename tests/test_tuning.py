@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-import optimistix as optx
 
 import jaxego
 from jaxego import sim
@@ -41,7 +40,8 @@ def test_tuned_parameters_minimise_the_nll_and_generalise():
     data, sensor = _pairs(1)
     res = tune_matcher(*data, sensor=sensor, lattice_shape=SHAPE,
                        params=jaxego.MatchParameters(**START), max_steps=100)  # fmt: skip
-    assert res.result == optx.RESULTS.successful and 1 < int(res.num_steps) < 100
+    # a jaxego code (comparing an optimistix one with it raises)
+    assert res.result == jaxego.RESULTS.successful and 1 < int(res.num_steps) < 100
     kappa, level = (float(v) for v in res.values)
     assert res.fields == ("kappa", "chi2_level") and int(res.num_matched) == 12
     assert float(res.params.kappa) == kappa and float(res.params.chi2_level) == level

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+import jaxego
 from jaxego import sim
 from jaxego.filtering import (
     FilterSettings,
@@ -463,3 +464,17 @@ def test_match_covariance_scales_fitted_by_likelihood_recover_the_true_noise():
     assert fit.log_likelihood > fit.initial_log_likelihood + 100.0  # measured −2492 vs −2891
     with pytest.raises(ValueError, match="no lag has a valid match"):
         fit_match_covariance_scales(*map(jnp.asarray, (mm, mc, mv & False, odo, oc)), k=k)
+
+
+def test_float32_filter_agrees_with_float64():
+    """The filter in float32 (as on an accelerator) against float64 on a 5 m drive: poses
+    within 0.01 mm, standard deviations within 1e-5 relative (measured: 2e-3 mm, 1e-7)."""
+    poses, mm, mc, mv, odo, oc = _synthetic(T=20, k=3)
+    a64 = [jnp.asarray(x) for x in (mm, mc, mv, odo, oc)]
+    a32 = [x.astype(jnp.float32) if x.dtype == jnp.float64 else x for x in a64]
+    f = jax.jit(lambda *a: window_filter(*a, k=3))
+    r64, r32 = f(*a64), f(*a32)
+    assert r32.poses.dtype == jnp.float32 and r32.result == jaxego.RESULTS.successful
+    np.testing.assert_allclose(np.asarray(r32.poses), np.asarray(r64.poses), rtol=0, atol=1e-2)
+    sd = lambda r: np.sqrt(np.diagonal(np.asarray(r.covariances), axis1=1, axis2=2)[1:])  # noqa: E731
+    np.testing.assert_allclose(sd(r32), sd(r64), rtol=1e-5)

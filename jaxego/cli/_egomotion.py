@@ -4,6 +4,8 @@ import argparse
 import json
 from pathlib import Path
 
+from ._devices import add_device_arguments, study_mesh_from
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=60, help="room runs per method (Table I)")
@@ -15,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="use this ρ instead of calibrating it")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/egomotion_study"))
+    add_device_arguments(p)
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -22,23 +25,27 @@ def run(args: argparse.Namespace) -> dict:
     """Run both experiments, write `fig11_corridor.png`, `table1.md` and `table1.json`."""
     import jax
 
+    mesh = study_mesh_from(args)
     jax.config.update("jax_enable_x64", True)
     import jax.random as jr
     import numpy as np
 
-    from ..experiments import corridor_experiment, table_one, table_one_markdown
+    from ..experiments import corridor_experiment, is_writer, table_one, table_one_markdown
     from ..plot import plot_corridor_experiment
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if is_writer():
+        out.mkdir(parents=True, exist_ok=True)
     cor = corridor_experiment(jr.PRNGKey(args.seed))
-    fig = plot_corridor_experiment(cor, out / "fig11_corridor.png")
     final = {n: np.asarray(cor[n][-1]).tolist() for n in
              ("truth", "dead reckoning", "proposed", "without_uncertainty")}  # fmt: skip
     rows = table_one(jr.PRNGKey(args.seed + 1), num_trials=args.trials, chunk=args.chunk,
                      num_steps=args.steps, calibration_trials=args.calibration_trials,
                      match_correlation=args.match_correlation, out_dir=out,
-                     progress=not args.no_progress)  # fmt: skip
+                     progress=not args.no_progress and is_writer(), mesh=mesh)  # fmt: skip
+    if not is_writer():  # process 0 writes the folder
+        return {"table1": rows}
+    fig = plot_corridor_experiment(cor, out / "fig11_corridor.png")
     md = table_one_markdown(rows)
     (out / "table1.md").write_text(md)
     summary = {"corridor_final_poses": final, "table1": rows}

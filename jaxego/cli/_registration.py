@@ -5,6 +5,7 @@ import json
 import math
 from pathlib import Path
 
+from ._devices import add_device_arguments, study_mesh_from
 from ._errors import CommandError
 
 
@@ -20,7 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/registration_study"))
     p.add_argument("--workers", type=int, default=None,
-                   help="cells run at once on host threads (default: CPU cores, at most 4)")
+                   help="cells run at once on host threads (default: CPU cores, at most 4; "
+                        "one when the trials are split over several devices)")  # fmt: skip
+    add_device_arguments(p)
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -50,31 +53,36 @@ def run(args: argparse.Namespace) -> dict:
     """Run the study, write figures/tables into `args.out`, return a summary dict."""
     import jax
 
+    points, variances = _checked(args)
+    mesh = study_mesh_from(args)
     jax.config.update("jax_enable_x64", True)
     import jax.random as jr
 
-    from ..experiments import registration_study, write_registration_tables
+    from ..experiments import is_writer, registration_study, write_registration_tables
     from ..plot import plot_registration_study
 
-    points, variances = _checked(args)
     study = registration_study(
         jr.PRNGKey(args.seed),
         num_trials=args.trials,
         point_counts=points,
         pixel_variances=variances,
         workers=args.workers,
-        progress=not args.no_progress,
+        mesh=mesh,
+        progress=not args.no_progress and is_writer(),
     )
+    devices = 1 if mesh is None else int(mesh.devices.size)
+    if not is_writer():  # process 0 writes the folder
+        return {"devices": devices}
     files = write_registration_tables(study, args.out) + plot_registration_study(study, args.out)
     summary = {
         "compile_seconds": study.compile_seconds,
         "run_seconds": study.run_seconds,
+        "devices": devices,
         "files": [str(f) for f in files],
     }
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(
-        f"registration study: compile {study.compile_seconds:.1f} s, run {study.run_seconds:.1f} s"
-    )
+    print(f"registration study: compile {study.compile_seconds:.1f} s, run "
+          f"{study.run_seconds:.1f} s on {devices} device(s)")  # fmt: skip
     for f in files:
         print(f"  wrote {f}")
     return summary

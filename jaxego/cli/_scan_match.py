@@ -5,12 +5,15 @@ import csv
 import json
 from pathlib import Path
 
+from ._devices import add_device_arguments
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=300, help="test trials per scene")
     p.add_argument("--calibration", type=int, default=200, help="κ calibration trials")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("reproduce_out/scan_match_study"))
+    add_device_arguments(p)
 
 
 def run(args: argparse.Namespace) -> list[dict]:
@@ -19,23 +22,23 @@ def run(args: argparse.Namespace) -> list[dict]:
 
     jax.config.update("jax_enable_x64", True)
     import jax.random as jr
+    import numpy as np
 
     from .. import sim
     from ..experiments import scan_match_markdown, scan_match_study
     from ..plot import plot_nees_study, plot_scan_match
-    import numpy as np
-
     from ..scan_matching import plan_lattice, scan_match
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     scenes = {
         "corridor": sim.corridor_scene(),
         "cluttered room": sim.cluttered_room_scene(jr.PRNGKey(7)),
     }
-    rows = scan_match_study(
-        jr.PRNGKey(args.seed), scenes, num_trials=args.trials, num_calibration=args.calibration
-    )
+    rows = scan_match_study(jr.PRNGKey(args.seed), scenes, num_trials=args.trials,
+                            num_calibration=args.calibration, mesh=mesh)  # fmt: skip
+    if not is_writer():  # process 0 writes the folder
+        return rows
+    out.mkdir(parents=True, exist_ok=True)
     md = scan_match_markdown(rows, args.trials)
     (out / "scan_match_nees.md").write_text(md)
     with open(out / "scan_match_nees.csv", "w", newline="") as f:

@@ -38,9 +38,9 @@ def run(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from .. import io, trajectory
+    from ..experiments._concurrency import run_concurrently
     from ..pipelines import end_to_end_drift, run_stereo_sequence, sequence_features
     from ..plot import plot_stereo_trajectories
-    from ..experiments._concurrency import run_concurrently
     from ..stereo import StepParameters
 
     sequence = io.read_stereo_sequence(args.directory)

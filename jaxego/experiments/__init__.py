@@ -1,5 +1,18 @@
 """Reproductions of the papers' experiments, as functions returning arrays and tables."""
 
+from ._egomotion_study import (
+    PAPER_A_TABLE_I as PAPER_A_TABLE_I,
+    STUDY_LATTICE as STUDY_LATTICE,
+    STUDY_MATCH_CORRELATION as STUDY_MATCH_CORRELATION,
+    calibrate_match_correlation as calibrate_match_correlation,
+    corridor_experiment as corridor_experiment,
+    method_parameters as method_parameters,
+    room_trials as room_trials,
+    study_method as study_method,
+    study_room as study_room,
+    table_one as table_one,
+    table_one_markdown as table_one_markdown,
+)
 from ._registration_study import (
     PAPER_B_EULER_DEG as PAPER_B_EULER_DEG,
     PAPER_B_TRANSLATION_MM as PAPER_B_TRANSLATION_MM,
@@ -21,28 +34,26 @@ from ._scan_match_study import (
     MatchTrials as MatchTrials,
     TrialDiffs as TrialDiffs,
     calibrate_kappa as calibrate_kappa,
-    recommended_parameters as recommended_parameters,
     match_nll as match_nll,
     match_trials as match_trials,
     nees_band as nees_band,
     plan_for_scene as plan_for_scene,
+    recommended_parameters as recommended_parameters,
     scan_match_markdown as scan_match_markdown,
     scan_match_study as scan_match_study,
     summarize_trials as summarize_trials,
     trial_diffs as trial_diffs,
     trials_from_diffs as trials_from_diffs,
 )
-from ._egomotion_study import (
-    PAPER_A_TABLE_I as PAPER_A_TABLE_I,
-    STUDY_LATTICE as STUDY_LATTICE,
-    STUDY_MATCH_CORRELATION as STUDY_MATCH_CORRELATION,
-    calibrate_match_correlation as calibrate_match_correlation,
-    corridor_experiment as corridor_experiment,
-    method_parameters as method_parameters,
-    room_trials as room_trials,
-    study_room as study_room,
-    table_one as table_one,
-    table_one_markdown as table_one_markdown,
+from ._sharding import (
+    agree as agree,
+    gather as gather,
+    initialize_distributed as initialize_distributed,
+    is_writer as is_writer,
+    map_trials_sharded as map_trials_sharded,
+    replicated as replicated,
+    study_mesh as study_mesh,
+    trial_mesh as trial_mesh,
 )
 from ._stereo_lab import (
     PAPER_B_TABLE_2 as PAPER_B_TABLE_2,

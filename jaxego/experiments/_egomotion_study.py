@@ -10,11 +10,11 @@ import json
 import math
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import PRNGKeyArray
 
 from .._custom_types import PRNGKeys
@@ -42,6 +42,7 @@ from ..sim import (
     straight_controls,
 )
 from ._scan_match_study import CHI2_3_95, CHI2_3_MEDIAN, nees_band, recommended_parameters
+from ._sharding import agree, agree_text, gather, is_writer, map_trials_sharded
 
 #: paper A Table I: error std of x (mm), y (mm), θ (rad) in robot-local coordinates
 PAPER_A_TABLE_I = {
@@ -68,6 +69,23 @@ def method_parameters(method: str, kappa: float = 0.45) -> MatchParameters:
     if method == "without_uncertainty":
         return MatchParameters.paper()
     return recommended_parameters(kappa)
+
+
+def _agree_json(path: Path):
+    """The JSON in `path` as process 0 reads it, on every process."""
+    return json.loads(agree_text(path.read_text() if is_writer() else ""))
+
+
+def _agree_npz(path: Path) -> dict:
+    """A saved chunk (`np.savez`) as process 0 reads it, on every process (the others need
+    not see the file)."""
+    if jax.process_count() == 1:
+        return dict(np.load(path))
+    data = dict(np.load(path)) if is_writer() else {}
+    meta = {n: [list(a.shape), str(a.dtype)] for n, a in data.items()}
+    meta = json.loads(agree_text(json.dumps(meta)))
+    return {n: np.asarray(agree(data.get(n, np.zeros(tuple(shape), np.dtype(dtype)))))
+            for n, (shape, dtype) in meta.items()}  # fmt: skip
 
 
 def study_method(name: str, k: int = 5, match_correlation=0.0) -> AbstractEgoMotionMethod:
@@ -132,11 +150,11 @@ def _room_run(key: PRNGKeyArray, world, num_steps: int, num_bearings: int):
 
 
 @functools.partial(jax.jit, static_argnames=("method", "k", "num_steps", "num_bearings",
-                                             "lattice_shape"))  # fmt: skip
+                                             "lattice_shape", "mesh"))  # fmt: skip
 def room_trials(
     keys, world, *, method: str, k: int = 5, num_steps: int = 12, num_bearings: int = 360,
     params: MatchParameters | None = None, match_correlation=0.0,
-    lattice_shape: LatticeShape = STUDY_LATTICE,
+    lattice_shape: LatticeShape = STUDY_LATTICE, mesh: Mesh | None = None,
 ) -> dict:  # fmt: skip
     """Per-step ego-motion errors in robot-local coordinates over room runs.
 
@@ -144,13 +162,14 @@ def room_trials(
     vectorised window-filter steps already; on a CPU the map traces, compiles and runs
     faster than `vmap`, with the same NEES.
 
-    `match_correlation` (traced) is the filter's ρ (proposed method only).
+    `match_correlation` (traced) is the filter's ρ (proposed method only). With a `mesh`
+    (`trial_mesh`) the runs are split over its devices.
     Returns a dict of arrays `(N, T-1, ...)`: `error` (estimated − true ego-motion, θ
     wrapped), `nees` (3 dof, of the estimated ego-motion covariance), `pose_nees` (of the
     global pose and its covariance) and `used`.
     """
 
-    def one(key):
+    def one(key, world, params, match_correlation):
         run = _room_run(key, world, num_steps, num_bearings)
         sol = run_egomotion(
             run.profiles, run.odometry, run.odometry_cov, sensor=paper_a_omnistereo(),
@@ -167,7 +186,7 @@ def room_trials(
         return {"error": e, "nees": nees, "pose_nees": pose_nees,
                 "used": jnp.sum(sol.match_used[1:], -1)}  # fmt: skip
 
-    return jax.lax.map(one, keys)
+    return map_trials_sharded(one, keys, world, params, match_correlation, mesh=mesh)
 
 
 def study_room():
@@ -179,7 +198,7 @@ def study_room():
 def calibrate_match_correlation(
     keys: PRNGKeys, world=None, *, k: int = 5, num_steps: int = 12,
     num_bearings: int = 360, params: MatchParameters | None = None, iterations: int = 8,
-    lattice_shape: LatticeShape = STUDY_LATTICE,
+    lattice_shape: LatticeShape = STUDY_LATTICE, mesh: Mesh | None = None,
 ) -> tuple[float, list[dict]]:  # fmt: skip
     r"""Choose the window filter's match correlation ρ on simulated calibration runs.
 
@@ -206,7 +225,7 @@ def calibrate_match_correlation(
         res = room_trials(keys, world, method="proposed", k=k, num_steps=num_steps,
                           num_bearings=num_bearings, params=params,
                           match_correlation=jnp.asarray(rho),
-                          lattice_shape=lattice_shape)  # fmt: skip
+                          lattice_shape=lattice_shape, mesh=mesh)  # fmt: skip
         nees = np.asarray(res["nees"]).reshape(-1)
         history.append({"rho": rho, "mean_nees": float(nees.mean()),
                         "median_nees": float(np.median(nees))})  # fmt: skip
@@ -228,7 +247,7 @@ def calibrate_match_correlation(
 def table_one(
     key: PRNGKeyArray, *, num_trials: int = 40, chunk: int = 10, k: int = 5, num_steps: int = 12,
     match_correlation: float | None = None, calibration_trials: int = 40,
-    out_dir: str | Path | None = None, progress: bool = True,
+    out_dir: str | Path | None = None, progress: bool = True, mesh: Mesh | None = None,
 ) -> list[dict]:  # fmt: skip
     """Paper A Table I in simulation: error std of the per-step ego-motion (robot-local x, y,
     θ) for the proposed method, [8] and [7], with coverage and mean NEES of the per-step
@@ -239,25 +258,28 @@ def table_one(
     `calibration_trials` runs whose keys are independent of the table's (or the given
     `match_correlation`). Trials run in chunks of `chunk` vmapped runs; with `out_dir`,
     each finished chunk is saved (`partial/<method>_<i>….npz`) and reused on a restart.
+    With a `mesh` (`trial_mesh`) each chunk's runs are split over its devices; in a
+    multi-host run process 0 writes the saved chunks and says which exist.
     """
     from tqdm.auto import tqdm
 
     world = study_room()
     keys = jr.split(key, num_trials)
     part = Path(out_dir) / "partial" if out_dir is not None else None
-    if part is not None:
+    if part is not None and is_writer():
         part.mkdir(parents=True, exist_ok=True)
     calibration = []
     if match_correlation is None:
         cal_file = part / f"rho_{calibration_trials}_{num_steps}_{k}.json" if part else None
-        if cal_file is not None and cal_file.exists():
-            rho, calibration = json.loads(cal_file.read_text())
+        saved = cal_file is not None and agree(cal_file.exists())
+        if saved:
+            rho, calibration = _agree_json(cal_file)
         else:
             rho, calibration = calibrate_match_correlation(
                 jr.split(jr.fold_in(key, 1), calibration_trials), world, k=k,
-                num_steps=num_steps,
+                num_steps=num_steps, mesh=mesh,
             )  # fmt: skip
-            if cal_file is not None:
+            if cal_file is not None and is_writer():
                 cal_file.write_text(json.dumps([rho, calibration]))
     else:
         rho = float(match_correlation)
@@ -272,14 +294,14 @@ def table_one(
         for c in range(n_chunks):
             stem = f"{name}_{c:04d}_{chunk}_{num_steps}_{k}_{corr:.6g}"
             f = part / f"{stem}.npz" if part else None
-            if f is not None and f.exists():
-                parts.append(dict(np.load(f)))
+            if f is not None and agree(f.exists()):
+                parts.append(_agree_npz(f))
             else:
                 res = room_trials(keys[c * chunk:(c + 1) * chunk], world, method=method, k=k,
                                   num_steps=num_steps, params=method_parameters(method),
-                                  match_correlation=jnp.asarray(corr))  # fmt: skip
-                res = {n: np.asarray(v) for n, v in res.items()}
-                if f is not None:
+                                  match_correlation=jnp.asarray(corr), mesh=mesh)  # fmt: skip
+                res = gather(res)
+                if f is not None and is_writer():
                     np.savez(f, **res)
                 parts.append(res)
             bar.update()

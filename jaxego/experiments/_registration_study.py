@@ -10,15 +10,17 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray, Shaped
 
 from .._numerics import psd_solve
-from .._results import RESULTS
+from .._results import RESULTS, result_index
 from ..geometry import from_euler, so3_log
 from ..registration import register, register_pixels, registration_crlb
 from ..sensors import StereoCamera, bumblebee
 from ..sim import simulate_stereo_pair
 from ._concurrency import run_concurrently
+from ._sharding import gather, map_trials_sharded, replicated
 
 #: (label, objective, solver) of every method in the study; "pixels" is the image-space ML.
 REGISTRATION_METHODS: tuple[tuple[str, str, str], ...] = (
@@ -85,10 +87,10 @@ def registration_trial(
             # start register_pixels would compute itself)
             ml = solutions.get(("ml", "joint"))
             sol = register_pixels(
-                camera,
                 s.pixels_src,
                 s.pixels_dst,
                 pixel_variance,
+                camera=camera,
                 mask=s.mask,
                 initial=None if ml is None else (ml.rotation, ml.translation),
                 throw=False,
@@ -116,7 +118,7 @@ def registration_trial(
                 sol.residual,
                 err**2,
                 nees,
-                sol.result._value,
+                result_index(sol.result),
             )
         )
     crlb = registration_crlb(s.points_src, s.true_src_cov, s.true_dst_cov, s.rotation, s.mask)
@@ -159,15 +161,16 @@ class RegistrationStudy(eqx.Module):
     run_seconds: float = eqx.field(static=True)
 
 
-def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int):
+def map_trials(trial, keys: Shaped[PRNGKeyArray, " num_trials"], *args, batch_size: int,
+               mesh: Mesh | None = None):  # fmt: skip
     """`trial(key, *args)` for every key, stacked along a leading trial axis.
 
     `lax.map` over chunks of `batch_size` vmapped trials (a remainder runs as one more vmap);
-    `batch_size=1` is a plain `lax.map`, one trial at a time, with no `vmap` at all.
+    `batch_size=1` is a plain `lax.map`, one trial at a time, with no `vmap` at all. With a
+    `mesh` the trials are split over its devices (`map_trials_sharded`).
     """
-    if batch_size == 1:
-        return jax.lax.map(lambda key: trial(key, *args), keys)
-    return jax.lax.map(lambda key: trial(key, *args), keys, batch_size=batch_size)
+    return map_trials_sharded(trial, keys, *args, mesh=mesh,
+                              batch_size=None if batch_size == 1 else batch_size)  # fmt: skip
 
 
 def registration_study(
@@ -181,6 +184,7 @@ def registration_study(
     methods: Sequence[tuple[str, str, str]] = REGISTRATION_METHODS,
     batch_size: int = 1,
     workers: int | None = None,
+    mesh: Mesh | None = None,
     progress: bool = True,
 ) -> RegistrationStudy:
     """Run paper B's Monte Carlo study: `num_trials` trials per (σ², n) cell.
@@ -198,6 +202,12 @@ def registration_study(
     two threads ran the study's cells ~1.5× faster on a 2-core CPU (results identical: each
     cell is the same compiled call). All trials use `throw=False`; failures are counted in
     `failure_rate`.
+
+    With a `mesh` (`trial_mesh`: the devices of this host, or of every host after
+    `initialize_distributed`) each cell's trials are split over its devices and the cells run
+    one after another; the tables are those of the unsharded study to rounding (each trial is
+    the same computation; see `map_trials_sharded`). Every process of a multi-host run
+    returns the whole study.
     """
     camera = bumblebee() if camera is None else camera
     rotation, translation = paper_b_motion()
@@ -215,21 +225,24 @@ def registration_study(
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if workers is not None and workers < 1:  # checked here, not after the ~30 s compile
         raise ValueError(f"workers must be >= 1, got {workers}")
-    batched = jax.jit(functools.partial(map_trials, trial, batch_size=min(batch_size, num_trials)))
+    batched = jax.jit(functools.partial(map_trials, trial, batch_size=min(batch_size, num_trials),
+                                        mesh=mesh))  # fmt: skip
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))
+
+    def inputs(i, j):
+        return replicated((keys[i, j], jnp.asarray(point_counts[j]),
+                           jnp.asarray(pixel_variances[i], float)), mesh)  # fmt: skip
+
     t0 = time.perf_counter()
-    compiled = batched.lower(
-        keys[0, 0], jnp.asarray(point_counts[0]), jnp.asarray(pixel_variances[0], float)
-    ).compile()
+    compiled = batched.lower(*inputs(0, 0)).compile()
     compile_seconds = time.perf_counter() - t0
     cells = [(i, j) for i in range(len(pixel_variances)) for j in range(len(point_counts))]
 
     def run_cell(cell: tuple[int, int]) -> TrialMetrics:
-        i, j = cell
-        res = compiled(
-            keys[i, j], jnp.asarray(point_counts[j]), jnp.asarray(pixel_variances[i], float)
-        )
-        return jax.tree.map(np.asarray, res)
+        return gather(compiled(*inputs(*cell)))
+
+    if mesh is not None:  # the devices share the cells' trials: one cell at a time
+        workers = 1
 
     t0 = time.perf_counter()
     out = dict(
@@ -262,7 +275,7 @@ def _aggregate(
         ]
     }
     crlb_t, crlb_r = np.zeros((nv, nc)), np.zeros((nv, nc))
-    ok_code = RESULTS.successful._value
+    ok_code = result_index(RESULTS.successful)
     for (i, j), m in out.items():
         ok = m.result == ok_code  # (trials, methods)
         w = ok.astype(float)

@@ -18,16 +18,19 @@ choice and the calibrated one.
 import functools
 import math
 import time
+import zlib
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .._custom_types import PRNGKeys
 from .._numerics import wrap_angle
+from .._results import result_index
 from ..scan_matching import (
     LatticeDiff,
     LatticeShape,
@@ -38,6 +41,7 @@ from ..scan_matching import (
     scan_match_diff,
 )
 from ..sim import ScanScene, simulate_scan_pair
+from ._sharding import map_trials_sharded
 from ._tuning import gaussian_nll
 
 #: χ²(3) 95 % quantile (coverage of the 3D error ellipsoid)
@@ -60,7 +64,7 @@ def _solve3(a, b):
 
 
 def _match_pair(key, scene: ScanScene, shape: LatticeShape, params: MatchParameters):
-    """Simulate one pair of `scene` and match it: `(MatchResult, error)`, θ error wrapped."""
+    """Simulate one pair of `scene` and match it: `(MatchSolution, error)`, θ error wrapped."""
     pair = simulate_scan_pair(key, scene)
     r = scan_match(
         pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
@@ -75,8 +79,9 @@ def _pose_error(mean, truth):
 
 
 def match_trials(
-    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
-) -> MatchTrials:
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters,
+    mesh: Mesh | None = None,
+) -> MatchTrials:  # fmt: skip
     """Run `scan_match` on one simulated pair per key (vmapped, compiled calls).
 
     Without refinement passes the trials are two compiled calls: the κ-independent lattice
@@ -89,13 +94,14 @@ def match_trials(
         shape: static lattice shape.
         params: matcher parameters (traced fields may differ between calls without
             recompiling).
+        mesh: `None`, or a `trial_mesh` to split the trials over its devices.
 
     Returns:
         `MatchTrials`.
     """
     if params.refinement_passes:
-        return _refined_match_trials(keys, scene, shape, params)
-    return trials_from_diffs(trial_diffs(keys, scene, shape, params), params.kappa)
+        return _refined_match_trials(keys, scene, shape, params, mesh)
+    return trials_from_diffs(trial_diffs(keys, scene, shape, params, mesh), params.kappa)
 
 
 class TrialDiffs(eqx.Module):
@@ -105,18 +111,19 @@ class TrialDiffs(eqx.Module):
     truth: Float[Array, "*num_trials 3"]
 
 
-@functools.partial(jax.jit, static_argnames=("shape",))
+@functools.partial(jax.jit, static_argnames=("shape", "mesh"))
 def trial_diffs(
-    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
-) -> TrialDiffs:
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters,
+    mesh: Mesh | None = None,
+) -> TrialDiffs:  # fmt: skip
     """Simulate one pair per key and evaluate its lattice (`scan_match_diff`; no refinement
     passes): everything of `match_trials` that does not depend on κ.
 
     The pairs are mapped one at a time (`lax.map`): each lattice is vectorised over its
     positions already, and on a CPU the map runs as fast as `vmap` or faster, with the same
-    Diff lattices."""
+    Diff lattices. With a `mesh` the keys are split over its devices."""
 
-    def one(key):
+    def one(key, scene, params):
         pair = simulate_scan_pair(key, scene)
         d = scan_match_diff(
             pair.current, pair.previous, pair.prior_mean, pair.prior_cov, sensor=scene.sensor,
@@ -124,7 +131,7 @@ def trial_diffs(
         )  # fmt: skip
         return TrialDiffs(d, pair.truth)
 
-    return jax.lax.map(one, keys)
+    return map_trials_sharded(one, keys, scene, params, mesh=mesh)
 
 
 @jax.jit
@@ -141,14 +148,18 @@ def trials_from_diffs(evaluated: TrialDiffs, kappa: Float[Array, ""] | float) ->
 
 def _trial_metrics(r, e) -> MatchTrials:
     nees = e @ _solve3(r.covariance, e)
-    return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, r.result._value)
+    return MatchTrials(e, jnp.sqrt(jnp.diag(r.covariance)), nees, result_index(r.result))
 
 
-@functools.partial(jax.jit, static_argnames=("shape",))
+@functools.partial(jax.jit, static_argnames=("shape", "mesh"))
 def _refined_match_trials(
-    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters
-) -> MatchTrials:
-    return jax.vmap(lambda key: _trial_metrics(*_match_pair(key, scene, shape, params)))(keys)
+    keys: PRNGKeys, scene: ScanScene, shape: LatticeShape, params: MatchParameters,
+    mesh: Mesh | None = None,
+) -> MatchTrials:  # fmt: skip
+    if mesh is None:
+        return jax.vmap(lambda key: _trial_metrics(*_match_pair(key, scene, shape, params)))(keys)
+    return map_trials_sharded(lambda key, scene, params: _trial_metrics(
+        *_match_pair(key, scene, shape, params)), keys, scene, params, mesh=mesh)  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
@@ -163,7 +174,7 @@ def match_nll(
 
     def one(key):
         r, e = _match_pair(key, scene, shape, params)
-        return gaussian_nll(r.covariance, e), r.result._value == 0
+        return gaussian_nll(r.covariance, e), result_index(r.result) == 0
 
     nll, ok = jax.vmap(one)(keys)
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
@@ -189,6 +200,7 @@ def calibrate_kappa(
     target: float | None = None,
     bounds: tuple[float, float] = (1e-3, 10.0),
     num_iterations: int = 12,
+    mesh: Mesh | None = None,
 ) -> float:
     """κ for which the mean (or median) NEES over `keys` hits its χ²(3) value (bisection on
     log κ).
@@ -209,13 +221,14 @@ def calibrate_kappa(
     reduce = jnp.mean if statistic == "mean" else jnp.median
 
     # the lattices do not depend on κ: evaluated once, then only the response per κ
-    evaluated = None if params.refinement_passes else trial_diffs(keys, scene, shape, params)
+    evaluated = None if params.refinement_passes else trial_diffs(keys, scene, shape, params,
+                                                                   mesh)  # fmt: skip
 
     def mean_nees(log_kappa):
         kappa = jnp.asarray(math.exp(log_kappa))
         if evaluated is None:
             p = eqx.tree_at(lambda q: q.kappa, params, kappa)
-            return float(reduce(match_trials(keys, scene, shape, p).nees))
+            return float(reduce(match_trials(keys, scene, shape, p, mesh).nees))
         return float(reduce(trials_from_diffs(evaluated, kappa).nees))
 
     for _ in range(num_iterations):
@@ -266,6 +279,7 @@ def scan_match_study(
     *,
     num_trials: int = 200,
     num_calibration: int = 200,
+    mesh: Mesh | None = None,
 ) -> list[dict]:
     """Accuracy and NEES of the matcher in each scene, for four configurations.
 
@@ -274,6 +288,9 @@ def scan_match_study(
     with κ = 1 and with κ calibrated on a separate set of trials, and jaxego's defaults
     (`MatchParameters()` on `plan_lattice`'s default lattice: no calibration).
 
+    With a `mesh` (`trial_mesh`) every configuration's trials are split over its devices;
+    the rows are those of the unsharded study to rounding.
+
     Returns:
         One row (dict) per scene × configuration, with `summarize_trials` fields, κ,
         the lattice shape and the seconds taken.
@@ -281,7 +298,8 @@ def scan_match_study(
     LIKELIHOOD = recommended_parameters()
     rows = []
     for name, scene in scenes.items():
-        k_cal, k_test = jr.split(jr.fold_in(key, hash(name) % 2**31))
+        # a stable hash of the name (Python's `hash` of a str changes between processes)
+        k_cal, k_test = jr.split(jr.fold_in(key, zlib.crc32(name.encode()) % 2**31))
         cal_keys = jr.split(k_cal, num_calibration)
         test_keys = jr.split(k_test, num_trials)
         default_shape = plan_lattice(np.asarray(scene.prior_cov),
@@ -296,7 +314,7 @@ def scan_match_study(
         ]  # fmt: skip
         for label, shape, params in configs:
             t0 = time.perf_counter()
-            trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
+            trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params, mesh))
             rows.append(
                 dict(scene=name, method=label, kappa=float(params.kappa), shape=tuple(shape),
                      seconds=time.perf_counter() - t0, **summarize_trials(trials))
@@ -304,9 +322,9 @@ def scan_match_study(
         shape = plan_for_scene(scene, n_sigma=3.0)
         params = LIKELIHOOD
         t0 = time.perf_counter()
-        kappa = calibrate_kappa(cal_keys, scene, shape, params, statistic="median")
+        kappa = calibrate_kappa(cal_keys, scene, shape, params, statistic="median", mesh=mesh)
         params = eqx.tree_at(lambda q: q.kappa, params, jnp.asarray(kappa))
-        trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params))
+        trials = jax.block_until_ready(match_trials(test_keys, scene, shape, params, mesh))
         rows.append(
             dict(scene=name, method="likelihood, calibrated κ, 3σ", kappa=kappa,
                  shape=tuple(shape), seconds=time.perf_counter() - t0,

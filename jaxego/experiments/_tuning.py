@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.sharding import Mesh
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
@@ -36,6 +37,7 @@ from .._results import RESULTS
 from ..scan_matching import LatticeShape, MatchParameters, scan_match
 from ..scan_matching._lattice import _check_psd
 from ..sensors import AbstractSensorModel, RangeProfile
+from ._sharding import map_trials_sharded
 
 #: tunable names → their constraint ("positive" or "unit" interval); "sigma" is the sensor's
 TUNABLE_FIELDS = {
@@ -57,7 +59,8 @@ class MatcherTuning(eqx.Module):
         initial_loss, final_loss: the mean NLL at the start and at the tuned parameters.
         num_matched: pairs whose match succeeded at the tuned parameters (the loss's N).
         num_steps: BFGS steps taken.
-        result: optimistix's result code (`successful`, or e.g. the step cap).
+        result: the `RESULTS` code of the BFGS solve (`successful`, or e.g.
+            `max_steps_reached`).
     """
 
     params: MatchParameters
@@ -67,7 +70,7 @@ class MatcherTuning(eqx.Module):
     final_loss: Float[Array, ""]
     num_matched: Int[Array, ""]
     num_steps: Int[Array, ""]
-    result: optx.RESULTS
+    result: RESULTS
     fields: tuple[str, ...] = eqx.field(static=True)
 
 
@@ -89,6 +92,7 @@ def matcher_nll(
     sensor: AbstractSensorModel,
     lattice_shape: LatticeShape,
     params: MatchParameters,
+    mesh: Mesh | None = None,
 ) -> tuple[Float[Array, ""], Bool[Array, " N"]]:
     """Mean NLL of `truth` under `scan_match`'s Gaussians over N pairs, and which matched.
 
@@ -98,6 +102,7 @@ def matcher_nll(
             previous one, as for `scan_match`).
         truth: `(N, 3)` true relative poses.
         sensor, lattice_shape, params: as for `scan_match` (traced fields differentiable).
+        mesh: `None`, or a `trial_mesh` to split the pairs over its devices.
 
     Returns:
         `(loss, matched)`: the mean over successful matches with a finite truth (0 if none)
@@ -109,7 +114,8 @@ def matcher_nll(
 
     _check_pairs(current, previous, prior_mean, prior_cov, truth)
 
-    def one(cur, prev, mean, cov, x):
+    def one(pair, sensor, params):
+        cur, prev, mean, cov, x = pair
         r = scan_match(cur, prev, mean, cov, sensor=sensor, lattice_shape=lattice_shape,
                        params=params, throw=False)  # fmt: skip
         finite = jnp.all(jnp.isfinite(x))
@@ -118,7 +124,8 @@ def matcher_nll(
         # a flagged match carries the prior (finite): its NLL is computed and masked
         return gaussian_nll(r.covariance, e.at[2].set(wrap_angle(e[2]))), ok
 
-    nll, ok = jax.vmap(one)(current, previous, prior_mean, prior_cov, truth)
+    nll, ok = map_trials_sharded(one, (current, previous, prior_mean, prior_cov, truth), sensor,
+                                 params, mesh=mesh, vectorize=True)  # fmt: skip
     count = jnp.sum(ok)
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(count, 1).astype(nll.dtype), ok
 
@@ -204,6 +211,7 @@ def tune_matcher(
     max_steps: int = 40,
     rtol: float = 1e-5,
     atol: float = 1e-5,
+    mesh: Mesh | None = None,
 ) -> MatcherTuning:
     """Tune `fields` of the matcher by minimising `matcher_nll` over N pairs with the truth.
 
@@ -227,6 +235,8 @@ def tune_matcher(
         grid_spread: half-width of the grid in the unconstrained coordinates.
         max_steps: BFGS step cap (the last iterate is returned, flagged in `result`).
         rtol, atol: BFGS tolerances on the unconstrained coordinates.
+        mesh: `None`, or a `trial_mesh`: every loss evaluation splits the pairs over its
+            devices (the same tuning to rounding).
 
     Returns:
         `MatcherTuning`.
@@ -250,22 +260,22 @@ def tune_matcher(
     dtype = jnp.result_type(current.values.dtype, jnp.asarray(prior_mean).dtype)
     z0 = np.asarray([_to_unconstrained(n, v) for n, v in zip(fields, start)])
     axis = np.linspace(-grid_spread, grid_spread, grid_points) if grid_points > 1 else [0.0]
-    mesh = np.meshgrid(*[axis] * len(fields), indexing="ij")
-    offsets = np.stack(mesh, axis=-1).reshape(-1, len(fields))
+    corners = np.meshgrid(*[axis] * len(fields), indexing="ij")
+    offsets = np.stack(corners, axis=-1).reshape(-1, len(fields))
     # the grid's centre (flat index (G - 1) / 2 of an odd, symmetric grid) is the start itself
     grid = jnp.asarray(z0 + offsets, dtype)
     data = (current, previous, jnp.asarray(prior_mean), jnp.asarray(prior_cov),
             jnp.asarray(truth))  # fmt: skip
-    settings = dict(max_steps=max_steps, rtol=rtol, atol=atol)
+    settings = dict(max_steps=max_steps, rtol=rtol, atol=atol, mesh=mesh)
     return _tune(grid, data, params, sensor, fields=fields, lattice_shape=lattice_shape,
                  **settings)  # fmt: skip
 
 
 @compiled
-def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol):
+def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol, mesh):
     def loss(z, data):
         p, s = _with_values(fields, _from_unconstrained(fields, z), params, sensor)
-        return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p)[0]
+        return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p, mesh=mesh)[0]
 
     grid_loss = jax.lax.map(lambda z: loss(z, data), grid)
     seed = grid[jnp.argmin(grid_loss)]
@@ -273,7 +283,8 @@ def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol,
                         max_steps=max_steps, throw=False)  # fmt: skip
     values = _from_unconstrained(fields, sol.value)
     p, s = _with_values(fields, values, params, sensor)
-    final, matched = matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p)
+    final, matched = matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p,
+                                 mesh=mesh)  # fmt: skip
     return MatcherTuning(
         params=p,
         sensor=s,
@@ -282,6 +293,6 @@ def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol,
         final_loss=final,
         num_matched=jnp.sum(matched),
         num_steps=sol.stats["num_steps"],
-        result=sol.result,
+        result=RESULTS.promote(sol.result),
         fields=fields,
     )

@@ -6,6 +6,15 @@ from ._egomotion import (
     plan_egomotion_lattice as plan_egomotion_lattice,
     run_egomotion as run_egomotion,
 )
+from ._likelihood import (
+    MatchScaleFit as MatchScaleFit,
+    fit_match_covariance_scales as fit_match_covariance_scales,
+)
+from ._local_map_odometry import (
+    LocalMapStep as LocalMapStep,
+    fuse_degenerate as fuse_degenerate,
+    local_map_step as local_map_step,
+)
 from ._methods import (
     LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
     AbstractEgoMotionMethod as AbstractEgoMotionMethod,
@@ -15,20 +24,11 @@ from ._methods import (
     WithoutUncertainty as WithoutUncertainty,
     egomotion_method as egomotion_method,
 )
-from ._settings import FilterSettings as FilterSettings
-from ._local_map_odometry import (
-    LocalMapStep as LocalMapStep,
-    fuse_degenerate as fuse_degenerate,
-    local_map_step as local_map_step,
-)
-from ._likelihood import (
-    MatchScaleFit as MatchScaleFit,
-    fit_match_covariance_scales as fit_match_covariance_scales,
-)
 from ._robust import (
     StudentTFit as StudentTFit,
     fit_innovation_t as fit_innovation_t,
 )
+from ._settings import FilterSettings as FilterSettings
 from ._window_filter import (
     InnovationConsistency as InnovationConsistency,
     WindowFilterSolution as WindowFilterSolution,

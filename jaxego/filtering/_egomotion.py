@@ -34,8 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .._custom_types import ScalarLike
-from .._results import RESULTS
+from .._results import RESULTS, result_index
 from ..geometry import se2_between, se2_compose
 from ..scan_matching import (
     LatticeShape,
@@ -94,7 +93,7 @@ class EgoMotionSolution(eqx.Module):
             odometry or its covariance was not finite or not PSD — that step ran on a zero
             motion with the median odometry covariance, and the run is not to be trusted.
         edge_mass, inlier_fraction, covariance_inflation: `(T,)` the diagnostics of each
-            scan's (newest) match (see `MatchResult`).
+            scan's (newest) match (see `MatchSolution`).
     """
 
     ego_motions: Float[Array, "T 3"]
@@ -243,13 +242,13 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
             res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(
                 prev, mean[pos], cov[pos]
             )
-            ok = hex_[pos] & (res.result._value == RESULTS.successful._value)
+            ok = hex_[pos] & (res.result == RESULTS.successful)
             eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), (k + 1, 3, 3))
             return (jnp.zeros((k + 1, 3), dtype).at[pos].set(res.mean),
                     eye.at[pos].set(res.covariance),
                     jnp.zeros((k + 1,), bool).at[pos].set(ok),
-                    jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
-                    .at[pos].set(res.result._value),
+                    jnp.full((k + 1,), result_index(RESULTS.not_matched), jnp.int32)
+                    .at[pos].set(result_index(res.result)),
                     jax.tree_util.tree_map(lambda a: a[0], res))  # fmt: skip
 
         def body(carry, x):
@@ -263,8 +262,8 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
                 res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(
                     prev, mean, cov
                 )
-                ok = hex_[: k + 1] & (res.result._value == RESULTS.successful._value)
-                means, covs, codes = res.mean, res.covariance, res.result._value
+                ok = hex_[: k + 1] & (res.result == RESULTS.successful)
+                means, covs, codes = res.mean, res.covariance, result_index(res.result)
                 newest = jax.tree_util.tree_map(lambda a: a[0], res)
             else:
                 means, covs, ok, codes, newest = sparse_matches(state, hist, mean, cov, cur)
@@ -326,10 +325,10 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
                                   params=params)  # fmt: skip
             res = step.match
             ok = step.action != ODOMETRY
-            codes = jnp.full((k + 1,), RESULTS.not_matched._value, jnp.int32)
+            codes = jnp.full((k + 1,), result_index(RESULTS.not_matched), jnp.int32)
             used = jnp.zeros((k + 1,), bool).at[0].set(ok)
             return accumulate(carry, x, step.motion, step.covariance, res, ok,
-                              codes.at[0].set(res.result._value), used, step.action,
+                              codes.at[0].set(result_index(res.result)), used, step.action,
                               nis=step.innovation_nis)  # fmt: skip
 
     else:
@@ -346,7 +345,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
             rel = se2_between(gposes[0][None], gposes[:num_prev])
             res = fn(cur, prev, rel, u, uc, previous_mask=hex_[:num_prev], **match_kw)
             ok = res.result == RESULTS.successful
-            codes = jnp.zeros((k + 1,), jnp.int32).at[0].set(res.result._value)
+            codes = jnp.zeros((k + 1,), jnp.int32).at[0].set(result_index(res.result))
             used = jnp.zeros((k + 1,), bool).at[: min(num_prev, k + 1)].set(
                 hex_[: min(num_prev, k + 1)] & ok
             )

@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._numerics import wrap_angle
-from .._results import RESULTS
-from ..scan_matching import MatchResult, scan_match
+from .._results import RESULTS, result_index
+from ..scan_matching import MatchSolution, scan_match
 
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
@@ -51,7 +51,7 @@ class LocalMapStep(eqx.Module):
     Attributes:
         motion: `(3,)` the scan's motion from the newest map scan (its frame).
         covariance: `(3, 3)` its covariance.
-        match: the final `MatchResult`.
+        match: the final `MatchSolution`.
         action: `ACTIONS` code.
         rematches: how many wider lattices were matched.
         degenerate_directions: directions taken from the odometry (0–3).
@@ -61,7 +61,7 @@ class LocalMapStep(eqx.Module):
 
     motion: Float[Array, "3"]
     covariance: Float[Array, "3 3"]
-    match: MatchResult
+    match: MatchSolution
     action: Int[Array, ""]
     rematches: Int[Array, ""]
     degenerate_directions: Int[Array, ""]
@@ -151,7 +151,7 @@ def local_map_step(
     kw = dict(sensor=sensor, params=params, throw=False)
     first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
                        **kw)  # fmt: skip
-    edge = RESULTS.lattice_edge._value
+    edge = result_index(RESULTS.lattice_edge)
     wides = rematch_lattices(lattice_shape, growth, current.bearing_step, max_rematches)
 
     def wider(i, res):
@@ -168,7 +168,7 @@ def local_map_step(
 
     res, rematches = first, jnp.zeros((), jnp.int32)
     for i in range(max_rematches):  # a branch per re-match (gradients need fixed steps)
-        needed = res.result._value == edge
+        needed = result_index(res.result) == edge
         res = jax.lax.cond(needed, lambda r, i=i: wider(i, r), lambda r: r, res)
         rematches = rematches + needed.astype(jnp.int32)
     ok = res.result == RESULTS.successful

@@ -68,7 +68,6 @@ from ..geometry import se2_between, se2_compose
 from ._settings import FilterSettings
 
 
-
 class WindowState(eqx.Module):
     """Filter state after scan `num_scans - 1`.
 

@@ -11,7 +11,7 @@ from ._laser_calibration import (
 from ._laser_odometry import (
     CONSISTENCY_BAND as CONSISTENCY_BAND,
     Checkpoint as Checkpoint,
-    LaserOdometryResult as LaserOdometryResult,
+    LaserOdometrySolution as LaserOdometrySolution,
     laser_odometry as laser_odometry,
     plan_laser_lattice as plan_laser_lattice,
     trajectory_figure as trajectory_figure,

@@ -17,7 +17,7 @@ not look at ground truth:
 4. **Run** in compiled chunks (`checkpoint` makes it resumable), then the estimated poses are
    turned back from the scans' grid frames (`CarmenLog.bearing_offsets`) to the laser's.
 
-What each scan did is in `LaserOdometryResult.scan_report()`; `health()` summarises it.
+What each scan did is in `LaserOdometrySolution.scan_report()`; `health()` summarises it.
 """
 
 import hashlib
@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._results import result_name
 from ..filtering import (
     ACTIONS,
     AbstractEgoMotionMethod,
@@ -45,7 +46,6 @@ from ..geometry import se2_compose
 from ..io import CarmenLog, increments
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice
 from ..sensors import LaserSensor
-from .._results import result_name
 from ._laser_calibration import LogCalibration, calibrate_log, scan_poses
 
 #: the consistency band of the innovations: Σ NIS / Σ dof outside it is reported
@@ -104,7 +104,7 @@ def _fingerprint(log: CarmenLog, settings: dict) -> str:
     return h.hexdigest()
 
 
-class LaserOdometryResult(eqx.Module):
+class LaserOdometrySolution(eqx.Module):
     """The estimate of `laser_odometry` (NumPy; the log's unit and frame).
 
     Attributes:
@@ -175,7 +175,7 @@ def laser_odometry(
     chunk_size: int = 512,
     progress: bool = False,
     checkpoint: str | Path | None = None,
-) -> LaserOdometryResult:
+) -> LaserOdometrySolution:
     """Laser odometry over a whole log (see the module docs).
 
     Args:
@@ -227,7 +227,7 @@ def laser_odometry(
     odo = np.asarray(se2_compose(jnp.asarray(poses), jnp.asarray(back)), np.float64)
     if saver is not None:
         saver.remove()
-    return LaserOdometryResult(log.timestamps, est, odo, sol, calibration, lattice_shape, method,
+    return LaserOdometrySolution(log.timestamps, est, odo, sol, calibration, lattice_shape, method,
                                time.perf_counter() - start)  # fmt: skip
 
 
@@ -247,7 +247,7 @@ def window_match_lags(spec: tuple[int, ...] | str | None, k: int) -> tuple[int, 
     return None if spec is None else tuple(spec)
 
 
-def trajectory_figure(path: str | Path, result: LaserOdometryResult, *, title: str = "",
+def trajectory_figure(path: str | Path, result: LaserOdometrySolution, *, title: str = "",
                       relation_times=None, relation_errors=None) -> Path:  # fmt: skip
     """Save a PNG: the estimate over the odometry; with relations, their translation error
     over time (at the relations' first timestamps) below it."""

@@ -19,7 +19,7 @@ from ..stereo import (
     FeatureParameters,
     StepParameters,
     StereoFeatures,
-    StereoOdometryResult,
+    StereoOdometrySolution,
     estimate_pixel_variance,
     frame_features,
     stereo_odometry,
@@ -31,13 +31,13 @@ class StereoRun(NamedTuple):
     """One objective's run over a sequence.
 
     Attributes:
-        odometry: the `StereoOdometryResult` (camera-frame trajectory, steps, counts).
+        odometry: the `StereoOdometrySolution` (camera-frame trajectory, steps, counts).
         trajectory: the trajectory written out — in the body frame when the sequence has
             `body_from_camera`, else the camera's; first pose = identity; metres.
         pixel_variance: the keypoint noise variance used, px².
     """
 
-    odometry: StereoOdometryResult
+    odometry: StereoOdometrySolution
     trajectory: Trajectory
     pixel_variance: float
 

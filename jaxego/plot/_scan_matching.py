@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..scan_matching import MatchResult, predicted_view
+from ..scan_matching import MatchSolution, predicted_view
 from ..sensors import AbstractSensorModel, RangeProfile
 
 
@@ -19,7 +19,7 @@ def _ellipse(mean, cov, n_std=1.0, num=100):
 def plot_scan_match(
     current: RangeProfile,
     previous: RangeProfile,
-    result: MatchResult,
+    result: MatchSolution,
     *,
     sensor: AbstractSensorModel,
     truth=None,
@@ -33,7 +33,7 @@ def plot_scan_match(
 
     Args:
         current, previous: the matched profiles.
-        result: the `MatchResult`.
+        result: the `MatchSolution`.
         sensor: the sensor model (for the predicted view).
         truth: optional true pose `(3,)`, marked on the lattice panels.
         max_gap, gap_ratio: same-surface threshold for the predicted view.

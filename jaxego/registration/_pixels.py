@@ -182,14 +182,15 @@ def _check_initial(initial, dtype):
 
 
 def register_pixels(
-    camera: StereoCamera,
     src_pixels: Float[Array, "n 3"],
     dst_pixels: Float[Array, "n 3"],
     pixel_variance: float | Float[Array, ""] | Float[Array, "3"],
     *,
+    camera: StereoCamera,
     mask: Bool[Array, "n"] | None = None,
     max_steps: int = 30,
     rtol: float | None = None,
+    atol: float | None = None,
     initial: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
@@ -200,12 +201,13 @@ def register_pixels(
     conventions as `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
 
     Args:
-        camera: the rectified stereo camera.
         src_pixels, dst_pixels: `(n, 3)` pixel triples at $t-1$ and $t$ (n ≥ 3, static).
         pixel_variance: pixel noise variance, scalar or per coordinate `(3,)` (px²).
+        camera: the rectified stereo camera.
         mask: `(n,)` bool of correspondences to use.
         max_steps: LM iteration cap (static).
-        rtol: relative cost-decrease tolerance (default from dtype).
+        rtol, atol: the LM steps stop once an accepted step lowers the cost by at most
+            `rtol · cost + atol` (defaults from the dtype, as `register`'s).
         initial: optional start `(rotation (3, 3), translation (3,))` of the motion, e.g. an ML
             joint `register` of the same points already at hand (skips that solve) or a motion
             prior; the rotation is replaced by the nearest rotation (its polar factor).
@@ -224,7 +226,8 @@ def register_pixels(
         pixel_variance = jnp.asarray(pixel_variance, dtype if jnp.issubdtype(dtype, jnp.floating)
                                      else None)  # fmt: skip
     return _register_pixels(camera, src_pixels, dst_pixels, pixel_variance, mask=mask,
-                            max_steps=max_steps, rtol=rtol, initial=initial, throw=throw)
+                            max_steps=max_steps, rtol=rtol, atol=atol, initial=initial,
+                            throw=throw)  # fmt: skip
 
 
 @compiled
@@ -237,6 +240,7 @@ def _register_pixels(
     mask: Bool[Array, "n"] | None = None,
     max_steps: int = 30,
     rtol: float | None = None,
+    atol: float | None = None,
     initial: tuple[Float[Array, "3 3"], Float[Array, "3"]] | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
@@ -257,6 +261,7 @@ def _register_pixels(
     var = jnp.broadcast_to(var, (3,))
     mask = check_mask(mask, n)
     rtol = default_tolerances(dtype)[0] if rtol is None else rtol
+    atol = default_tolerances(dtype)[1] if atol is None else atol
 
     nonfinite_var = ~jnp.all(jnp.isfinite(var))
     bad_var = nonfinite_var | ~jnp.all(var > 0)
@@ -333,7 +338,7 @@ def _register_pixels(
         x_new = s.points + weight * jnp.stack(dx)
         c_new = total_cost(r_new, t_new, x_new)
         accept = jnp.isfinite(c_new) & (c_new < s.cost)
-        small = accept & ((s.cost - c_new) <= rtol * s.cost)
+        small = accept & ((s.cost - c_new) <= rtol * s.cost + atol)
         return _LMState(
             rotation=jnp.where(accept, r_new, s.rotation),
             translation=jnp.where(accept, t_new, s.translation),

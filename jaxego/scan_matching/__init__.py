@@ -4,6 +4,7 @@ from ._baselines import (
     match_without_kalman_filter as match_without_kalman_filter,
     match_without_uncertainty as match_without_uncertainty,
 )
+from ._evaluate import LatticeDiff as LatticeDiff
 from ._lattice import (
     MAX_LATTICE_CELLS as MAX_LATTICE_CELLS,
     PLAN_POINTS as PLAN_POINTS,
@@ -13,9 +14,8 @@ from ._lattice import (
     plan_lattice as plan_lattice,
 )
 from ._local_map import LOCAL_MAP_GATE as LOCAL_MAP_GATE, fused_reference as fused_reference
-from ._evaluate import LatticeDiff as LatticeDiff
 from ._match import (
-    MatchResult as MatchResult,
+    MatchSolution as MatchSolution,
     match_response as match_response,
     scan_match as scan_match,
     scan_match_diff as scan_match_diff,

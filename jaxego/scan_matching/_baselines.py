@@ -22,7 +22,7 @@ from ..sensors import AbstractSensorModel, RangeProfile
 from ._checks import prepare
 from ._evaluate import diff_sums
 from ._lattice import LatticeShape, lattice_phase_offsets, lattice_positions
-from ._match import MatchResult, finish_match
+from ._match import MatchSolution, finish_match
 from ._parameters import MatchParameters
 from ._response import lattice_floor
 
@@ -129,7 +129,7 @@ def _summed_diff(
 def _baseline(
     current, previous, previous_poses, prior_mean, prior_cov, *, sensor, lattice_shape, params,
     previous_mask, throw, moments,
-) -> MatchResult:  # fmt: skip
+) -> MatchSolution:  # fmt: skip
     diff, sums, counts, valid, n_ref, lattice, mean, cov, code, params = _summed_diff(
         current, previous, previous_poses, previous_mask, prior_mean, prior_cov, sensor=sensor,
         lattice_shape=lattice_shape, params=params,
@@ -153,7 +153,7 @@ def match_without_uncertainty(
     params: MatchParameters | None = None,
     previous_mask: Bool[Array, "num_previous"] | None = None,
     throw: bool = True,
-) -> MatchResult:
+) -> MatchSolution:
     """Paper A's ref. [7]: the lattice pose minimising the sum of Diff over the last RPs.
 
     Args:
@@ -172,7 +172,7 @@ def match_without_uncertainty(
         throw: raise on a flagged result.
 
     Returns:
-        `MatchResult` whose `mean` is the minimising lattice pose, `diff` the summed Diff and
+        `MatchSolution` whose `mean` is the minimising lattice pose, `diff` the summed Diff and
         `covariance` the prior's plus the lattice floor (the method has none of its own).
     """
     return _baseline(
@@ -195,14 +195,14 @@ def match_without_kalman_filter(
     params: MatchParameters | None = None,
     previous_mask: Bool[Array, "num_previous"] | None = None,
     throw: bool = True,
-) -> MatchResult:
+) -> MatchSolution:
     r"""Paper A's ref. [8]: pose and covariance from the response of the summed Diff.
 
     Arguments as `match_without_uncertainty`. With the `"likelihood"` κ rule, $N$ is the total
     number of bearings compared over all scans at the best cell.
 
     Returns:
-        `MatchResult` with the response-weighted mean and covariance of
+        `MatchSolution` with the response-weighted mean and covariance of
         $\exp(-\kappa_{eff}\sum_k \mathrm{Diff}_k)$.
     """
     return _baseline(

@@ -33,7 +33,7 @@ class LatticeDiff(eqx.Module):
     r"""Everything of one lattice pass that does not depend on κ (`scan_match_diff`).
 
     The response $\exp(-\kappa_{eff}\mathrm{Diff})$ is the only place κ enters one lattice
-    pass, so the lattice is evaluated once and `match_response` turns it into a `MatchResult`
+    pass, so the lattice is evaluated once and `match_response` turns it into a `MatchSolution`
     for any κ (a calibration sweep over κ costs one lattice evaluation).
     Every other setting (the χ² level that clipped the sums, the minimum bearings, the κ rule)
     is the evaluation's, kept in `params`.

@@ -49,7 +49,7 @@ from ._search import CoarseToFine
 SPLIT_LATTICE = LatticeShape(5, 5, 1, 5, n_sigma=3.0)
 
 
-class MatchResult(eqx.Module):
+class MatchSolution(eqx.Module):
     r"""Result of a scan match.
 
     Attributes:
@@ -149,7 +149,7 @@ def finish_match(
     moments: bool = True,
     throw: bool,
     cells_evaluated: Int[Array, ""] | None = None,
-) -> MatchResult:
+) -> MatchSolution:
     """Response, moments, best cell, flags and fallbacks of one lattice (the baselines and
     `match_response`; `scan_match` adds refinement and the split covariance)."""
     tau = chi2_threshold(params.chi2_level)
@@ -171,7 +171,7 @@ def finish_match(
         mean, cov = best_pose, prior_cov + lattice_floor(lattice)
     fallback_cov = prior_cov + lattice_floor(lattice)
     one = jnp.ones((), mean.dtype)
-    sol = MatchResult(
+    sol = MatchSolution(
         mean=jnp.where(ok, mean, prior_mean),
         covariance=jnp.where(ok, cov * params.covariance_scale, fallback_cov),
         best_pose=jnp.where(ok, best_pose, prior_mean),
@@ -279,7 +279,7 @@ def scan_match(
     lattice_shape: LatticeShape,
     params: MatchParameters | None = None,
     throw: bool = True,
-) -> MatchResult:
+) -> MatchSolution:
     r"""Match the current range profile against a previous one, with uncertainty.
 
     Places the planned lattice around the prior $(\mu, \Sigma)$, evaluates
@@ -300,7 +300,7 @@ def scan_match(
             `result`).
 
     Returns:
-        `MatchResult`. Flagged results carry the prior (sanitised) as mean and prior + floor
+        `MatchSolution`. Flagged results carry the prior (sanitised) as mean and prior + floor
         as covariance — finite values and gradients: bad input (`invalid_prior`,
         `invalid_measurement`, `invalid_parameters`, `invalid_sensor`), too little data
         (`too_few_bearings`, `no_valid_candidate`), and the match's own checks
@@ -374,7 +374,7 @@ def scan_match(
 
 def match_response(
     evaluated: LatticeDiff, kappa: Float[Array, ""] | float | None = None, *, throw: bool = True
-) -> MatchResult:
+) -> MatchSolution:
     """The response of an evaluated lattice under κ = `kappa` (default: the evaluation's):
     one lattice pass, its raw moments (no refinement, no split covariance); every other
     setting is the evaluation's. `scan_match` with `covariance="response"` and no
@@ -401,7 +401,7 @@ def match_response(
 
 
 @compiled
-def _match_response(evaluated: LatticeDiff, kappa, *, throw: bool) -> MatchResult:
+def _match_response(evaluated: LatticeDiff, kappa, *, throw: bool) -> MatchSolution:
     params = evaluated.params
     if kappa is not None:
         kappa = jnp.asarray(kappa, params.kappa.dtype)

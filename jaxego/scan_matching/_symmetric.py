@@ -32,12 +32,12 @@ from jaxtyping import Array, Float
 
 from .._compiled import compiled
 from .._numerics import wrap_angle
-from .._results import RESULTS
+from .._results import RESULTS, result_index
 from ..geometry import se2_between, se2_inverse
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._lattice import LatticeShape
 from ._checks import check_prior, check_profiles
-from ._match import MatchResult, scan_match
+from ._lattice import LatticeShape
+from ._match import MatchSolution, scan_match
 from ._parameters import MatchParameters
 
 
@@ -59,7 +59,7 @@ def symmetric_scan_match(
     lattice_shape: LatticeShape,
     params: MatchParameters | None = None,
     throw: bool = True,
-) -> MatchResult:
+) -> MatchSolution:
     r"""`scan_match` in both directions, averaged (see the module docstring).
 
     Args:
@@ -74,7 +74,7 @@ def symmetric_scan_match(
         throw: raise where both directions are flagged.
 
     Returns:
-        A `MatchResult` whose `mean`, `covariance` and `result` are the symmetric ones; its
+        A `MatchSolution` whose `mean`, `covariance` and `result` are the symmetric ones; its
         lattice fields (`diff`, `response`, `best_pose`, …) are the forward match's.
     """
     check_profiles(current, previous, batched=False)
@@ -97,8 +97,8 @@ def symmetric_scan_match(
     mid = jnp.stack([f_mean[0] + c * half[0] - s * half[1],
                      f_mean[1] + s * half[0] + c * half[1],
                      f_mean[2] + half[2]])  # fmt: skip
-    f_ok = both.result._value[0] == RESULTS.successful._value
-    b_ok = both.result._value[1] == RESULTS.successful._value
+    f_ok = result_index(both.result)[0] == result_index(RESULTS.successful)
+    b_ok = result_index(both.result)[1] == result_index(RESULTS.successful)
     mean = jnp.where(f_ok & b_ok, mid, jnp.where(b_ok, b_mean, f_mean))
     cov = jnp.where(f_ok & b_ok, 0.5 * (f_cov + b_cov), jnp.where(b_ok, b_cov, f_cov))
     code = RESULTS.where(f_ok | ~b_ok, forward.result, RESULTS.successful)

@@ -9,10 +9,10 @@ from ._features import (
     ratio_matches as ratio_matches,
     stereo_features as stereo_features,
 )
-from ._icp import IcpResult as IcpResult, icp as icp
+from ._icp import IcpSolution as IcpSolution, icp as icp
 from ._odometry import (
     StepParameters as StepParameters,
-    StereoOdometryResult as StereoOdometryResult,
+    StereoOdometrySolution as StereoOdometrySolution,
     StereoStep as StereoStep,
     frame_features as frame_features,
     stereo_odometry as stereo_odometry,
@@ -20,7 +20,7 @@ from ._odometry import (
 )
 from ._ransac import (
     CHI2_3DOF_999 as CHI2_3DOF_999,
-    RansacResult as RansacResult,
+    RansacSolution as RansacSolution,
     mahalanobis_distances as mahalanobis_distances,
     ransac_rigid as ransac_rigid,
     sample_without_replacement as sample_without_replacement,

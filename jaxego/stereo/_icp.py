@@ -30,7 +30,7 @@ from ..geometry import hat, so3_exp
 from ._ransac import weighted_horn
 
 
-class IcpResult(eqx.Module):
+class IcpSolution(eqx.Module):
     r"""Outcome of `icp`.
 
     Attributes:
@@ -109,7 +109,7 @@ def icp(
     method: Literal["point_to_plane", "point_to_point"] = "point_to_plane",
     num_neighbours: int = 8,
     trim: float = 1.0,
-) -> IcpResult:
+) -> IcpSolution:
     """Rigid motion aligning the cloud `src` to the cloud `dst` (no correspondences given).
 
     Args:
@@ -126,7 +126,7 @@ def icp(
             otherwise drag the motion. 1 keeps all.
 
     Returns:
-        `IcpResult`. With fewer than six (three, point-to-point) accepted pairs the motion
+        `IcpSolution`. With fewer than six (three, point-to-point) accepted pairs the motion
         stays where it is.
     """
     src, dst = jax.lax.stop_gradient((src, dst))
@@ -183,4 +183,4 @@ def icp(
     else:
         rms = safe_sqrt(jnp.sum(jnp.where(pairs, d2, 0.0)) / jnp.maximum(count, 1).astype(dtype))
         covariance = (rms**2 / jnp.maximum(count, 1).astype(dtype)) * jnp.eye(6, dtype=dtype)
-    return IcpResult(rotation, translation, j, pairs, rms, covariance)
+    return IcpSolution(rotation, translation, j, pairs, rms, covariance)

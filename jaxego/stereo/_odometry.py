@@ -196,7 +196,7 @@ def stereo_step(
 _stereo_step_jit = eqx.filter_jit(stereo_step)
 
 
-class StereoOdometryResult(NamedTuple):
+class StereoOdometrySolution(NamedTuple):
     """A stereo odometry run.
 
     Attributes:
@@ -293,7 +293,7 @@ def stereo_odometry(
     metres_per_unit: float = 1e-3,
     key: PRNGKeyArray | None = None,
     progress: bool = False,
-) -> StereoOdometryResult:
+) -> StereoOdometrySolution:
     """Run the stereo front end and frame-to-frame registration over a sequence.
 
     Args:
@@ -313,7 +313,7 @@ def stereo_odometry(
         progress: show a tqdm progress bar.
 
     Returns:
-        `StereoOdometryResult`.
+        `StereoOdometrySolution`.
     """
     if objective not in ("ml", "mahalanobis", "euclidean"):
         raise ValueError(f"objective must be 'ml', 'mahalanobis' or 'euclidean'; got {objective!r}")
@@ -383,7 +383,7 @@ def stereo_odometry(
         raise ValueError(f"timestamps must have shape ({n},); got {stamps.shape}")
     trajectory = Trajectory.from_matrices(jnp.asarray(mats, dtype), stamps)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *steps)
-    return StereoOdometryResult(
+    return StereoOdometrySolution(
         trajectory,
         stacked,
         np.array([f.num_keypoints for f in features]),

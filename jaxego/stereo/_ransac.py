@@ -29,7 +29,7 @@ from ..registration._closed_form import horn_rotation
 CHI2_3DOF_999 = 16.266
 
 
-class RansacResult(eqx.Module):
+class RansacSolution(eqx.Module):
     """Outcome of `ransac_rigid`.
 
     Attributes:
@@ -122,7 +122,7 @@ def ransac_rigid(
     num_hypotheses: int = 256,
     threshold: float | Float[Array, ""] = CHI2_3DOF_999,
     refits: int = 2,
-) -> RansacResult:
+) -> RansacSolution:
     r"""Robust rigid motion between padded 3D correspondences (jit/vmap friendly).
 
     Args:
@@ -136,7 +136,7 @@ def ransac_rigid(
         refits: local-optimisation refits of the best hypothesis on its inliers (static).
 
     Returns:
-        `RansacResult`.
+        `RansacSolution`.
     """
     src, dst, src_cov, dst_cov = jax.lax.stop_gradient((src, dst, src_cov, dst_cov))
     count = jnp.sum(mask)
@@ -182,4 +182,4 @@ def ransac_rigid(
     translation = jnp.where(enough, translation, 0.0)
     inliers = inliers & enough
     result = RESULTS.where(enough, RESULTS.successful, RESULTS.too_few_points)
-    return RansacResult(rotation, translation, inliers, jnp.sum(inliers), result)
+    return RansacSolution(rotation, translation, inliers, jnp.sum(inliers), result)
