@@ -8,7 +8,7 @@ import numpy as np
 
 import jaxego
 from jaxego import sim
-from jaxego.experiments import matcher_nll, registration_study
+from jaxego.experiments import match_trials, matcher_nll, recommended_parameters, registration_study
 
 #: the closed-form method only: a study that compiles in seconds
 CLOSED_FORM = (("euclidean", "euclidean", "closed_form"),)
@@ -42,3 +42,12 @@ def loss_and_gradient(mesh) -> tuple[float, list[float]]:
 
     value, grad = jax.jit(jax.value_and_grad(loss))(jnp.asarray([2.0, 0.95]))
     return float(value), np.asarray(grad).tolist()
+
+
+def scan_trials(mesh) -> dict:
+    """The scan-match study's trials (`match_trials`: lattices, then the response) on 5
+    simulated pairs of a small room."""
+    sensor = jaxego.OmniStereoSensor(150.0, 300.0, 1.0)
+    scene = sim.cluttered_room_scene(jr.PRNGKey(7), num_bearings=36, sensor=sensor)
+    t = match_trials(jr.split(jr.PRNGKey(2), 5), scene, SHAPE, recommended_parameters(0.5), mesh)
+    return {"error": np.asarray(t.error).tolist(), "nees": np.asarray(t.nees).tolist()}

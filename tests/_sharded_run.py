@@ -2,8 +2,9 @@
 
     python -m tests._sharded_run DEVICES [COORDINATOR NUM_PROCESSES PROCESS_ID]
 
-Prints one JSON line: the closed-form registration study's tables and the matcher-tuning
-loss with its gradient, each computed on a mesh of every device there is."""
+Prints one JSON line: the closed-form registration study's tables, the matcher-tuning loss
+with its gradient and the scan-match study's trials, each computed on a mesh of every device
+there is."""
 
 import json
 import os
@@ -21,11 +22,12 @@ if len(sys.argv) > 2:
 jax.config.update("jax_enable_x64", True)
 
 from jaxego.experiments import is_writer, study_mesh  # noqa: E402
-from tests._sharded_cases import loss_and_gradient, small_study  # noqa: E402
+from tests._sharded_cases import loss_and_gradient, scan_trials, small_study  # noqa: E402
 
 mesh = study_mesh()
 study = small_study(mesh)
 loss, grad = loss_and_gradient(mesh)
+scan = scan_trials(mesh)
 print(json.dumps({"devices": 1 if mesh is None else int(mesh.devices.size),
                   "processes": jax.process_count(), "writer": is_writer(), "study": study,
-                  "loss": loss, "gradient": grad}))  # fmt: skip
+                  "loss": loss, "gradient": grad, "scan": scan}))  # fmt: skip

@@ -16,7 +16,7 @@ import pytest
 
 from jaxego.experiments import initialize_distributed, trial_mesh
 
-from ._sharded_cases import loss_and_gradient, small_study
+from ._sharded_cases import loss_and_gradient, scan_trials, small_study
 from .helpers import raises_bad_input
 
 ROOT = Path(__file__).parent.parent
@@ -25,7 +25,8 @@ ROOT = Path(__file__).parent.parent
 @functools.cache
 def _reference():
     jax.config.update("jax_enable_x64", True)
-    return {"study": small_study(None), "loss": loss_and_gradient(None)}
+    return {"study": small_study(None), "loss": loss_and_gradient(None),
+            "scan": scan_trials(None)}
 
 
 def _launch(*argv):
@@ -50,11 +51,14 @@ def _assert_same(got):
     loss, grad = ref["loss"]
     np.testing.assert_allclose(got["loss"], loss, rtol=1e-12)
     np.testing.assert_allclose(got["gradient"], grad, rtol=1e-9)
+    for name, values in ref["scan"].items():
+        np.testing.assert_allclose(got["scan"][name], values, rtol=1e-9, atol=1e-12, err_msg=name)
 
 
 def test_four_devices_give_the_tables_of_one():
     """7 trials a cell over 4 devices (the last share padded and dropped): the registration
-    study's tables and the tuning loss with its gradient are those of one device."""
+    study's tables, the tuning loss with its gradient and the scan-match trials are those of
+    one device."""
     got = _result(_launch(4))
     assert got["devices"] == 4 and got["processes"] == 1
     _assert_same(got)
