@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from jaxego._numerics import (
-    fast_arctan2,
-    materialize,
-    materialize_differentiable,
-    small_matmul,
-    sum_outer,
-)
+from jaxego._angles import fast_arctan2
+from jaxego._fusion import materialize, materialize_differentiable, small_matmul, sum_outer
 from jaxego.registration._closed_form import horn_rotation
 from jaxego.scan_matching._predicted_view import _nearest_filled
 

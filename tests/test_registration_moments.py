@@ -166,7 +166,7 @@ def test_moments_gradients_match_finite_differences_and_are_nan_free():
 def test_componentwise_whitening_equals_the_blockwise_one(objective):
     """The joint solve's per-component innovation covariances and Cholesky factors (the fast
     path) equal the objective's `(n, 3, 3)` blocks whitened by `whiten3`."""
-    from jaxego._numerics import whiten3
+    from jaxego._linalg import whiten3
     from jaxego.registration._joint import whitened_innovations
 
     rng = np.random.default_rng(5)

@@ -17,8 +17,8 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import PRNGKeyArray
 
+from .._angles import wrap_angle
 from .._custom_types import PRNGKeys
-from .._numerics import wrap_angle
 from ..filtering import (
     AbstractEgoMotionMethod,
     FilterSettings,

@@ -13,7 +13,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray, Shaped
 
-from .._numerics import psd_solve
+from .._linalg import psd_solve
 from .._results import RESULTS, result_index
 from ..geometry import from_euler, so3_log
 from ..registration import register, register_pixels, registration_crlb

@@ -28,8 +28,8 @@ import numpy as np
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from .._angles import wrap_angle
 from .._custom_types import PRNGKeys
-from .._numerics import wrap_angle
 from .._results import result_index
 from ..scan_matching import (
     LatticeDiff,

@@ -31,8 +31,8 @@ import optimistix as optx
 from jax.sharding import Mesh
 from jaxtyping import Array, Bool, Float, Int
 
+from .._angles import wrap_angle
 from .._compiled import compiled
-from .._numerics import wrap_angle
 from .._results import RESULTS
 from ..scan_matching import LatticeShape, MatchParameters, scan_match
 from ..scan_matching._lattice import _check_psd

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._numerics import wrap_angle
+from .._angles import wrap_angle
 from .._results import RESULTS, result_index
 from ..scan_matching import MatchSolution, scan_match
 

@@ -61,8 +61,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .._angles import wrap_angle
 from .._compiled import compiled
-from .._numerics import is_psd3, symmetrize, wrap_angle
+from .._linalg import is_psd3, symmetrize
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 from ._settings import FilterSettings

@@ -6,7 +6,7 @@ Conversions to other orders (TUM's xyzw) happen only at the I/O edge.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import safe_norm
+from .._linalg import safe_norm
 
 
 def quaternion_multiply(

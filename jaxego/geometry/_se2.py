@@ -7,7 +7,7 @@ frame. Angles are wrapped to $[-\pi, \pi)$. All functions broadcast over leading
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import wrap_angle
+from .._angles import wrap_angle
 
 
 def se2_compose(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
-from .._numerics import safe_norm
+from .._linalg import safe_norm
 
 
 def hat(omega: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:

@@ -6,14 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import (
-    det3,
-    is_positive_definite3,
-    masked_mean,
-    small_matmul,
-    spd_solve3,
-    sum_outer,
-)
+from .._fusion import small_matmul, sum_outer
+from .._linalg import det3, is_positive_definite3, masked_mean, spd_solve3
 from ..geometry import quaternion_to_matrix, so3_exp
 from ._problem import RegistrationProblem, refine_rotation_implicitly
 

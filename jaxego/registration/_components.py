@@ -13,11 +13,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import (
+from .._fusion import fused_sums
+from .._lower import (
     LOWER,
     cholesky_lower,
     forward_substitute_lower,
-    fused_sums,
     lower_entries,
     rotate_lower,
     symmetric_from_lower,

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._numerics import psd_inv
+from .._linalg import psd_inv
 from ._components import inverse_lower, normal_matrix, propagated_lower
 from ._problem import check_mask, check_points
 

@@ -24,7 +24,8 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from .._numerics import fused_sums, symmetric_from_lower
+from .._fusion import fused_sums
+from .._lower import symmetric_from_lower
 from .._results import RESULTS
 from ..geometry import so3_exp
 from ._closed_form import centred

@@ -36,11 +36,11 @@ import jax.numpy as jnp
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 
-from .._numerics import LOWER, fused_sums, rotate_lower, symmetric_from_lower
+from .._fusion import fused_sums
+from .._lower import LOWER, rotate_lower, symmetric_from_lower
 from .._results import RESULTS
 from ..geometry import so3_exp, so3_left_jacobian
 from ._components import inverse_lower
-
 
 #: Newton's own Hessian is used once its decrement $g^TH^{-1}g$ (twice the predicted decrease
 #: of the cost, in the cost's χ² units) is below this; the fixed-weight Hessian before that.

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import fused_sums, inv3, safe_sqrt, small_matmul, symmetrize
+from .._fusion import fused_sums, small_matmul
+from .._linalg import inv3, safe_sqrt, symmetrize
 from .._results import RESULTS
 from ..geometry import hat, quaternion_multiply, quaternion_to_matrix
 from ._closed_form import POLISH_STEPS, horn_quaternion, trace_newton_increment

@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._numerics import small_matmul, sqrtm_spd
+from .._fusion import small_matmul
+from .._linalg import sqrtm_spd
 
 
 class AbstractRegistrationObjective(eqx.Module):

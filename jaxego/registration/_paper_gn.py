@@ -19,13 +19,9 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._numerics import (
-    cholesky_lower,
-    forward_substitute_lower,
-    fused_sums,
-    psd_solve,
-    symmetric_from_lower,
-)
+from .._fusion import fused_sums
+from .._linalg import psd_solve
+from .._lower import cholesky_lower, forward_substitute_lower, symmetric_from_lower
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion, quaternion_normalize, quaternion_to_matrix
 from ._closed_form import centred, closed_form_rotation

@@ -18,15 +18,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._numerics import (
-    LOWER,
-    fused_sums,
-    psd_inv,
-    psd_solve,
-    small_matmul,
-    symmetric_from_lower,
-    symmetrize,
-)
+from .._fusion import fused_sums, small_matmul
+from .._linalg import psd_inv, psd_solve, symmetrize
+from .._lower import LOWER, symmetric_from_lower
 from .._results import RESULTS
 from ..geometry import quaternion_to_matrix, so3_exp
 from ..sensors import StereoCamera

@@ -14,20 +14,17 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import (
-    LOWER,
-    cholesky_lower,
+from .._fusion import small_matmul, sum_outer
+from .._linalg import (
     get_epsilon,
     is_positive_definite,
-    lower_entries,
     masked_mean,
     psd_inv,
     psd_solve,
-    small_matmul,
     spd_solve3,
-    sum_outer,
     symmetrize,
 )
+from .._lower import LOWER, cholesky_lower, lower_entries
 from .._results import RESULTS
 from ..geometry import hat, so3_exp
 from ._components import (

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._numerics import is_psd3
+from .._linalg import is_psd3
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import LatticeShape

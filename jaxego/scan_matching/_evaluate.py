@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._numerics import materialize, materialize_differentiable
+from .._fusion import materialize, materialize_differentiable
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._lattice import Lattice, LatticeShape, lattice_phase_offsets, lattice_positions

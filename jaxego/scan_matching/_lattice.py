@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._numerics import safe_sqrt
+from .._linalg import safe_sqrt
 
 #: default upper bound on the number of lattice cells (n_u · n_v · n_θ) `plan_lattice` allows
 MAX_LATTICE_CELLS = 2_000_000

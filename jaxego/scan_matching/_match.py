@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._angles import wrap_angle
 from .._compiled import compiled
-from .._numerics import wrap_angle
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._checks import check_lattice, first_failure, prepare

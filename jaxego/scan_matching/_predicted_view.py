@@ -33,8 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._angles import fast_arctan2
 from .._compiled import compiled
-from .._numerics import fast_arctan2, materialize
+from .._fusion import materialize
 from ..sensors import AbstractSensorModel, RangeProfile
 
 

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._angles import wrap_angle
 from .._compiled import compiled
-from .._numerics import wrap_angle
 from .._results import RESULTS, result_index
 from ..geometry import se2_between, se2_inverse
 from ..sensors import AbstractSensorModel, RangeProfile

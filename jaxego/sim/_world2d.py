@@ -17,7 +17,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
-from .._numerics import safe_norm
+from .._linalg import safe_norm
 from ..sensors import AbstractSensorModel, RangeProfile
 
 

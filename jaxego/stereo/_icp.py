@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._compiled import compiled
-from .._numerics import psd_inv, safe_sqrt
+from .._linalg import psd_inv, safe_sqrt
 from ..geometry import hat, so3_exp
 from ._ransac import weighted_horn
 

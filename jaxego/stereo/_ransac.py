@@ -20,7 +20,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._compiled import compiled
-from .._numerics import masked_mean, rotated_lower, small_matmul, whiten_lower
+from .._fusion import small_matmul
+from .._linalg import masked_mean
+from .._lower import rotated_lower, whiten_lower
 from .._results import RESULTS
 from ..registration import register
 from ..registration._closed_form import horn_rotation

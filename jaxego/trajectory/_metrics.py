@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .._numerics import safe_norm, safe_sqrt
+from .._linalg import safe_norm, safe_sqrt
 from ..geometry import from_euler, rotation_angle
 from ._trajectory import Trajectory, associate
 
