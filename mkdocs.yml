@@ -57,6 +57,7 @@ nav:
       - sensors: api/sensors.md
       - scan_matching: api/scan_matching.md
       - filtering: api/filtering.md
+      - calibration: api/calibration.md
       - registration: api/registration.md
       - stereo: api/stereo.md
       - io: api/io.md

@@ -3,6 +3,7 @@
 import importlib.metadata as _metadata
 
 from . import (
+    calibration as calibration,
     data as data,
     filtering as filtering,
     geometry as geometry,

@@ -8,7 +8,8 @@ import numpy as np
 
 import jaxego
 from jaxego import sim
-from jaxego.experiments import match_trials, matcher_nll, recommended_parameters, registration_study
+from jaxego.calibration import matcher_nll
+from jaxego.experiments import match_trials, recommended_parameters, registration_study
 
 #: the closed-form method only: a study that compiles in seconds
 CLOSED_FORM = (("euclidean", "euclidean", "closed_form"),)

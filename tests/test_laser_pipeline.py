@@ -5,28 +5,24 @@ import json
 import math
 import warnings
 
-import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
 
 from jaxego import LatticeShape, io, sim
-from jaxego.cli import main
-from jaxego.experiments import study_room
-from jaxego.filtering import ACTIONS
-from jaxego.geometry import se2_between, se2_compose
-from jaxego.pipelines import (
-    Checkpoint,
-    LogCalibration,
+from jaxego.calibration import (
     OdometryNoise,
     OdometrySource,
     calibrate_log,
     fit_odometry_noise,
-    laser_odometry,
-    scan_poses,
 )
-from jaxego.pipelines._laser_calibration import _features, _irls, fit_mount
+from jaxego.calibration._laser_log import _features, _irls, fit_mount
+from jaxego.cli import main
+from jaxego.experiments import study_room
+from jaxego.filtering import ACTIONS
+from jaxego.geometry import se2_between, se2_compose
+from jaxego.pipelines import Checkpoint, laser_odometry, scan_poses
 
 #: one compiled pipeline for every simulated run here (180 beams, chunks of 64)
 SHAPE = LatticeShape(9, 9, 5, 2, n_sigma=3.0)

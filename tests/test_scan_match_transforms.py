@@ -10,8 +10,8 @@ import pytest
 
 import jaxego
 
-from .helpers import count_compiles, finite_difference_grad, tree_allclose
 from ._scan_problems import jitted_scan_match, omni_sensor, prior_for, scan_pair
+from .helpers import count_compiles, finite_difference_grad, tree_allclose
 
 SHAPE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=1.5)
 WIDE = jaxego.LatticeShape(5, 3, 5, spacing=50.0, n_sigma=3.0)

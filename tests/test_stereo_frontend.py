@@ -6,8 +6,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
 import pytest
+import scipy.stats
 
 import jaxego
 from jaxego import sim, stereo

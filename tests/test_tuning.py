@@ -10,7 +10,7 @@ import numpy as np
 
 import jaxego
 from jaxego import sim
-from jaxego.experiments import TUNABLE_FIELDS, matcher_nll, tune_matcher
+from jaxego.calibration import TUNABLE_FIELDS, matcher_nll, tune_matcher
 
 from .helpers import raises_bad_input
 

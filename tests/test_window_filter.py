@@ -10,13 +10,8 @@ from scipy.stats import chi2
 
 import jaxego
 from jaxego import sim
-from jaxego.filtering import (
-    FilterSettings,
-    fit_innovation_t,
-    fit_match_covariance_scales,
-    innovation_consistency,
-    window_filter,
-)
+from jaxego.calibration import fit_innovation_t, fit_match_covariance_scales
+from jaxego.filtering import FilterSettings, innovation_consistency, window_filter
 from jaxego.geometry import se2_between
 
 from . import _window_reference as ref

@@ -1,5 +1,15 @@
 """Reproductions of the papers' experiments, as functions returning arrays and tables."""
 
+from .._sharding import (
+    agree as agree,
+    gather as gather,
+    initialize_distributed as initialize_distributed,
+    is_writer as is_writer,
+    map_trials_sharded as map_trials_sharded,
+    replicated as replicated,
+    study_mesh as study_mesh,
+    trial_mesh as trial_mesh,
+)
 from ._egomotion_study import (
     PAPER_A_TABLE_I as PAPER_A_TABLE_I,
     STUDY_LATTICE as STUDY_LATTICE,
@@ -45,27 +55,10 @@ from ._scan_match_study import (
     trial_diffs as trial_diffs,
     trials_from_diffs as trials_from_diffs,
 )
-from ._sharding import (
-    agree as agree,
-    gather as gather,
-    initialize_distributed as initialize_distributed,
-    is_writer as is_writer,
-    map_trials_sharded as map_trials_sharded,
-    replicated as replicated,
-    study_mesh as study_mesh,
-    trial_mesh as trial_mesh,
-)
 from ._stereo_lab import (
     PAPER_B_TABLE_2 as PAPER_B_TABLE_2,
     LabCase as LabCase,
     lab_case as lab_case,
     lab_table_markdown as lab_table_markdown,
     lab_table_rows as lab_table_rows,
-)
-from ._tuning import (
-    TUNABLE_FIELDS as TUNABLE_FIELDS,
-    MatcherTuning as MatcherTuning,
-    gaussian_nll as gaussian_nll,
-    matcher_nll as matcher_nll,
-    tune_matcher as tune_matcher,
 )

@@ -19,6 +19,7 @@ from jaxtyping import PRNGKeyArray
 
 from .._angles import wrap_angle
 from .._custom_types import PRNGKeys
+from .._sharding import agree, agree_text, gather, is_writer, map_trials_sharded
 from ..filtering import (
     AbstractEgoMotionMethod,
     FilterSettings,
@@ -42,7 +43,6 @@ from ..sim import (
     straight_controls,
 )
 from ._scan_match_study import CHI2_3_95, CHI2_3_MEDIAN, nees_band, recommended_parameters
-from ._sharding import agree, agree_text, gather, is_writer, map_trials_sharded
 
 #: paper A Table I: error std of x (mm), y (mm), θ (rad) in robot-local coordinates
 PAPER_A_TABLE_I = {

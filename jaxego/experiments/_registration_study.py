@@ -15,12 +15,12 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, Shaped
 
 from .._linalg import psd_solve
 from .._results import RESULTS, result_index
+from .._sharding import gather, map_trials_sharded, replicated
 from ..geometry import from_euler, so3_log
 from ..registration import register, register_pixels, registration_crlb
 from ..sensors import StereoCamera, bumblebee
 from ..sim import simulate_stereo_pair
 from ._concurrency import run_concurrently
-from ._sharding import gather, map_trials_sharded, replicated
 
 #: (label, objective, solver) of every method in the study; "pixels" is the image-space ML.
 REGISTRATION_METHODS: tuple[tuple[str, str, str], ...] = (

@@ -31,6 +31,8 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 from .._angles import wrap_angle
 from .._custom_types import PRNGKeys
 from .._results import result_index
+from .._sharding import map_trials_sharded
+from ..calibration._matcher import gaussian_nll
 from ..scan_matching import (
     LatticeDiff,
     LatticeShape,
@@ -41,8 +43,6 @@ from ..scan_matching import (
     scan_match_diff,
 )
 from ..sim import ScanScene, simulate_scan_pair
-from ._sharding import map_trials_sharded
-from ._tuning import gaussian_nll
 
 #: χ²(3) 95 % quantile (coverage of the 3D error ellipsoid)
 CHI2_3_95 = 7.814727903251178

@@ -6,10 +6,6 @@ from ._egomotion import (
     plan_egomotion_lattice as plan_egomotion_lattice,
     run_egomotion as run_egomotion,
 )
-from ._likelihood import (
-    MatchScaleFit as MatchScaleFit,
-    fit_match_covariance_scales as fit_match_covariance_scales,
-)
 from ._local_map_odometry import (
     LocalMapStep as LocalMapStep,
     fuse_degenerate as fuse_degenerate,
@@ -23,10 +19,6 @@ from ._methods import (
     WithoutKalman as WithoutKalman,
     WithoutUncertainty as WithoutUncertainty,
     egomotion_method as egomotion_method,
-)
-from ._robust import (
-    StudentTFit as StudentTFit,
-    fit_innovation_t as fit_innovation_t,
 )
 from ._settings import FilterSettings as FilterSettings
 from ._window_filter import (

@@ -167,27 +167,47 @@ def window_step(
         `(new_state, step_outputs)`.
     """
     k = state.poses.shape[0]
-    dtype = state.poses.dtype
     n = jnp.sum(state.active)  # active slots before the step
+    match_covariances = _fused_covariances(match_covariances, match_valid, n, settings)
+    # the observation that initialises the new slot: the match against the old basis
+    # (scan t-1-n), or the odometry prediction when that match is missing
+    basis_index = jnp.minimum(n, k)
+    basis_ok = match_valid[basis_index]
+    pred, pred_cov, active = _predict(state, match_means[basis_index],
+                                      match_covariances[basis_index], basis_ok, odometry,
+                                      odometry_covariance)  # fmt: skip
+    update = _update(state, pred, pred_cov, active, match_means, match_covariances, match_valid,
+                     odometry, odometry_covariance, settings)  # fmt: skip
+    basis_pose, basis_cov = _retire(state)
+    poses = _blocks(update.mean, k)
+    new_state = WindowState(poses, update.covariance, active, basis_pose, basis_cov,
+                            state.num_scans + 1)  # fmt: skip
+    return new_state, _outputs(new_state, update, basis_index, basis_ok, n == k)
+
+
+def _fused_covariances(match_covariances, match_valid, n, settings):
+    """The match covariances as fused: times the per-lag scales, and each of the m matches
+    fused in the step inflated by 1 + (m − 1)ρ (equicorrelated matches)."""
+    k1 = match_covariances.shape[0]
+    dtype = match_covariances.dtype
     if settings.match_covariance_scales is not None:
         scales = jnp.asarray(settings.match_covariance_scales, dtype)
-        if scales.shape != (k + 1,):
-            raise ValueError(f"match_covariance_scales must be ({k + 1},), got {scales.shape}")
+        if scales.shape != (k1,):
+            raise ValueError(f"match_covariance_scales must be ({k1},), got {scales.shape}")
         match_covariances = match_covariances * scales[:, None, None]
-    # equicorrelated matches: inflate each of the m fused covariances by 1 + (m - 1)ρ
-    num_fused = jnp.sum(match_valid & (jnp.arange(k + 1) <= n))
+    num_fused = jnp.sum(match_valid & (jnp.arange(k1) <= n))
     extra = jnp.maximum(num_fused - 1, 0).astype(dtype)
-    inflation = 1.0 + jnp.asarray(settings.match_correlation, dtype) * extra
-    match_covariances = match_covariances * inflation
-    full = n == k
-    old = state.poses
+    return match_covariances * (1.0 + jnp.asarray(settings.match_correlation, dtype) * extra)
+
+
+def _predict(state, z_b, r_b, ok_b, odometry, odometry_covariance):
+    """The transition: the window re-expressed in the new basis once full, the new slot from
+    the basis match `z_b` (or the odometry), covariance through the Jacobians. Returns the
+    predicted flat mean `(3k,)`, covariance `(3k, 3k)` and the new `active` mask."""
+    k = state.poses.shape[0]
+    dtype = state.poses.dtype
+    full = jnp.sum(state.active) == k
     zero3 = jnp.zeros((3,), dtype)
-    # 1. the observation that initialises the new slot: the match against the old basis
-    #    (scan t-1-n), or the odometry prediction when that match is missing
-    idx_b = jnp.minimum(n, k)
-    z_b = match_means[idx_b]
-    r_b = match_covariances[idx_b]
-    ok_b = match_valid[idx_b]
 
     def transition(flat, z, u):
         s = _blocks(flat, k)
@@ -198,7 +218,7 @@ def window_step(
         shifted = se2_between(base[None], s[: k - 1])
         return jnp.concatenate([new0[None], shifted]).reshape(-1)
 
-    flat = old.reshape(-1)
+    flat = state.poses.reshape(-1)
     pred = transition(flat, z_b, odometry)
     j_s = jax.jacfwd(transition, argnums=0)(flat, z_b, odometry)
     j_z = jax.jacfwd(transition, argnums=1)(flat, z_b, odometry)
@@ -209,8 +229,29 @@ def window_step(
     active = jnp.concatenate([jnp.ones((1,), bool), state.active[:-1]])
     pred_cov = _masked_cov(symmetrize(j_s @ cov_old @ j_s.T + q), active)
     pred = jnp.where(jnp.repeat(active, 3), pred, 0.0)
-    # 2. update: match j = 0..k-2 against slot j+1 (relative), match k-1 against the new basis
-    #    (direct, only when the basis changed), odometry against slot 1 (or the basis)
+    return pred, pred_cov, active
+
+
+class _Update(NamedTuple):
+    mean: Float[Array, " state"]
+    covariance: Float[Array, "state state"]
+    used: Bool[Array, " k1"]
+    nis: Float[Array, ""]
+    dof: Int[Array, ""]
+    log_likelihood: Float[Array, ""]
+    block_nis: Float[Array, " k1"]
+    weights: Float[Array, " k1"]
+
+
+def _update(state, pred, pred_cov, active, match_means, match_covariances, match_valid,
+            odometry, odometry_covariance, settings) -> _Update:  # fmt: skip
+    """The update: match j = 0..k-2 against slot j+1 (relative), match k-1 against the new
+    basis (direct, only when the basis changed), odometry against slot 1 (or the basis);
+    Joseph form, with the Student-t reweighting of `_robust_weights` when asked."""
+    k = state.poses.shape[0]
+    dtype = state.poses.dtype
+    zero3 = jnp.zeros((3,), dtype)
+    full = jnp.sum(state.active) == k
     rel_valid = active[1:] & match_valid[: k - 1]
     direct_valid = full & match_valid[k - 1]
     odo_prev_is_basis = ~active[1] if k > 1 else jnp.asarray(True)
@@ -274,32 +315,56 @@ def window_step(
     dof = 3 * jnp.sum(used).astype(jnp.int32)
     log_likelihood = -0.5 * (nis + log_det + dof.astype(dtype) * jnp.log(2.0 * jnp.pi))
     weights = jnp.ones((k + 1,), dtype)
-    if settings.robust_dof is not None:  # Student-t weights of the blocks' normalised innovations
-        nu_t = jnp.asarray(settings.robust_dof, dtype)
-        c_t = jnp.asarray(settings.robust_scale, dtype)
-        d = block_nis
-        for _ in range(settings.robust_iterations):
-            # (ν + 3) / (ν + d / c), written so that ν = ∞ gives exactly 1 (the Gaussian)
-            weights = jnp.where(used, 1.0 / (1.0 + (d / c_t - 3.0) / (nu_t + 3.0)), 1.0)
-            r_big, gain, _, d, _ = solve_update(r / weights[:, None, None])
+    if settings.robust_dof is not None:
+        weights, r_big, gain = _robust_weights(solve_update, r, used, block_nis, settings)
     mean = pred + gain @ innovation
     mean = _wrap3(_blocks(mean, k)).reshape(-1)
     ikh = jnp.eye(3 * k, dtype=dtype) - gain @ jac
     cov = symmetrize(ikh @ pred_cov @ ikh.T + gain @ r_big @ gain.T)
     cov = _masked_cov(cov, active)
     mean = jnp.where(jnp.repeat(active, 3), mean, 0.0)
-    poses = _blocks(mean, k)
-    # 3. the basis leaves the window: its global pose is final
-    leaving = old[k - 1]
+    return _Update(mean, cov, used, nis, dof, log_likelihood, block_nis, weights)
+
+
+def _robust_weights(solve_update, r, used, block_nis, settings):
+    """The Student-t weights of the observations' normalised innovations, `robust_iterations`
+    passes (each recomputes them from the reweighted S), and the reweighted `(R, gain)`."""
+    dtype = r.dtype
+    nu_t = jnp.asarray(settings.robust_dof, dtype)
+    c_t = jnp.asarray(settings.robust_scale, dtype)
+    d = block_nis
+    for _ in range(settings.robust_iterations):
+        # (ν + 3) / (ν + d / c), written so that ν = ∞ gives exactly 1 (the Gaussian)
+        weights = jnp.where(used, 1.0 / (1.0 + (d / c_t - 3.0) / (nu_t + 3.0)), 1.0)
+        r_big, gain, _, d, _ = solve_update(r / weights[:, None, None])
+    return weights, r_big, gain
+
+
+def _retire(state):
+    """The basis leaving the window once it is full: its global pose is final. Returns the
+    new basis pose and covariance (unchanged while the window fills)."""
+    k = state.poses.shape[0]
+    full = jnp.sum(state.active) == k
+    leaving = state.poses[k - 1]
     g_new = se2_compose(state.basis_pose, leaving)
     j1 = jax.jacfwd(se2_compose, argnums=0)(state.basis_pose, leaving)
     j2 = jax.jacfwd(se2_compose, argnums=1)(state.basis_pose, leaving)
+    cov_old = _masked_cov(state.covariance, state.active)
     p_leave = cov_old[3 * (k - 1) :, 3 * (k - 1) :]
     g_cov_new = symmetrize(j1 @ state.basis_covariance @ j1.T + j2 @ p_leave @ j2.T)
-    basis_pose = jnp.where(full, g_new, state.basis_pose)
-    basis_cov = jnp.where(full, g_cov_new, state.basis_covariance)
-    new_state = WindowState(poses, cov, active, basis_pose, basis_cov, state.num_scans + 1)
-    # 4. outputs: ego-motions of every slot (revised), global pose of the new scan
+    return (jnp.where(full, g_new, state.basis_pose),
+            jnp.where(full, g_cov_new, state.basis_covariance))  # fmt: skip
+
+
+def _outputs(new_state, update, basis_index, basis_ok, full) -> WindowStep:
+    """The step's outputs: the ego-motions of every slot (revised) with covariances, the
+    global pose of the new scan, what was used and the innovation statistics."""
+    k = new_state.poses.shape[0]
+    dtype = new_state.poses.dtype
+    zero3 = jnp.zeros((3,), dtype)
+    active, cov, poses = new_state.active, new_state.covariance, new_state.poses
+    basis_pose, basis_cov = new_state.basis_pose, new_state.basis_covariance
+
     def egos(flat_state):
         s = _blocks(flat_state, k)
         # the predecessor of slot i is slot i+1 when active, otherwise the basis (identity)
@@ -307,6 +372,7 @@ def window_step(
         parents = jnp.where(_parent_active(active)[:, None], parents, 0.0)
         return se2_between(parents, s)
 
+    mean = poses.reshape(-1)
     e = egos(mean)
     je = jax.jacfwd(egos)(mean).reshape(k, 3, 3 * k)
     e_cov = jnp.einsum("aip,pq,ajq->aij", je, cov, je)
@@ -314,7 +380,7 @@ def window_step(
     jg1 = jax.jacfwd(se2_compose, argnums=0)(basis_pose, poses[0])
     jg2 = jax.jacfwd(se2_compose, argnums=1)(basis_pose, poses[0])
     glob_cov = symmetrize(jg1 @ basis_cov @ jg1.T + jg2 @ cov[:3, :3] @ jg2.T)
-    out = WindowStep(
+    return WindowStep(
         ego_motion=e[0],
         ego_covariance=symmetrize(e_cov[0]),
         window_ego_motions=jnp.where(active[:, None], e, 0.0),
@@ -322,17 +388,15 @@ def window_step(
         window_active=active,
         pose=glob,
         pose_covariance=glob_cov,
-        used=jnp.concatenate(
-            [used[:k] | ((jnp.arange(k) == idx_b) & ok_b), (full & ok_b)[None], used[k:]]
-        ),
-        initialised_from_odometry=~ok_b,
-        innovation_nis=nis,
-        innovation_dof=dof,
-        innovation_log_likelihood=log_likelihood,
-        observation_nis=block_nis,
-        observation_weights=weights,
+        used=jnp.concatenate([update.used[:k] | ((jnp.arange(k) == basis_index) & basis_ok),
+                              (full & basis_ok)[None], update.used[k:]]),
+        initialised_from_odometry=~basis_ok,
+        innovation_nis=update.nis,
+        innovation_dof=update.dof,
+        innovation_log_likelihood=update.log_likelihood,
+        observation_nis=update.block_nis,
+        observation_weights=update.weights,
     )
-    return new_state, out
 
 
 class InnovationConsistency(NamedTuple):

@@ -43,7 +43,6 @@ from ..sensors import RangeProfile
 from ._carmen_lines import (
     LASER_MESSAGES,
     LaserRecord,
-    flaser_bearings,
     parse_laser,
     parse_odom,
 )

@@ -1,13 +1,6 @@
 """Pipelines on real data: laser-log odometry (paper A), stereo image odometry (paper B)."""
 
-from ._laser_calibration import (
-    LogCalibration as LogCalibration,
-    OdometryNoise as OdometryNoise,
-    OdometrySource as OdometrySource,
-    calibrate_log as calibrate_log,
-    fit_odometry_noise as fit_odometry_noise,
-    scan_poses as scan_poses,
-)
+from ..calibration._laser_log import scan_poses as scan_poses
 from ._laser_odometry import (
     CONSISTENCY_BAND as CONSISTENCY_BAND,
     Checkpoint as Checkpoint,

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._results import result_name
+from ..calibration._laser_log import LogCalibration, calibrate_log, scan_poses
 from ..filtering import (
     ACTIONS,
     AbstractEgoMotionMethod,
@@ -46,7 +47,6 @@ from ..geometry import se2_compose
 from ..io import CarmenLog, increments
 from ..scan_matching import LatticeShape, MatchParameters, plan_lattice
 from ..sensors import LaserSensor
-from ._laser_calibration import LogCalibration, calibrate_log, scan_poses
 
 #: the consistency band of the innovations: Σ NIS / Σ dof outside it is reported
 CONSISTENCY_BAND = (0.5, 2.0)

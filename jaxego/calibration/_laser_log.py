@@ -41,7 +41,7 @@ from jaxtyping import Array, Float
 from .._results import RESULTS
 from ..geometry import se2_between, se2_compose
 from ..io import CarmenLog, increments
-from ..scan_matching import LatticeShape, MatchParameters, plan_lattice, scan_match
+from ..scan_matching import MatchParameters, plan_lattice, scan_match
 from ..scan_matching._predicted_view import predicted_view
 from ..sensors import LaserSensor, RangeProfile
 from ..sensors._models import _as_float

@@ -21,8 +21,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
-from ._settings import FilterSettings
-from ._window_filter import window_filter
+from ..filtering._settings import FilterSettings
+from ..filtering._window_filter import window_filter
 
 
 class MatchScaleFit(NamedTuple):

@@ -34,10 +34,10 @@ from jaxtyping import Array, Bool, Float, Int
 from .._angles import wrap_angle
 from .._compiled import compiled
 from .._results import RESULTS
+from .._sharding import map_trials_sharded
 from ..scan_matching import LatticeShape, MatchParameters, scan_match
 from ..scan_matching._lattice import _check_psd
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._sharding import map_trials_sharded
 
 #: tunable names → their constraint ("positive" or "unit" interval); "sigma" is the sensor's
 TUNABLE_FIELDS = {
