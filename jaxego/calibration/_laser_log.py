@@ -1,8 +1,11 @@
 r"""What a laser log says about itself: odometry source, laser noise and odometry noise.
 
 Every setting the laser pipeline needs beyond its fixed, unit-free rules is estimated on the
-log it runs on, from matches of consecutive scans (a random subset, with a broad prior) —
-never from ground truth:
+log it runs on, from matches of consecutive scans (a random subset of `CALIBRATION_PAIRS`,
+with a broad prior) — never from ground truth. The subset is large enough that the estimates
+do not depend on which pairs it holds: a smaller one lets a weakly identified quantity (a
+mount component near its significance threshold) be kept on one sample and dropped on
+another, and the whole run follows it.
 
 - **Odometry source.** A scan's odometry pose is either the one stored on its laser line
   (`FLASER`, `ROBOTLASER1`), or the log's `ODOM` messages interpolated at the scan's
@@ -48,8 +51,8 @@ from ..sensors._models import _as_float
 
 #: candidate latencies of the `ODOM` interpolation (s)
 ODOM_LATENCIES = tuple(np.round(np.arange(-0.3, 0.301, 0.05), 3))
-#: consecutive pairs matched for the calibration
-CALIBRATION_PAIRS = 300
+#: consecutive pairs matched for the calibration (all moving pairs of a shorter log)
+CALIBRATION_PAIRS = 1000
 #: a source must beat the line poses by this much (relative) to replace them
 SOURCE_MARGIN = 0.05
 #: ... and do so on significantly more pairs than half (sign test, standard deviations)
