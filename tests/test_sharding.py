@@ -55,6 +55,7 @@ def _assert_same(got):
         np.testing.assert_allclose(got["scan"][name], values, rtol=1e-9, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.heavy  # subprocesses compiling on their own: `pytest -m heavy`
 def test_four_devices_give_the_tables_of_one():
     """7 trials a cell over 4 devices (the last share padded and dropped): the registration
     study's tables, the tuning loss with its gradient and the scan-match trials are those of
@@ -64,6 +65,7 @@ def test_four_devices_give_the_tables_of_one():
     _assert_same(got)
 
 
+@pytest.mark.heavy
 def test_two_hosts_of_two_devices_give_the_tables_of_one():
     """Two processes of 2 devices each, joined by `jax.distributed` on 127.0.0.1: both
     return the whole study (gathered), process 0 is the one that writes."""
@@ -94,9 +96,10 @@ def test_bad_mesh_and_host_options_are_refused():
     (["--devices", "0"], "--devices must be at least 1"),
     (["--devices", "99"], "--devices"),
 ])  # fmt: skip
-def test_study_commands_refuse_bad_host_options_before_any_work(argv, message, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "jaxego", "registration-study", "--trials", "2",
-                           "--out", str(tmp_path), *argv], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr and not any(tmp_path.iterdir())
+def test_study_commands_refuse_bad_host_options_before_any_work(argv, message, tmp_path, capsys):
+    from jaxego.cli import main
+
+    code = main(["registration-study", "--trials", "2", "--out", str(tmp_path / "o"), *argv])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert message in err and not (tmp_path / "o").exists()
