@@ -173,12 +173,13 @@ def window_step(
     # (scan t-1-n), or the odometry prediction when that match is missing
     basis_index = jnp.minimum(n, k)
     basis_ok = match_valid[basis_index]
-    pred, pred_cov, active = _predict(state, match_means[basis_index],
+    cov_old = _masked_cov(state.covariance, state.active)  # the window before the step
+    pred, pred_cov, active = _predict(state, cov_old, match_means[basis_index],
                                       match_covariances[basis_index], basis_ok, odometry,
                                       odometry_covariance)  # fmt: skip
     update = _update(state, pred, pred_cov, active, match_means, match_covariances, match_valid,
                      odometry, odometry_covariance, settings)  # fmt: skip
-    basis_pose, basis_cov = _retire(state)
+    basis_pose, basis_cov = _retire(state, cov_old)
     poses = _blocks(update.mean, k)
     new_state = WindowState(poses, update.covariance, active, basis_pose, basis_cov,
                             state.num_scans + 1)  # fmt: skip
@@ -200,7 +201,7 @@ def _fused_covariances(match_covariances, match_valid, n, settings):
     return match_covariances * (1.0 + jnp.asarray(settings.match_correlation, dtype) * extra)
 
 
-def _predict(state, z_b, r_b, ok_b, odometry, odometry_covariance):
+def _predict(state, cov_old, z_b, r_b, ok_b, odometry, odometry_covariance):
     """The transition: the window re-expressed in the new basis once full, the new slot from
     the basis match `z_b` (or the odometry), covariance through the Jacobians. Returns the
     predicted flat mean `(3k,)`, covariance `(3k, 3k)` and the new `active` mask."""
@@ -223,7 +224,6 @@ def _predict(state, z_b, r_b, ok_b, odometry, odometry_covariance):
     j_s = jax.jacfwd(transition, argnums=0)(flat, z_b, odometry)
     j_z = jax.jacfwd(transition, argnums=1)(flat, z_b, odometry)
     j_u = jax.jacfwd(transition, argnums=2)(flat, z_b, odometry)
-    cov_old = _masked_cov(state.covariance, state.active)
     q = jnp.where(ok_b, 1.0, 0.0) * (j_z @ r_b @ j_z.T)
     q = q + jnp.where(ok_b, 0.0, 1.0) * (j_u @ odometry_covariance @ j_u.T)
     active = jnp.concatenate([jnp.ones((1,), bool), state.active[:-1]])
@@ -340,7 +340,7 @@ def _robust_weights(solve_update, r, used, block_nis, settings):
     return weights, r_big, gain
 
 
-def _retire(state):
+def _retire(state, cov_old):
     """The basis leaving the window once it is full: its global pose is final. Returns the
     new basis pose and covariance (unchanged while the window fills)."""
     k = state.poses.shape[0]
@@ -349,7 +349,6 @@ def _retire(state):
     g_new = se2_compose(state.basis_pose, leaving)
     j1 = jax.jacfwd(se2_compose, argnums=0)(state.basis_pose, leaving)
     j2 = jax.jacfwd(se2_compose, argnums=1)(state.basis_pose, leaving)
-    cov_old = _masked_cov(state.covariance, state.active)
     p_leave = cov_old[3 * (k - 1) :, 3 * (k - 1) :]
     g_cov_new = symmetrize(j1 @ state.basis_covariance @ j1.T + j2 @ p_leave @ j2.T)
     return (jnp.where(full, g_new, state.basis_pose),
