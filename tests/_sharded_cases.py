@@ -52,3 +52,15 @@ def scan_trials(mesh) -> dict:
     scene = sim.cluttered_room_scene(jr.PRNGKey(7), num_bearings=36, sensor=sensor)
     t = match_trials(jr.split(jr.PRNGKey(2), 5), scene, SHAPE, recommended_parameters(0.5), mesh)
     return {"error": np.asarray(t.error).tolist(), "nees": np.asarray(t.nees).tolist()}
+
+
+#: Table I's size in the resume checks: 2 runs of 3 steps, one run a chunk
+TABLE_ONE = dict(num_trials=2, chunk=1, num_steps=3, calibration_trials=4)
+
+
+def small_table_one(out_dir, mesh) -> list[dict]:
+    """`table_one` at `TABLE_ONE`'s size, resumed from `out_dir/partial/` where chunks were
+    saved (ρ read from its saved calibration, which must be there)."""
+    from jaxego.experiments import table_one
+
+    return table_one(jr.PRNGKey(11), out_dir=out_dir, progress=False, mesh=mesh, **TABLE_ONE)
