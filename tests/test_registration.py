@@ -12,6 +12,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 import jaxego
+from jaxego.registration import Joint
 
 from ._problems import CAMERA, jitted_register, jitted_register_pixels, rigid_problem, stereo_pair
 from .helpers import raises_bad_input, random_rotation
@@ -187,8 +188,8 @@ def test_normal_equations_step_equals_qr():
     args = (s.src, s.dst, s.src_cov, s.dst_cov)
     for objective in ("mahalanobis",):  # its ~20 steps from the closed form test the iterates
         fast = jaxego.register(*args, objective=objective, mask=s.mask)
-        qr = jaxego.register(*args, objective=objective, mask=s.mask,
-                             least_squares_solver=optx.GaussNewton(1e-10, 1e-10, linear_solver=lx.QR()))  # fmt: skip
+        qr = jaxego.register(*args, objective=objective, mask=s.mask, solver=Joint(
+            optx.GaussNewton(1e-10, 1e-10, linear_solver=lx.QR())))  # fmt: skip
         assert int(fast.num_steps) == int(qr.num_steps)
         np.testing.assert_allclose(fast.translation, qr.translation, atol=1e-9)
         np.testing.assert_allclose(fast.rotation, qr.rotation, atol=1e-13)
@@ -510,3 +511,30 @@ def test_newton_solver_gradients_of_a_batch_raise_nothing():
     g = jax.jit(jax.vmap(jax.grad(tx)))(batch)
     np.testing.assert_allclose(g.sum(axis=1), [[1.0, 0.0, 0.0]] * 2, atol=1e-9)
     assert float(jnp.abs(g[:, ~s.mask]).max()) == 0.0
+
+
+def test_solvers_are_modules_and_their_names_are_their_defaults():
+    """`solver=` takes an `AbstractRegistrationSolver`; a name is that solver's defaults and
+    gives the same optimum; `None` picks the closed form (Euclidean) or the joint solve."""
+    from jaxego.registration import ClosedForm, Newton, PaperGaussNewton
+    from jaxego.registration._objectives import get_objective
+    from jaxego.registration._solvers import get_solver
+
+    for name, module in [("closed_form", ClosedForm()), ("paper", PaperGaussNewton()),
+                         ("joint", Joint()), ("newton", Newton())]:  # fmt: skip
+        assert get_solver(name, get_objective("ml")) == module and module.name == name
+    assert get_solver(None, get_objective("euclidean")) == ClosedForm()
+    assert get_solver(None, get_objective("mahalanobis")) == Joint()
+    src, dst, r, t = rigid_problem(np.random.default_rng(5), 8, noise=1.0)
+    cov = jnp.broadcast_to(4.0 * jnp.eye(3), (8, 3, 3))
+    by_name = jaxego.register(src, dst, cov, cov, objective="mahalanobis", solver="paper")
+    by_module = jaxego.register(src, dst, cov, cov, objective="mahalanobis",
+                                solver=PaperGaussNewton())  # fmt: skip
+    np.testing.assert_array_equal(by_module.rotation, by_name.rotation)
+    np.testing.assert_allclose(by_module.rotation, r, atol=5e-3)
+    with raises_bad_input("least_squares_solver must be an optimistix"):
+        Joint(least_squares_solver="gauss-newton")
+    with raises_bad_input("solver must be None, one of"):
+        jaxego.register(src, dst, solver=Joint)
+    with raises_bad_input("solves only the euclidean objective"):
+        jaxego.register(src, dst, cov, cov, objective="ml", solver=ClosedForm())

@@ -10,3 +10,10 @@ from ._objectives import (
 from ._pixels import register_pixels as register_pixels
 from ._register import register as register
 from ._solution import RegistrationSolution as RegistrationSolution
+from ._solvers import (
+    AbstractRegistrationSolver as AbstractRegistrationSolver,
+    ClosedForm as ClosedForm,
+    Joint as Joint,
+    Newton as Newton,
+    PaperGaussNewton as PaperGaussNewton,
+)

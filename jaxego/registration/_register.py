@@ -1,37 +1,29 @@
 """`register`: rigid registration of corresponding 3D points, paper B §III–IV and beyond."""
 
 import math
-from typing import Literal
 
 import jax.numpy as jnp
-import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
 from .._results import RESULTS
 from ..geometry import matrix_to_quaternion
 from ._closed_form import solve_closed_form
-from ._joint import solve_joint
 from ._moments import register_euclidean_moments
 from ._objectives import (
     AbstractRegistrationObjective,
-    Euclidean,
-    MaximumLikelihood,
     get_objective,
 )
-from ._paper_gn import solve_paper
 from ._problem import (
     FALLBACK_VARIANCE,
     RegistrationProblem,
-    centred_estimate_covariance,
     estimate_covariance,
     make_problem,
     objective_cost,
     rms_residual,
 )
 from ._solution import RegistrationSolution
-
-Solver = Literal["auto", "closed_form", "paper", "joint", "newton"]
+from ._solvers import AbstractRegistrationSolver, ClosedForm, get_solver
 
 
 def default_tolerances(dtype) -> tuple[float, float]:
@@ -51,12 +43,11 @@ def register(
     dst_cov: Float[Array, "n 3 3"] | None = None,
     *,
     objective: "str | AbstractRegistrationObjective" = "euclidean",
-    solver: Solver = "auto",
+    solver: "str | AbstractRegistrationSolver | None" = None,
     mask: Bool[Array, "n"] | None = None,
     max_steps: int = 50,
     rtol: float | None = None,
     atol: float | None = None,
-    least_squares_solver: optx.AbstractLeastSquaresSolver | None = None,
     throw: bool = True,
 ) -> RegistrationSolution:
     r"""Estimate $R, T$ with `dst ≈ R @ src + T` (paper B: $M_t = R M_{t-1} + T$).
@@ -65,19 +56,15 @@ def register(
     paper B's objectives (eqs. 2, 7, 9): `"euclidean"` ($S_i = I$), `"ml"`
     ($S_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$) or `"mahalanobis"` (see `Mahalanobis`).
 
-    Solvers (`solver`, static):
-        - `"closed_form"`: Horn's quaternion method; Euclidean objective only.
-        - `"paper"`: paper B's centroid + linearised-quaternion Gauss–Newton (Table 1), started
-          from the closed form.
-        - `"joint"`: exact joint minimisation over $(R, T)$ with optimistix (Gauss–Newton).
-        - `"newton"` (ML only, beyond the paper): the same optimum by optimistix's Newton root
-          find on the closed-form gradient and Hessian (`registration._ml_newton`), with
-          Gauss–Newton from the closed form where Newton does not converge within
-          `NEWTON_STEPS`. ~1.2× faster than `"joint"` in `vmap`ped batches at n ≥ 100;
-          at n ≤ 20 (poor closed-form starts, some fallbacks) ~0.8× in batches. float64
-          only. Where the ML cost is not convex (few points, high noise) a local solver's
-          path decides its minimum: Newton's may then differ from Gauss–Newton's.
-        - `"auto"` (default): closed form for Euclidean, joint otherwise.
+    Solvers (`solver`, static; `registration._solvers`):
+        - `ClosedForm()` (`"closed_form"`): Horn's quaternion method; Euclidean only.
+        - `PaperGaussNewton()` (`"paper"`): paper B's centroid + linearised-quaternion
+          Gauss–Newton (Table 1), started from the closed form.
+        - `Joint(least_squares_solver=None)` (`"joint"`): exact joint minimisation over
+          $(R, T)$ with optimistix (Gauss–Newton by default).
+        - `Newton()` (`"newton"`, ML and float64 only, beyond the paper): the same optimum by
+          optimistix's Newton root find on the closed-form gradient and Hessian.
+        - `None` (default): `ClosedForm()` for Euclidean, `Joint()` otherwise.
 
     Works under `jit` and `vmap` (one problem; batch with `vmap`); padded point sets take a
     `mask`, so one compiled kernel serves any number of valid points. Gradients with respect to
@@ -89,13 +76,10 @@ def register(
         src_cov, dst_cov: `(n, 3, 3)` point covariances (required for `"ml"`/`"mahalanobis"`;
             with `"euclidean"` they make the returned covariance a sandwich estimate).
         objective: name or `AbstractRegistrationObjective` instance (static).
-        solver: see above (static).
+        solver: an `AbstractRegistrationSolver`, its name, or `None` (see above; static).
         mask: `(n,)` bool, points that take part (default all).
         max_steps: iteration cap of the iterative solvers (static).
         rtol, atol: convergence tolerances (defaults from the dtype).
-        least_squares_solver: optimistix solver of the `"joint"` solve (default
-            `optx.GaussNewton(rtol, atol)`, its step through the 6×6 normal equations in
-            float64 and QR in float32; pass `optx.LevenbergMarquardt(...)` for far starts).
         throw: raise (via `eqx.error_if`) if the result is not successful; use `False` in
             batches and count `solution.result` instead.
 
@@ -108,7 +92,8 @@ def register(
 
     Raises:
         ValueError: bad shapes/dtypes, unknown objective or solver, a covariance-weighted
-            objective without covariances, the closed form with a non-Euclidean objective,
+            objective without covariances, a solver that does not solve the objective (the
+            closed form a non-Euclidean one, Newton a non-ML one or float32 points),
             `max_steps` not a positive int, a negative or non-finite `rtol`/`atol`.
 
     References:
@@ -121,72 +106,27 @@ def register(
         if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol)
                                     and tol >= 0):  # fmt: skip
             raise ValueError(f"{name} must be a finite non-negative number, got {tol!r}")
-    if solver not in ("auto", "closed_form", "paper", "joint", "newton"):
-        raise ValueError(
-            f"solver must be 'auto', 'closed_form', 'paper', 'joint' or 'newton', got {solver!r}"
-        )
-    if solver == "newton" and not isinstance(obj, MaximumLikelihood):
-        raise ValueError(f"solver='newton' solves only the ml objective, got {obj.name!r}")
-    if solver == "newton" and least_squares_solver is not None:
-        raise ValueError("solver='newton' takes no least_squares_solver")
+    method = get_solver(solver, obj)
     if obj.needs_covariances and (src_cov is None or dst_cov is None):
         raise ValueError(f"objective {obj.name!r} needs src_cov and dst_cov")
-    if solver == "auto":
-        solver = "closed_form" if isinstance(obj, Euclidean) else "joint"
-    if solver == "closed_form" and not isinstance(obj, Euclidean):
-        raise ValueError(
-            f"solver='closed_form' solves only the euclidean objective, got {obj.name!r}; "
-            "use solver='paper' or 'joint'"
-        )
     if (src_cov is None) != (dst_cov is None):
         raise ValueError("give both src_cov and dst_cov, or neither")
-    if solver == "closed_form" and src_cov is None:  # all it needs are the points' moments
+    method.check(obj, jnp.asarray(src).dtype)
+    if isinstance(method, ClosedForm) and src_cov is None:  # all it needs: the points' moments
         return register_euclidean_moments(src, dst, mask, throw=throw)
     problem, result = make_problem(src, dst, src_cov, dst_cov, mask)
-    if solver == "newton" and jnp.dtype(problem.src.dtype) != jnp.float64:
-        raise ValueError(
-            "solver='newton' needs float64 points (in float32 its step-size test can stop a "
-            "slow approach away from the optimum); use solver='joint'"
-        )
     d_rtol, d_atol = default_tolerances(problem.src.dtype)
     rtol = d_rtol if rtol is None else rtol
     atol = d_atol if atol is None else atol
     aux = obj.precompute(problem.src_cov, problem.dst_cov)
 
-    rotation, translation, num_steps = solve_closed_form(problem)
-    solve_result = RESULTS.successful
-    if solver == "paper":
-        rotation, translation, num_steps, solve_result = solve_paper(
-            obj, problem, aux, max_steps=max_steps, rtol=rtol, atol=atol
-        )
-    elif solver in ("joint", "newton"):
-        rotation, translation, num_steps, solve_result = solve_joint(
-            obj,
-            problem,
-            aux,
-            rotation,
-            translation,
-            max_steps=max_steps,
-            rtol=rtol,
-            atol=atol,
-            least_squares_solver=least_squares_solver,
-            newton=solver == "newton",
-        )
-    result = RESULTS.where(result == RESULTS.successful, solve_result, result)
-    covariance = None
-    if solver == "paper":
-        covariance = centred_estimate_covariance(obj, problem, aux, rotation)
-    return finalize(
-        obj,
-        problem,
-        aux,
-        rotation,
-        translation,
-        num_steps,
-        result,
-        covariance=covariance,
-        throw=throw,
+    rotation, translation, _ = solve_closed_form(problem)
+    rotation, translation, num_steps, solve_result, covariance = method.solve(
+        obj, problem, aux, rotation, translation, max_steps=max_steps, rtol=rtol, atol=atol
     )
+    result = RESULTS.where(result == RESULTS.successful, solve_result, result)
+    return finalize(obj, problem, aux, rotation, translation, num_steps, result,
+                    covariance=covariance, throw=throw)  # fmt: skip
 
 
 def finalize(

@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._results import RESULTS
-from ..registration import register
+from ..registration import AbstractRegistrationSolver, register
 from ..sensors import StereoCamera
 from ..trajectory import Trajectory
 from ._features import FeatureParameters, StereoFeatures, match_features, stereo_features
@@ -102,7 +102,7 @@ def stereo_step(
     prior_translation: Float[Array, "3"] | None = None,
     *,
     objective: str = "ml",
-    solver: str = "auto",
+    solver: "str | AbstractRegistrationSolver | None" = None,
 ) -> StereoStep:
     r"""Motion between two stereo frames from matched pixel triples (pure; jit/vmap).
 
@@ -284,7 +284,7 @@ def stereo_odometry(
     camera: StereoCamera,
     *,
     objective: str = "ml",
-    solver: str = "auto",
+    solver: "str | AbstractRegistrationSolver | None" = None,
     timestamps: np.ndarray | None = None,
     disparity_offset: float = 0.0,
     feature_params: FeatureParameters = FeatureParameters(),
