@@ -265,11 +265,11 @@ def test_crlb_equals_pixel_level_fisher_information():
     r, t = np.asarray(s.rotation), np.asarray(s.translation)
     var = 0.5
 
-    def predict(theta):  # theta = (δω, δT, X flat)
-        rr = ScipyRotation.from_rotvec(theta[:3]).as_matrix() @ r
+    def predict(theta):  # theta = (δT, δω, X flat): jaxego's tangent order
+        rr = ScipyRotation.from_rotvec(theta[3:6]).as_matrix() @ r
         pts = theta[6:].reshape(-1, 3)
         a = np.asarray(CAMERA.project(jnp.asarray(pts)))
-        b = np.asarray(CAMERA.project(jnp.asarray(pts @ rr.T + t + theta[3:6])))
+        b = np.asarray(CAMERA.project(jnp.asarray(pts @ rr.T + t + theta[:3])))
         return np.concatenate([a.ravel(), b.ravel()])
 
     theta0 = np.concatenate([np.zeros(6), x.ravel()])
@@ -395,8 +395,8 @@ def test_covariances_are_consistent_monte_carlo():
     assert lo < mean_nees[3] < hi, mean_nees  # image-space ML
     assert lo < mean_nees[2] < hi, mean_nees  # joint 3D ML
     # MSE of the image-space ML within 15 % of the CRLB (efficiency), 3σ sampling margin included
-    mse = np.asarray(m.squared_error)[:, 3, 3:].sum(-1).mean()
-    bound = np.asarray(m.crlb_diagonal)[:, 3:].sum(-1).mean()
+    mse = np.asarray(m.squared_error)[:, 3, :3].sum(-1).mean()  # translation: (δT, δω)
+    bound = np.asarray(m.crlb_diagonal)[:, :3].sum(-1).mean()
     assert 0.8 < mse / bound < 1.2
 
 

@@ -44,9 +44,10 @@ def _hat(v):
 
 
 def covariance_numpy(src, dst, r, t):
-    """σ̂² (Σ J_iᵀ J_i)⁻¹ with J_i = [[R s_i]×, −I] and σ̂² = Σ|v_i|² / (3n − 6), explicitly."""
+    """σ̂² (Σ J_iᵀ J_i)⁻¹ with J_i = [−I, [R s_i]×] (the tangent (δT, δω)) and
+    σ̂² = Σ|v_i|² / (3n − 6), explicitly."""
     jac = np.concatenate(
-        [np.stack([_hat(r @ s) for s in src]), -np.broadcast_to(np.eye(3), (len(src), 3, 3))], 2
+        [-np.broadcast_to(np.eye(3), (len(src), 3, 3)), np.stack([_hat(r @ s) for s in src])], 2
     )
     v = dst - src @ r.T - t
     return (v * v).sum() / (3 * len(src) - 6) * np.linalg.inv(np.einsum("nki,nkj->ij", jac, jac))

@@ -43,7 +43,7 @@ class TrialMetrics(eqx.Module):
     translation_error: Float[Array, "num_methods"]  # |T̂ - T|, mm
     rotation_error: Float[Array, "num_methods"]  # geodesic angle of R̂ Rᵀ, degrees
     residual: Float[Array, "num_methods"]  # RMS 3D residual, mm
-    squared_error: Float[Array, "num_methods 6"]  # (δω, δT)² per coordinate
+    squared_error: Float[Array, "num_methods 6"]  # (δT, δω)² per coordinate
     nees: Float[Array, "num_methods"]  # eᵀ Σ̂⁻¹ e, 6 dof
     result: Int[Array, "num_methods"]  # RESULTS code index
     crlb_diagonal: Float[Array, "6"]  # CRLB diagonal at the truth
@@ -108,13 +108,13 @@ def registration_trial(
             )
         solutions[objective, solver] = sol
         err = jnp.concatenate(
-            [so3_log(sol.rotation @ s.rotation.T), sol.translation - s.translation]
+            [sol.translation - s.translation, so3_log(sol.rotation @ s.rotation.T)]
         )
         nees = err @ psd_solve(sol.covariance, err)
         metrics.append(
             (
-                jnp.linalg.norm(err[3:]),
-                jnp.rad2deg(jnp.linalg.norm(err[:3])),
+                jnp.linalg.norm(err[:3]),
+                jnp.rad2deg(jnp.linalg.norm(err[3:])),
                 sol.residual,
                 err**2,
                 nees,
@@ -284,12 +284,12 @@ def _aggregate(
         fields["mean_translation_error"][i, j] = mean(m.translation_error)
         fields["mean_rotation_error"][i, j] = mean(m.rotation_error)
         fields["mean_residual"][i, j] = mean(m.residual)
-        mse_t = mean(m.squared_error[..., 3:].sum(-1))
-        mse_r = mean(m.squared_error[..., :3].sum(-1))
+        mse_t = mean(m.squared_error[..., :3].sum(-1))
+        mse_r = mean(m.squared_error[..., 3:].sum(-1))
         fields["rmse_translation"][i, j] = np.sqrt(mse_t)
         fields["rmse_rotation_deg"][i, j] = np.rad2deg(np.sqrt(mse_r))
-        bound_t = m.crlb_diagonal[:, 3:].sum(-1).mean()
-        bound_r = m.crlb_diagonal[:, :3].sum(-1).mean()
+        bound_t = m.crlb_diagonal[:, :3].sum(-1).mean()
+        bound_r = m.crlb_diagonal[:, 3:].sum(-1).mean()
         crlb_t[i, j], crlb_r[i, j] = np.sqrt(bound_t), np.rad2deg(np.sqrt(bound_r))
         fields["mse_over_crlb_translation"][i, j] = mse_t / bound_t
         fields["mse_over_crlb_rotation"][i, j] = mse_r / bound_r

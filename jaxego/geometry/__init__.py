@@ -1,4 +1,12 @@
-"""Geometry: SE(2) pose vectors, wxyz quaternions, SO(3) and SE(3)."""
+r"""Geometry: SE(2) pose vectors, wxyz quaternions, SO(3) and SE(3).
+
+**One tangent order, translation first.** An SE(2) pose or increment is $(x, y, \theta)$; an
+SE(3) tangent is $(v, \omega)$ as in jaxlie; a registration's covariance is that of
+$(\delta T, \delta\omega)$ with $R = \exp([\delta\omega]_\times)\hat R$,
+$T = \hat T + \delta T$. Every covariance jaxego returns (scan matches, ego-motions, poses,
+registrations, ICP, the registration CRLB) is ordered the same way: translation (length²)
+first, then rotation (radians²).
+"""
 
 from ._quaternion import (
     matrix_to_quaternion as matrix_to_quaternion,

@@ -8,6 +8,7 @@ from .._compiled import compiled
 from .._linalg import psd_inv
 from ._components import inverse_lower, normal_matrix, propagated_lower
 from ._problem import check_mask, check_points
+from ._solution import translation_first
 
 
 @compiled
@@ -18,7 +19,7 @@ def registration_crlb(
     rotation: Float[Array, "3 3"],
     mask: Bool[Array, "n"] | None = None,
 ) -> Float[Array, "6 6"]:
-    r"""CRLB of $(\delta\omega, \delta T)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
+    r"""CRLB of $(\delta T, \delta\omega)$ for $M_t^i = R X_i + T + f_i$, $M_{t-1}^i = X_i + e_i$.
 
     The true points $X_i$ are nuisance parameters. Eliminating them (Schur complement of the
     Fisher information) leaves $\mathcal I = \sum_i J_i^T (R\Sigma_{t-1,i}R^T + \Sigma_{t,i})^{-1} J_i$
@@ -34,7 +35,7 @@ def registration_crlb(
         mask: optional `(n,)` bool of points that take part.
 
     Returns:
-        The `(6, 6)` bound (rotation block first).
+        The `(6, 6)` bound (translation block first).
 
     Raises:
         ValueError: bad shapes. A runtime error (`eqx.error_if`, `EQX_ON_ERROR` decides how
@@ -78,7 +79,7 @@ def registration_crlb(
          ~(jnp.all(jnp.isfinite(ev)) & (ev[0] > 1e3 * eps * ev[-1]))],
         [1, 2, 3, 4, 5], 0)  # fmt: skip
     info = eqx.branched_error_if(info, index > 0, index - 1, CRLB_ERRORS)
-    return psd_inv(info)
+    return translation_first(psd_inv(info))
 
 
 #: why `registration_crlb` has no bound (the runtime error's message)

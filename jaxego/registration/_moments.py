@@ -29,7 +29,7 @@ from .._results import RESULTS
 from ..geometry import hat, quaternion_multiply, quaternion_to_matrix
 from ._closed_form import POLISH_STEPS, horn_quaternion, trace_newton_increment
 from ._problem import FALLBACK_VARIANCE, check_point_pair, scatter_is_degenerate
-from ._solution import RegistrationSolution
+from ._solution import RegistrationSolution, translation_first
 
 #: The points are shifted by the mean of the valid ones among the first this many.
 REFERENCE_POINTS = 4
@@ -165,7 +165,7 @@ def register_euclidean_moments(
         ],
         0,
     )
-    covariance = symmetrize(sigma2 * a_inv)
+    covariance = translation_first(symmetrize(sigma2 * a_inv))
 
     covariance = jnp.where(unsolved, FALLBACK_VARIANCE * jnp.eye(6, dtype=dtype), covariance)
     sol = RegistrationSolution(

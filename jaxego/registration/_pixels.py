@@ -192,7 +192,7 @@ def register_pixels(
 
     Starts from the 3D ML joint registration of the triangulated points (or from `initial`),
     then minimises the reprojection error over motion and points (see module docstring). Same
-    conventions as `register`: `dst ≈ R @ src + T`, covariance in $(\delta\omega, \delta T)$.
+    conventions as `register`: `dst ≈ R @ src + T`, covariance in $(\delta T, \delta\omega)$.
 
     Args:
         src_pixels, dst_pixels: `(n, 3)` pixel triples at $t-1$ and $t$ (n ≥ 3, static).

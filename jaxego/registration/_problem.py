@@ -248,7 +248,8 @@ def estimate_covariance(
     rotation,
     translation,
 ) -> Float[Array, "6 6"]:
-    r"""Sandwich covariance of an M-estimate in the $(\delta\omega, \delta T)$ convention.
+    r"""Sandwich covariance of an M-estimate, ordered $(\delta\omega, \delta T)$ as the
+    Jacobians are written (`register` returns it translation first).
 
     With weights $W_i = S_i^{-1}$ of the objective and the true innovation covariance
     $C_i = R\Sigma_{t-1,i}R^T + \Sigma_{t,i}$, $A = \sum J_i^T W_i J_i$,

@@ -22,7 +22,7 @@ from ._problem import (
     objective_cost,
     rms_residual,
 )
-from ._solution import RegistrationSolution
+from ._solution import RegistrationSolution, translation_first
 from ._solvers import AbstractRegistrationSolver, ClosedForm, get_solver
 
 
@@ -146,6 +146,7 @@ def finalize(
     dtype = problem.src.dtype
     if covariance is None:
         covariance = estimate_covariance(objective, problem, aux, rotation, translation)
+    covariance = translation_first(covariance)
     if cost is None:
         cost = objective_cost(objective, problem, aux, rotation, translation)
     residual = rms_residual(problem, rotation, translation)

@@ -14,7 +14,8 @@ rejected; then one of
 
 A fixed number of iterations (static), so it compiles to one `fori_loop` and vmaps. The
 point-to-plane result carries the Gauss–Newton covariance $\hat\sigma^2 (A^TA)^{-1}$ in the
-registration convention ($R = \exp([\delta\omega]_\times)\hat R$, $T = \hat T + \delta T$).
+registration convention ($R = \exp([\delta\omega]_\times)\hat R$, $T = \hat T + \delta T$,
+ordered $(\delta T, \delta\omega)$).
 """
 
 from typing import Literal
@@ -27,6 +28,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._compiled import compiled
 from .._linalg import psd_inv, safe_sqrt
 from ..geometry import hat, so3_exp
+from ..registration._solution import translation_first
 from ._ransac import weighted_horn
 
 
@@ -38,7 +40,7 @@ class IcpSolution(eqx.Module):
         correspondence: `(n,)` index of each source point's nearest destination point.
         pairs: `(n,)` bool, the accepted pairs of the last iteration.
         rms: RMS residual of the accepted pairs (plane distance for point-to-plane), 0 if none.
-        covariance: `(6, 6)` covariance of $(\delta\omega, \delta T)$ (point-to-plane: from the
+        covariance: `(6, 6)` covariance of $(\delta T, \delta\omega)$ (point-to-plane: from the
             Gauss–Newton normal matrix and the residual variance; point-to-point: `rms²/n`
             times the identity, a scale only).
     """
@@ -178,7 +180,7 @@ def icp(
         # increment (ω, t) acts on the moved points: δT = t − [T]× ω in the registration convention
         g = jnp.block([[jnp.eye(3, dtype=dtype), jnp.zeros((3, 3), dtype)],
                        [-hat(translation), jnp.eye(3, dtype=dtype)]])  # fmt: skip
-        covariance = g @ cov_inc @ g.T
+        covariance = translation_first(g @ cov_inc @ g.T)
         rms = safe_sqrt(jnp.sum(res**2) / jnp.maximum(count, 1).astype(dtype))
     else:
         rms = safe_sqrt(jnp.sum(jnp.where(pairs, d2, 0.0)) / jnp.maximum(count, 1).astype(dtype))

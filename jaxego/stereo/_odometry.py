@@ -62,7 +62,7 @@ class StereoStep(eqx.Module):
 
     Attributes:
         rotation, translation: $M_t = R M_{t-1} + T$.
-        covariance: `(6, 6)` covariance of the registration, $(\delta\omega, \delta T)$.
+        covariance: `(6, 6)` covariance of the registration, $(\delta T, \delta\omega)$.
         num_matches: valid temporal matches entering RANSAC.
         num_inliers: RANSAC inliers (or accepted ICP pairs when `used_icp`).
         used_icp: the ICP fallback ran.
