@@ -25,6 +25,7 @@ import jaxego
 from jaxego import stereo
 from jaxego.geometry import from_euler
 from jaxego.sim import simulate_stereo_pair
+from jaxego.stereo._ransac import CHI2_3DOF_999
 
 
 def problem(seed, n=300, outliers=0.4):
@@ -39,7 +40,7 @@ def problem(seed, n=300, outliers=0.4):
     return pair, jnp.asarray(dst)
 
 
-def numpy_ransac(src, dst, sc, dc, mask, rng, hypotheses=256, thr=stereo.CHI2_3DOF_999):
+def numpy_ransac(src, dst, sc, dc, mask, rng, hypotheses=256, thr=CHI2_3DOF_999):
     idx_valid = np.flatnonzero(mask)
 
     def fit(s, d):

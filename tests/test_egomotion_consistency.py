@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 
 from jaxego.experiments import (
-    STUDY_LATTICE,
-    STUDY_MATCH_CORRELATION,
     calibrate_match_correlation,
     method_parameters,
     nees_band,
     room_trials,
     study_room,
 )
+from jaxego.experiments._egomotion_study import STUDY_LATTICE, STUDY_MATCH_CORRELATION
 
 NUM_RUNS = 20  # × 11 ego-motions; the calibration and the evaluation share one compiled kernel
 

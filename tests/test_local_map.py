@@ -13,7 +13,8 @@ import pytest
 import jaxego
 from jaxego import sim
 from jaxego.geometry import se2_between, se2_compose
-from jaxego.scan_matching import LOCAL_MAP_GATE, fused_reference
+from jaxego.scan_matching import fused_reference
+from jaxego.scan_matching._local_map import LOCAL_MAP_GATE
 
 from . import _scan_reference as ref
 from ._scan_problems import LASER_M, LASER_MIN, LASER_STEP, laser_sensor, room_world

@@ -47,7 +47,7 @@ def test_default_plan_is_unit_free():
     mm = jaxego.plan_lattice(cov, bearing_step=math.radians(1.0))
     m = jaxego.plan_lattice(cov * np.array([1e-6, 1e-6, 1.0])[:, None] ** 0.5
                             * np.array([1e-3, 1e-3, 1.0]), bearing_step=math.radians(1.0))  # fmt: skip
-    assert mm.n_u == jaxego.scan_matching.PLAN_POINTS and mm.n_sigma == 3.0
+    assert mm.n_u == jaxego.scan_matching._lattice.PLAN_POINTS and mm.n_sigma == 3.0
     assert (m.n_u, m.n_v, m.n_theta) == (mm.n_u, mm.n_v, mm.n_theta)
     assert m.spacing == pytest.approx(1e-3 * mm.spacing, rel=1e-12)
     with pytest.raises(ValueError, match="no x-y extent"):

@@ -11,6 +11,7 @@ import scipy.stats
 
 import jaxego
 from jaxego import sim, stereo
+from jaxego.calibration import estimate_pixel_variance
 from jaxego.geometry import from_euler, rotation_angle
 
 MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared/data/middlebury_motorcycle_skimage"
@@ -85,7 +86,7 @@ def test_stereo_features_match_middlebury_ground_truth_disparity(middlebury, met
     assert np.mean(err < 1.0) > 0.75
     if method == "epipolar":
         assert np.all(np.abs(feats.row_offsets) <= params.epipolar_tolerance)
-        var = stereo.estimate_pixel_variance(feats, floor=0.0)
+        var = estimate_pixel_variance(feats, floor=0.0)
         assert 1e-4 < var < 0.2
 
 
@@ -99,7 +100,7 @@ def test_bad_images_are_refused():
     empty = stereo.stereo_features(np.zeros((40, 40), np.uint8), np.zeros((40, 40), np.uint8))
     assert empty.pixels.shape == (0, 3) and empty.num_keypoints == 0
     with pytest.raises(ValueError, match=">= 10"):
-        stereo.estimate_pixel_variance(empty)
+        estimate_pixel_variance(empty)
 
 
 def _correspondences(seed, n=120, outlier_fraction=0.4):

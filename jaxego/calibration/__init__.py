@@ -8,8 +8,15 @@
   by the marginal likelihood of its innovations (no ground truth).
 - `fit_innovation_t` — a Student-t model of the filter's innovations, for
   `FilterSettings(robust_dof=…, robust_scale=…)`.
+- `estimate_pixel_variance` — a stereo camera's keypoint noise from the epipolar residuals
+  of its own images.
+
+The simulated studies' own rules (`experiments.calibrate_kappa`,
+`experiments.calibrate_match_correlation`) stay with the studies: they calibrate on the
+studies' simulated worlds, not on the user's data.
 """
 
+from ..stereo._features import estimate_pixel_variance as estimate_pixel_variance
 from ._laser_log import (
     LogCalibration as LogCalibration,
     OdometryNoise as OdometryNoise,

@@ -11,9 +11,6 @@ from .._sharding import (
     trial_mesh as trial_mesh,
 )
 from ._egomotion_study import (
-    PAPER_A_TABLE_I as PAPER_A_TABLE_I,
-    STUDY_LATTICE as STUDY_LATTICE,
-    STUDY_MATCH_CORRELATION as STUDY_MATCH_CORRELATION,
     calibrate_match_correlation as calibrate_match_correlation,
     corridor_experiment as corridor_experiment,
     method_parameters as method_parameters,
@@ -24,9 +21,6 @@ from ._egomotion_study import (
     table_one_markdown as table_one_markdown,
 )
 from ._registration_study import (
-    PAPER_B_EULER_DEG as PAPER_B_EULER_DEG,
-    PAPER_B_TRANSLATION_MM as PAPER_B_TRANSLATION_MM,
-    REGISTRATION_METHODS as REGISTRATION_METHODS,
     RegistrationStudy as RegistrationStudy,
     TrialMetrics as TrialMetrics,
     paper_b_motion as paper_b_motion,
@@ -40,7 +34,6 @@ from ._report import (
     write_registration_tables as write_registration_tables,
 )
 from ._scan_match_study import (
-    CHI2_3_95 as CHI2_3_95,
     MatchTrials as MatchTrials,
     TrialDiffs as TrialDiffs,
     calibrate_kappa as calibrate_kappa,
@@ -56,7 +49,6 @@ from ._scan_match_study import (
     trials_from_diffs as trials_from_diffs,
 )
 from ._stereo_lab import (
-    PAPER_B_TABLE_2 as PAPER_B_TABLE_2,
     LabCase as LabCase,
     lab_case as lab_case,
     lab_table_markdown as lab_table_markdown,

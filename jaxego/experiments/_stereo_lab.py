@@ -22,7 +22,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ..sensors import StereoCamera, bumblebee
-from ..sim import LAB_RADIUS_MM, RenderedSequence, render_lab_sequence
+from ..sim import RenderedSequence, render_lab_sequence
+from ..sim._planar_stereo import LAB_RADIUS_MM
 from ..stereo import FeatureParameters, StepParameters, frame_features, stereo_odometry
 
 #: Paper B, Table 2 (mm and degrees): {case: {objective: (trans mean, trans var, rot mean,
@@ -110,14 +111,14 @@ def lab_case(
         camera: default `bumblebee()` (paper B's camera, 320×240, b = 120 mm).
         objectives: objectives to run.
         pixel_variance: keypoint noise, px² (default: read from the images' epipolar
-            residuals, `jaxego.pipelines.pooled_pixel_variance`).
+            residuals, `jaxego.calibration.estimate_pixel_variance`).
         noise_std: grey-level noise of the rendered images.
         seed: image noise seed (RANSAC uses `PRNGKey(seed)`).
         feature_params, step_params: front end and registration settings.
     """
     import jax
 
-    from ..pipelines import pooled_pixel_variance
+    from ..calibration import estimate_pixel_variance
 
     camera = bumblebee() if camera is None else camera
     num_frames = int(round(360.0 / step_deg)) + 1 if num_frames is None else num_frames
@@ -125,7 +126,7 @@ def lab_case(
     features = frame_features(
         [(f.left, f.right) for f in sequence.frames], feature_params=feature_params
     )
-    var = pooled_pixel_variance(features) if pixel_variance is None else float(pixel_variance)
+    var = estimate_pixel_variance(features) if pixel_variance is None else float(pixel_variance)
     params = dataclasses.replace(step_params, pixel_variance=var)
     true_motion = np.linalg.inv(sequence.poses[1:]) @ sequence.poses[:-1]  # X_t = M X_{t-1}
     true_steps = _camera_steps(true_motion[:, :3, :3], true_motion[:, :3, 3])

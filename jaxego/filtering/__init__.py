@@ -12,7 +12,6 @@ from ._local_map_odometry import (
     local_map_step as local_map_step,
 )
 from ._methods import (
-    LOCAL_MAP_SCANS as LOCAL_MAP_SCANS,
     AbstractEgoMotionMethod as AbstractEgoMotionMethod,
     LocalMap as LocalMap,
     WindowFilter as WindowFilter,

@@ -2,7 +2,6 @@
 
 from ..calibration._laser_log import scan_poses as scan_poses
 from ._laser_odometry import (
-    CONSISTENCY_BAND as CONSISTENCY_BAND,
     Checkpoint as Checkpoint,
     LaserOdometrySolution as LaserOdometrySolution,
     laser_odometry as laser_odometry,
@@ -14,7 +13,6 @@ from ._stereo_odometry import (
     Drift as Drift,
     StereoRun as StereoRun,
     end_to_end_drift as end_to_end_drift,
-    pooled_pixel_variance as pooled_pixel_variance,
     run_stereo_sequence as run_stereo_sequence,
     sequence_features as sequence_features,
     to_body_frame as to_body_frame,

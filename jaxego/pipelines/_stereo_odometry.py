@@ -20,10 +20,10 @@ from ..stereo import (
     StepParameters,
     StereoFeatures,
     StereoOdometrySolution,
-    estimate_pixel_variance,
     frame_features,
     stereo_odometry,
 )
+from ..stereo._features import estimate_pixel_variance
 from ..trajectory import Trajectory, associate
 
 
@@ -59,11 +59,6 @@ def sequence_features(
     )
 
 
-def pooled_pixel_variance(features: list[StereoFeatures], *, floor: float = 0.01) -> float:
-    """`estimate_pixel_variance` over the epipolar residuals of all frames together."""
-    return estimate_pixel_variance(features, floor=floor)
-
-
 def to_body_frame(trajectory: Trajectory, body_from_camera: np.ndarray | None) -> Trajectory:
     r"""Camera poses relative to the first → body poses $T_{BC} P_t T_{BC}^{-1}$ (metres)."""
     if body_from_camera is None:
@@ -90,7 +85,7 @@ def run_stereo_sequence(
         sequence: from `jaxego.io.read_stereo_sequence` (EuRoC/ASL or rectified pairs).
         objective: `"ml"`, `"mahalanobis"` or `"euclidean"`.
         pixel_variance: keypoint noise variance, px²; None: read from the images' epipolar
-            residuals (`pooled_pixel_variance`), which replaces `step_params.pixel_variance`.
+            residuals (`calibration.estimate_pixel_variance` of all frames), which replaces `step_params.pixel_variance`.
         features: precomputed `sequence_features` (shared between objectives).
         feature_params, step_params, capacity: see `jaxego.stereo.stereo_odometry`.
         progress: progress bars.
@@ -102,7 +97,7 @@ def run_stereo_sequence(
     if len(features) != len(sequence):
         raise ValueError(f"{len(features)} feature sets for {len(sequence)} frames")
     if pixel_variance is None:
-        pixel_variance = pooled_pixel_variance(features)
+        pixel_variance = estimate_pixel_variance(features)
     if not pixel_variance > 0:
         raise ValueError(f"pixel_variance must be positive; got {pixel_variance}")
     params = dataclasses.replace(step_params, pixel_variance=float(pixel_variance))

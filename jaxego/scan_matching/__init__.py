@@ -6,14 +6,12 @@ from ._baselines import (
 )
 from ._evaluate import LatticeDiff as LatticeDiff
 from ._lattice import (
-    MAX_LATTICE_CELLS as MAX_LATTICE_CELLS,
-    PLAN_POINTS as PLAN_POINTS,
     Lattice as Lattice,
     LatticeShape as LatticeShape,
     lattice_positions as lattice_positions,
     plan_lattice as plan_lattice,
 )
-from ._local_map import LOCAL_MAP_GATE as LOCAL_MAP_GATE, fused_reference as fused_reference
+from ._local_map import fused_reference as fused_reference
 from ._match import (
     MatchSolution as MatchSolution,
     match_response as match_response,

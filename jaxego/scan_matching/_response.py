@@ -129,7 +129,6 @@ def strided_differences(
 ) -> tuple[Float[Array, " num_shifts"], Int[Array, " num_shifts"]]:
     """`shifted_differences` at the listed shift indices only (static, in `[0, n_theta)`):
     the coarse lattice of the coarse-to-fine search."""
-    m = current_values.shape[0]
     h = (n_theta - 1) // 2
     pv = _extend(predicted_values, h, circular, 1.0)
     pvar = _extend(predicted_variance, h, circular, 1.0)

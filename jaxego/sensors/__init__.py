@@ -10,8 +10,6 @@ from ._models import (
 )
 from ._range_profile import RangeProfile as RangeProfile
 from ._stereo_camera import (
-    BUMBLEBEE_RANGE_MM as BUMBLEBEE_RANGE_MM,
-    UNKNOWN_POINT_VARIANCE as UNKNOWN_POINT_VARIANCE,
     StereoCamera as StereoCamera,
     bumblebee as bumblebee,
 )

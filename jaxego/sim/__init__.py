@@ -4,8 +4,6 @@ scenes (paper B).
 
 from ._laser_logs import simulate_laser_log as simulate_laser_log
 from ._planar_stereo import (
-    LAB_RADIUS_MM as LAB_RADIUS_MM,
-    LAB_ROOM_OUTLINE_MM as LAB_ROOM_OUTLINE_MM,
     RenderedFrame as RenderedFrame,
     RenderedSequence as RenderedSequence,
     TexturedPlane as TexturedPlane,

@@ -4,7 +4,6 @@ from ._features import (
     FeatureParameters as FeatureParameters,
     StereoFeatures as StereoFeatures,
     detect_sift as detect_sift,
-    estimate_pixel_variance as estimate_pixel_variance,
     match_features as match_features,
     ratio_matches as ratio_matches,
     stereo_features as stereo_features,
@@ -19,7 +18,6 @@ from ._odometry import (
     stereo_step as stereo_step,
 )
 from ._ransac import (
-    CHI2_3DOF_999 as CHI2_3DOF_999,
     RansacSolution as RansacSolution,
     mahalanobis_distances as mahalanobis_distances,
     ransac_rigid as ransac_rigid,
