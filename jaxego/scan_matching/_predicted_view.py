@@ -135,110 +135,104 @@ def _winner_keys(
     return (bits >> payload_bits << payload_bits) | payload.astype(jnp.int32)
 
 
-@compiled
-def predicted_view(
-    previous: RangeProfile,
-    position: Float[Array, "2"],
-    theta_centre: Float[Array, ""],
-    *,
-    sensor: AbstractSensorModel,
-    max_gap: Float[Array, ""],
-    gap_ratio: Float[Array, ""] | float = 0.0,
-    max_hole_bins: int = 8,
-    cell_covariance: Float[Array, "3 3"] | None = None,
-) -> PredictedView:
-    r"""Predict the previous profile as seen from `position`, on the rotated bearing grid.
+class _Grid(eqx.Module):
+    """The previous profile's bearing grid and readings, as the steps below read them."""
 
-    Args:
-        previous: the previous range profile `(M,)` (its own frame).
-        position: candidate $(x, y)$ in the previous frame.
-        theta_centre: reference orientation $\theta_c$; bin $b$ of the result looks along
-            $\phi_{min} + b\Delta\phi + \theta_c$ in the previous frame.
-        sensor: measurement model (range ↔ measurement, variance).
-        max_gap: two obstacle points $o_i, o_j$, $n$ bearing steps apart, are one surface
-            when $|o_i - o_j| <$ `max_gap` + `gap_ratio` $\cdot n \max(r_i, r_j)$ — the
-            relative part admits the wide point spacing of far, grazing walls, and of a
-            profile whose readings are sparse (length unit; default 0).
-        gap_ratio: relative part of the same-surface threshold, per bearing step.
-        cell_covariance: optional covariance of the candidate pose within its lattice cell
-            (the quantisation floor); its first-order effect on each prediction is added to
-            the predicted variance (see `MatchParameters.cell_variance`).
-        max_hole_bins: static; empty bins are filled from filled bins at most this many bins
-            away on each side (holes from the fixed angular resolution span a few bins;
-            wider gaps stay empty).
+    m: int = eqx.field(static=True)
+    circular: bool = eqx.field(static=True)
+    step: float = eqx.field(static=True)
+    phi_min: float = eqx.field(static=True)
+    cos: Float[Array, "m"]  # directions of the grid's bins (its centre rays at θ = 0)
+    sin: Float[Array, "m"]
+    valid: Bool[Array, "m"]
+    d_prev: Float[Array, "m"]  # measurements (finite filler where invalid)
+    r: Float[Array, "m"]  # ranges
+    r_ng: Float[Array, "m"]  # ranges, no gradient (the surface tests)
 
-    Returns:
-        `PredictedView` with `(M,)` values, variances, validity and interpolation flags.
+    def offset(self, d):
+        """A signed offset in bins, wrapped to [-m/2, m/2) on a circle."""
+        if self.circular:
+            d = d - self.m * jnp.floor((d + 0.5 * self.m) / self.m)
+        return d
 
-    References:
-        Paper A, §III-C, eq. 6 and Fig. 9.
-    """
-    m = previous.num_bearings
-    dtype = previous.values.dtype
-    step, phi_min = previous.bearing_step, previous.bearing_min
-    circular = previous.is_full_circle
-    valid = previous.valid
-    d_prev = jnp.where(valid, previous.values, 1.0)
-    r = previous.ranges(sensor)
+
+def _grid(previous: RangeProfile, sensor: AbstractSensorModel) -> _Grid:
     # the grid's directions are host constants: computed in the kernel, XLA fuses the
     # cosine of an iota into every consumer and re-evaluates it there per element (XLA's
     # CPU cos and sin cost ~3.5 ns an element). They are also the bins' centre rays, which
-    # each candidate rotates by its θ below.
+    # each candidate rotates by its θ.
+    dtype = previous.values.dtype
     phi = previous.host_bearings
-    cos, sin = jnp.asarray(np.cos(phi), dtype), jnp.asarray(np.sin(phi), dtype)
-    # which consecutive previous points are one surface (independent of the candidate)
-    r_ng = jax.lax.stop_gradient(r)
-    px_ng, py_ng = r_ng * cos, r_ng * sin
-    same_next = valid & jnp.roll(valid, -1)
-    threshold = max_gap + gap_ratio * jnp.maximum(r_ng, jnp.roll(r_ng, -1))
+    r = previous.ranges(sensor)
+    return _Grid(
+        m=previous.num_bearings, circular=previous.is_full_circle, step=previous.bearing_step,
+        phi_min=previous.bearing_min, cos=jnp.asarray(np.cos(phi), dtype),
+        sin=jnp.asarray(np.sin(phi), dtype), valid=previous.valid,
+        d_prev=jnp.where(previous.valid, previous.values, 1.0), r=r,
+        r_ng=jax.lax.stop_gradient(r),
+    )  # fmt: skip
+
+
+def _same_surface(g: _Grid, max_gap, gap_ratio):
+    """Which consecutive previous points are one surface (independent of the candidate):
+    `(same_prev, same_next)`, `(M,)` bool each."""
+    px_ng, py_ng = g.r_ng * g.cos, g.r_ng * g.sin
+    same_next = g.valid & jnp.roll(g.valid, -1)
+    threshold = max_gap + gap_ratio * jnp.maximum(g.r_ng, jnp.roll(g.r_ng, -1))
     gap_next = jnp.hypot(jnp.roll(px_ng, -1) - px_ng, jnp.roll(py_ng, -1) - py_ng)
     same_next = same_next & (gap_next < threshold)
-    if not circular:
+    if not g.circular:
         same_next = same_next.at[-1].set(False)
-    same_prev = jnp.roll(same_next, 1)
-    # bearing of every obstacle point from the candidate, as a fractional bin index
-    rel_x, rel_y = r * cos - position[0], r * sin - position[1]
+    return jnp.roll(same_next, 1), same_next
+
+
+def _bearing_bins(g: _Grid, position, theta_centre):
+    """Every obstacle point seen from the candidate: its fractional bin index `k`, its bin
+    (`m`, a dump slot, where it falls outside the grid), whether it is on the grid, and its
+    range `rho` from the candidate."""
+    m = g.m
+    rel_x, rel_y = g.r * g.cos - position[0], g.r * g.sin - position[1]
     rho_sq = rel_x**2 + rel_y**2
-    seen = valid & (rho_sq > (1e-9 * (1.0 + jnp.abs(r))) ** 2)
+    seen = g.valid & (rho_sq > (1e-9 * (1.0 + jnp.abs(g.r))) ** 2)
     rho = jnp.sqrt(jnp.where(seen, rho_sq, 1.0))
     alpha = fast_arctan2(jnp.where(seen, rel_y, 0.0), jnp.where(seen, rel_x, 1.0))
-    turn = (alpha - theta_centre - phi_min + 0.5 * step) / (2 * jnp.pi)
-    k = ((turn - jnp.floor(turn)) * (2 * jnp.pi) - 0.5 * step) / step  # bearing wrapped to one turn
+    turn = (alpha - theta_centre - g.phi_min + 0.5 * g.step) / (2 * jnp.pi)
+    k = ((turn - jnp.floor(turn)) * (2 * jnp.pi) - 0.5 * g.step) / g.step  # wrapped to one turn
     # into memory once: read below through shifted slices, each of which XLA would otherwise
     # fuse with (and recompute) the whole arctangent
     k = materialize(k, constant=True)
     bins = jnp.clip(jnp.floor(k + 0.5).astype(jnp.int32), 0, None)
-    if circular:
+    if g.circular:
         bins = jnp.mod(bins, m)
     in_grid = seen & (bins < m)
-    bins = jnp.where(in_grid, bins, m)  # bin m is a dump slot
+    return k, jnp.where(in_grid, bins, m), in_grid, rho
+
+
+def _occlusion(g: _Grid, k, bins, in_grid, rho, same_prev, same_next):
+    """Step 1: the nearest reading wins each bin, ties to the larger index. Returns whether
+    a bin is filled, its winner `w`, the winner's neighbour on the other side of the bin's
+    centre ray `w_cand`, and whether the two straddle the ray on one surface."""
+    m = g.m
+    dtype = k.dtype
     index = jnp.arange(m, dtype=jnp.int32)
-
-    def offset(d):  # signed offset in bins, wrapped to [-m/2, m/2) on a circle
-        if circular:
-            d = d - m * jnp.floor((d + 0.5 * m) / m)
-        return d
-
     # per reading: the neighbour on the other side of its own bin's centre ray — j-1 when it
     # lies counter-clockwise of the centre, j+1 otherwise (checked, not assumed); neighbours
     # are static shifts, nothing here is gathered
     own_bin = bins.astype(dtype)
-    off = offset(k - own_bin)
+    off = g.offset(k - own_bin)
     use_prev = off >= 0
     k_cand = jnp.where(use_prev, jnp.roll(k, 1), jnp.roll(k, -1))
     grid_cand = jnp.where(use_prev, jnp.roll(in_grid, 1), jnp.roll(in_grid, -1))
     same = jnp.where(use_prev, same_prev, same_next)  # one surface (False past a FOV's ends)
-    straddles = same & grid_cand & (offset(k_cand - own_bin) * off <= 0)
-    # 1. occlusion: the nearest reading wins each bin, ties to the larger index. One
-    # scatter-min of packed keys (range bits | m-1-j | use_prev | straddles) finds the
-    # winner and brings its neighbour choice along.
+    straddles = same & grid_cand & (g.offset(k_cand - own_bin) * off <= 0)
+    # one scatter-min of packed keys (range bits | m-1-j | use_prev | straddles) finds the
+    # winner and brings its neighbour choice along
     index_bits = max(1, (m - 1).bit_length())
     payload = (((m - 1 - index) << 2) | (use_prev.astype(jnp.int32) << 1)
                | straddles.astype(jnp.int32))  # fmt: skip
     keys = _winner_keys(jax.lax.stop_gradient(rho), payload, index_bits + 2)
     top = jnp.iinfo(keys.dtype).max
     # into memory first: fused into the scatter, the keys' arithmetic runs element by element
-    # (paired runs: 1.08× the whole step)
     keys = materialize(jnp.where(in_grid, keys, top))
     best = jnp.full(m + 1, top, dtype=keys.dtype).at[bins].min(keys)
     best = best[:m]
@@ -246,19 +240,24 @@ def predicted_view(
     low = (best & (2 ** (index_bits + 2) - 1)).astype(jnp.int32)
     w = jnp.where(filled, m - 1 - (low >> 2), 0)
     w_cand = jnp.where((low & 2) > 0, w - 1, w + 1)
-    w_cand = jnp.mod(w_cand, m) if circular else jnp.clip(w_cand, 0, m - 1)
-    w_straddles = filled & ((low & 1) > 0)
-    # 2. empty bins: the nearest filled bins on both sides, and their winners
-    below, above, j_lo, j_hi = _nearest_filled(filled, circular, max_hole_bins, payload=w)
+    w_cand = jnp.mod(w_cand, m) if g.circular else jnp.clip(w_cand, 0, m - 1)
+    return filled, w, w_cand, filled & ((low & 1) > 0)
+
+
+def _sources(g: _Grid, filled, w, w_cand, w_straddles, max_gap, gap_ratio, max_hole_bins):
+    """Step 2: the two source readings (P, Q) of every bin — (winner, neighbour) in a filled
+    bin, the winners of the nearest filled bins on both sides in an empty one — and whether
+    they are one surface. Returns `(at_p, at_q, pair_ok)`, `at_*` rows of (cos, sin, D, r)."""
+    m = g.m
+    below, above, j_lo, j_hi = _nearest_filled(filled, g.circular, max_hole_bins, payload=w)
     has_both = (below >= 0) & (above < m)
-    # the two source readings of every bin: (P, Q) = (winner, neighbour) or (lo, hi)
     p_idx = jnp.where(filled, w, jnp.where(has_both, j_lo, 0))
     q_idx = jnp.where(filled, w_cand, jnp.where(has_both, j_hi, 0))
     p_idx, q_idx = materialize((p_idx, q_idx))
-    source_table = jnp.stack([cos, sin, d_prev, r_ng], axis=-1)
+    source_table = jnp.stack([g.cos, g.sin, g.d_prev, g.r_ng], axis=-1)
     at_p, at_q = source_table[p_idx], source_table[q_idx]
-    cp, sp, d_p, r_p_ng = at_p[:, 0], at_p[:, 1], at_p[:, 2], at_p[:, 3]
-    cq, sq, d_q, r_q_ng = at_q[:, 0], at_q[:, 1], at_q[:, 2], at_q[:, 3]
+    cp, sp, r_p_ng = at_p[:, 0], at_p[:, 1], at_p[:, 3]
+    cq, sq, r_q_ng = at_q[:, 0], at_q[:, 1], at_q[:, 3]
     # a plain root, not `hypot` (whose overflow-safe scaling costs ~4 % of a view): the
     # squared distance of two readings is far inside the float range
     gap_x, gap_y = r_q_ng * cq - r_p_ng * cp, r_q_ng * sq - r_p_ng * sp
@@ -266,24 +265,33 @@ def predicted_view(
     # the relative part grows with the readings' angular separation (a surface's points are
     # that much further apart), so a subsampled previous profile keeps its surfaces
     sep = jnp.abs(j_hi - j_lo)
-    if circular:
+    if g.circular:
         sep = jnp.minimum(sep, m - sep)
-    sep = jnp.maximum(sep, 1).astype(dtype)
+    sep = jnp.maximum(sep, 1).astype(g.r.dtype)
     hole_threshold = max_gap + gap_ratio * sep * jnp.maximum(r_p_ng, r_q_ng)
     hole_ok = has_both & (j_lo != j_hi) & (gap < hole_threshold)
-    pair_ok = jnp.where(filled, w_straddles, hole_ok)
+    return at_p, at_q, jnp.where(filled, w_straddles, hole_ok)
 
-    # the prediction and its partial derivatives in closed form (one fused pass; the same
-    # numbers as `jax.linearize` with five tangents, which XLA evaluated as ~400 operations
-    # a bin). A bin meets the segment p–q (paired sources) or is its point p:
-    #   segment  ρ = (p × e)/(u × e), e = q − p:  ∂ρ/∂r_p = (c_p × q + ρ u × c_p)/(u × e),
-    #            ∂ρ/∂r_q = (p × c_q − ρ u × c_q)/(u × e), ∂ρ/∂(x, y) = (−e_y, e_x)/(u × e),
-    #            ∂ρ/∂θ = ρ (u · e)/(u × e);
-    #   point    ρ = |p|:  ∂ρ/∂r_p = (p · c_p)/ρ, ∂ρ/∂(x, y) = −p/ρ, no θ slope.
+
+def _prediction(g: _Grid, sensor, position, theta_centre, filled, at_p, at_q, pair_ok,
+                cell_covariance) -> PredictedView:  # fmt: skip
+    r"""Step 3: where each bin's centre ray meets the segment P–Q (paired sources) or the
+    point P, its measurement and first-order variance.
+
+    The prediction's partial derivatives are in closed form (one fused pass; the same
+    numbers as `jax.linearize` with five tangents, which XLA evaluated as ~400 operations
+    a bin):
+        segment  ρ = (p × e)/(u × e), e = q − p:  ∂ρ/∂r_p = (c_p × q + ρ u × c_p)/(u × e),
+                 ∂ρ/∂r_q = (p × c_q − ρ u × c_q)/(u × e), ∂ρ/∂(x, y) = (−e_y, e_x)/(u × e),
+                 ∂ρ/∂θ = ρ (u · e)/(u × e);
+        point    ρ = |p|:  ∂ρ/∂r_p = (p · c_p)/ρ, ∂ρ/∂(x, y) = −p/ρ, no θ slope.
+    """
+    cp, sp, d_p = at_p[:, 0], at_p[:, 1], at_p[:, 2]
+    cq, sq, d_q = at_q[:, 0], at_q[:, 1], at_q[:, 2]
     ones = jnp.ones_like(d_p)
     cos_th, sin_th = jnp.cos(theta_centre), jnp.sin(theta_centre)
-    ux = cos * cos_th - sin * sin_th  # bin-centre rays: the grid's, rotated by θ
-    uy = sin * cos_th + cos * sin_th
+    ux = g.cos * cos_th - g.sin * sin_th  # bin-centre rays: the grid's, rotated by θ
+    uy = g.sin * cos_th + g.cos * sin_th
     r_p, dr_p = jax.jvp(sensor.measurement_to_range, (d_p,), (ones,))
     r_q, dr_q = jax.jvp(sensor.measurement_to_range, (d_q,), (ones,))
     px, py = r_p * cp - position[0], r_p * sp - position[1]
@@ -325,3 +333,53 @@ def predicted_view(
     values = jnp.where(valid, values, 1.0)
     variance = jnp.where(valid, variance, 1.0)
     return PredictedView(values=values, variance=variance, valid=valid, interpolated=use_seg)
+
+
+@compiled
+def predicted_view(
+    previous: RangeProfile,
+    position: Float[Array, "2"],
+    theta_centre: Float[Array, ""],
+    *,
+    sensor: AbstractSensorModel,
+    max_gap: Float[Array, ""],
+    gap_ratio: Float[Array, ""] | float = 0.0,
+    max_hole_bins: int = 8,
+    cell_covariance: Float[Array, "3 3"] | None = None,
+) -> PredictedView:
+    r"""Predict the previous profile as seen from `position`, on the rotated bearing grid.
+
+    Args:
+        previous: the previous range profile `(M,)` (its own frame).
+        position: candidate $(x, y)$ in the previous frame.
+        theta_centre: reference orientation $\theta_c$; bin $b$ of the result looks along
+            $\phi_{min} + b\Delta\phi + \theta_c$ in the previous frame.
+        sensor: measurement model (range ↔ measurement, variance).
+        max_gap: two obstacle points $o_i, o_j$, $n$ bearing steps apart, are one surface
+            when $|o_i - o_j| <$ `max_gap` + `gap_ratio` $\cdot n \max(r_i, r_j)$ — the
+            relative part admits the wide point spacing of far, grazing walls, and of a
+            profile whose readings are sparse (length unit; default 0).
+        gap_ratio: relative part of the same-surface threshold, per bearing step.
+        cell_covariance: optional covariance of the candidate pose within its lattice cell
+            (the quantisation floor); its first-order effect on each prediction is added to
+            the predicted variance (see `MatchParameters.cell_variance`).
+        max_hole_bins: static; empty bins are filled from filled bins at most this many bins
+            away on each side (holes from the fixed angular resolution span a few bins;
+            wider gaps stay empty).
+
+    Returns:
+        `PredictedView` with `(M,)` values, variances, validity and interpolation flags.
+
+    References:
+        Paper A, §III-C, eq. 6 and Fig. 9.
+    """
+    # the module docstring's steps: which neighbours are one surface, where each reading
+    # falls from the candidate, 1. occlusion, 2. the bins' sources, 3. the prediction
+    g = _grid(previous, sensor)
+    same_prev, same_next = _same_surface(g, max_gap, gap_ratio)
+    k, bins, in_grid, rho = _bearing_bins(g, position, theta_centre)
+    filled, w, w_cand, w_straddles = _occlusion(g, k, bins, in_grid, rho, same_prev, same_next)
+    at_p, at_q, pair_ok = _sources(g, filled, w, w_cand, w_straddles, max_gap, gap_ratio,
+                                   max_hole_bins)  # fmt: skip
+    return _prediction(g, sensor, position, theta_centre, filled, at_p, at_q, pair_ok,
+                       cell_covariance)  # fmt: skip
