@@ -175,6 +175,112 @@ def _check_initial(initial, dtype):
     return jax.lax.stop_gradient((rotation.astype(dtype), translation.astype(dtype)))
 
 
+def _valid_pixels(camera, src_pixels, dst_pixels, var, mask):
+    """The pixels and variance a solve can use: a bad variance replaced by 1, pixels that
+    are not finite or not a valid disparity out of the mask (replaced by a finite filler).
+    Returns `(var, use, src_pixels, dst_pixels, (bad_var, nonfinite_var, nonfinite_pixels,
+    invalid_pixels))`."""
+    dtype = src_pixels.dtype
+    nonfinite_var = ~jnp.all(jnp.isfinite(var))
+    bad_var = nonfinite_var | ~jnp.all(var > 0)
+    var = jnp.where(bad_var, 1.0, var)
+    disparity_ok = camera.valid_disparity(src_pixels) & camera.valid_disparity(dst_pixels)
+    finite = jnp.all(jnp.isfinite(src_pixels), -1) & jnp.all(jnp.isfinite(dst_pixels), -1)
+    invalid_pixels = jnp.any(mask & finite & ~disparity_ok)
+    use = mask & finite & disparity_ok
+    filler = jnp.array([1.0, 0.0, 0.0], dtype)
+    src_pixels = jnp.where(use[:, None], src_pixels, filler)
+    dst_pixels = jnp.where(use[:, None], dst_pixels, filler)
+    return var, use, src_pixels, dst_pixels, (bad_var, nonfinite_var, jnp.any(mask & ~finite),
+                                              invalid_pixels)  # fmt: skip
+
+
+def _initial_motion(objective, problem, aux, initial, dtype):
+    """The LM's start: the 3D ML joint registration of the triangulated points, or the
+    user's `initial` (its rotation replaced by the nearest rotation). Returns
+    `(rotation, translation, bad_initial)`."""
+    if initial is None:
+        # 3D ML joint registration of the triangulated points (same problem, no re-validation)
+        r_cf, t_cf, _ = solve_closed_form(problem)
+        d_rtol, d_atol = default_tolerances(dtype)
+        r_init, t_init, _, _ = solve_joint(
+            objective, problem, aux, r_cf, t_cf, max_steps=50, rtol=d_rtol, atol=d_atol
+        )
+        return r_init, t_init, jnp.array(False)
+    r_init, t_init = _check_initial(initial, dtype)
+    bad_initial = ~(jnp.all(jnp.isfinite(r_init)) & jnp.all(jnp.isfinite(t_init)))
+    r_init = jnp.where(bad_initial, jnp.eye(3, dtype=dtype), r_init)
+    t_init = jnp.where(bad_initial, 0.0, t_init)
+    # nearest rotation (polar factor): Horn's q maximising tr(R(q) r_initᵀ) = <R, r_init>
+    bound = jnp.sqrt(3.0) * jnp.sqrt(jnp.sum(r_init * r_init))
+    return quaternion_to_matrix(horn_quaternion(r_init.T, bound)), t_init, bad_initial
+
+
+def _columns(pixels):
+    return tuple(pixels[:, c] for c in range(3))
+
+
+def _levenberg_marquardt(camera, w_sqrt, src_pixels, dst_pixels, weight, r0, t0, x0, *,
+                         max_steps, rtol, atol) -> _LMState:  # fmt: skip
+    """Levenberg–Marquardt over the motion and the points (the points' blocks eliminated),
+    from `(r0, t0, x0)` with the pixels as constants (no gradient: `_implicit_step`
+    attaches it). Stops once an accepted step lowers the cost by at most `rtol·cost + atol`,
+    the damping exceeds 1e12, or after `max_steps`."""
+    pix_src, pix_dst = jax.lax.stop_gradient((_columns(src_pixels), _columns(dst_pixels)))
+    dtype = weight.dtype
+
+    def total_cost(r, t, x):  # x: (3, n), the points per component
+        return _reprojection_cost(camera, w_sqrt, r, t, pix_src, pix_dst, x, weight)
+
+    def cond(s):
+        return ~s.done & (s.step < max_steps)
+
+    def body(s):
+        u, w, v, gm, gx = _lm_blocks(camera, w_sqrt, s.rotation, s.translation, pix_src,
+                                     pix_dst, s.points, weight)  # fmt: skip
+        dm, dx, _ = _lm_step(u, w, v, gm, gx, s.damping)
+        r_new = so3_exp(dm[:3]) @ s.rotation
+        t_new = s.translation + dm[3:]
+        x_new = s.points + weight * jnp.stack(dx)
+        c_new = total_cost(r_new, t_new, x_new)
+        accept = jnp.isfinite(c_new) & (c_new < s.cost)
+        small = accept & ((s.cost - c_new) <= rtol * s.cost + atol)
+        return _LMState(
+            rotation=jnp.where(accept, r_new, s.rotation),
+            translation=jnp.where(accept, t_new, s.translation),
+            points=jnp.where(accept, x_new, s.points),
+            cost=jnp.where(accept, c_new, s.cost),
+            damping=jnp.where(accept, s.damping / 10, s.damping * 10),
+            step=s.step + 1,
+            done=small | (s.damping > 1e12) | (s.cost <= 0),
+        )
+
+    r0, t0, x0 = jax.lax.stop_gradient((r0, t0, x0.T))
+    state = _LMState(r0, t0, x0, total_cost(r0, t0, x0), jnp.asarray(1e-3, dtype),
+                     jnp.array(0), jnp.array(False))  # fmt: skip
+    return jax.lax.while_loop(cond, body, state)
+
+
+def _implicit_step(camera, w_sqrt, src_pixels, dst_pixels, weight, state: _LMState):
+    """One exact-Newton step on the `stop_gradient`-ed optimum: it moves nothing at the
+    optimum and attaches the implicit-function derivatives with respect to the pixels (and
+    the variance). Exact curvature where it is positive definite (it is at a well-posed
+    optimum), Gauss–Newton otherwise. Returns `(rotation, translation, points (3, n),
+    covariance)`, the covariance the inverse of the reduced Gauss–Newton information, ordered
+    rotation first."""
+    r_bar, t_bar, x_bar = jax.lax.stop_gradient((state.rotation, state.translation, state.points))
+    live = (_columns(src_pixels), _columns(dst_pixels))
+    exact = _exact_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
+    gn = _lm_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
+    dm_try, _, _ = _lm_step(*jax.lax.stop_gradient(exact), 0.0)
+    ok = jnp.all(jnp.isfinite(dm_try))
+    u, w, v, gm, gx = jax.tree.map(lambda a, b: jnp.where(ok, a, b), exact, gn)
+    dm, _, _ = _lm_step(u, w, v, gm, gx, 0.0)
+    _, _, reduced_gn = _lm_step(*jax.lax.stop_gradient(gn), 0.0)
+    rotation = small_matmul(so3_exp(dm[:3]), r_bar)
+    return rotation, t_bar + dm[3:], x_bar, psd_inv(reduced_gn)
+
+
 def register_pixels(
     src_pixels: Float[Array, "n 3"],
     dst_pixels: Float[Array, "n 3"],
@@ -257,122 +363,45 @@ def _register_pixels(
     rtol = default_tolerances(dtype)[0] if rtol is None else rtol
     atol = default_tolerances(dtype)[1] if atol is None else atol
 
-    nonfinite_var = ~jnp.all(jnp.isfinite(var))
-    bad_var = nonfinite_var | ~jnp.all(var > 0)
-    var = jnp.where(bad_var, 1.0, var)
-    disparity_ok = camera.valid_disparity(src_pixels) & camera.valid_disparity(dst_pixels)
-    finite = jnp.all(jnp.isfinite(src_pixels), -1) & jnp.all(jnp.isfinite(dst_pixels), -1)
-    invalid_pixels = jnp.any(mask & finite & ~disparity_ok)
-    use = mask & finite & disparity_ok
-    src_pixels = jnp.where(use[:, None], src_pixels, jnp.array([1.0, 0.0, 0.0], dtype))
-    dst_pixels = jnp.where(use[:, None], dst_pixels, jnp.array([1.0, 0.0, 0.0], dtype))
-
+    var, use, src_pixels, dst_pixels, flags = _valid_pixels(camera, src_pixels, dst_pixels,
+                                                            var, mask)  # fmt: skip
+    bad_var, nonfinite_var, nonfinite_pixels, invalid_pixels = flags
     src_pts, src_cov = camera.triangulate(src_pixels, var)
     dst_pts, dst_cov = camera.triangulate(dst_pixels, var)
     problem, result = make_problem(src_pts, dst_pts, src_cov, dst_cov, use)
     objective = MaximumLikelihood()
     aux = objective.precompute(problem.src_cov, problem.dst_cov)
-    if initial is None:
-        # 3D ML joint registration of the triangulated points (same problem, no re-validation)
-        r_cf, t_cf, _ = solve_closed_form(problem)
-        d_rtol, d_atol = default_tolerances(dtype)
-        r_init, t_init, _, _ = solve_joint(
-            objective, problem, aux, r_cf, t_cf, max_steps=50, rtol=d_rtol, atol=d_atol
-        )
-        bad_initial = jnp.array(False)
-    else:
-        r_init, t_init = _check_initial(initial, dtype)
-        bad_initial = ~(jnp.all(jnp.isfinite(r_init)) & jnp.all(jnp.isfinite(t_init)))
-        r_init = jnp.where(bad_initial, jnp.eye(3, dtype=dtype), r_init)
-        t_init = jnp.where(bad_initial, 0.0, t_init)
-        # nearest rotation (polar factor): Horn's q maximising tr(R(q) r_initᵀ) = <R, r_init>
-        bound = jnp.sqrt(3.0) * jnp.sqrt(jnp.sum(r_init * r_init))
-        r_init = quaternion_to_matrix(horn_quaternion(r_init.T, bound))
+    r_init, t_init, bad_initial = _initial_motion(objective, problem, aux, initial, dtype)
     result = RESULTS.where(
         bad_var & ~nonfinite_var & (result == RESULTS.successful),
         RESULTS.invalid_covariance,
         result,
     )
     result = RESULTS.where(
-        jnp.any(mask & ~finite) | nonfinite_var | bad_initial, RESULTS.nonfinite_data, result
+        nonfinite_pixels | nonfinite_var | bad_initial, RESULTS.nonfinite_data, result
     )
     result = RESULTS.where(
         invalid_pixels & (result == RESULTS.successful), RESULTS.invalid_pixels, result
     )
-    use = problem.mask  # stand-in mask when unsolvable
+    # an unsolvable problem runs on a stand-in (its own points seen exactly, from rest)
+    use = problem.mask
     unsolvable = result != RESULTS.successful
     stand_px = camera.project(problem.src)
     src_pixels = jnp.where(unsolvable, stand_px, src_pixels)
     dst_pixels = jnp.where(unsolvable, stand_px, dst_pixels)
     w_sqrt = 1.0 / jnp.sqrt(var)
-
+    weight = use.astype(dtype)
     r0 = jnp.where(unsolvable, jnp.eye(3, dtype=dtype), r_init)
     t0 = jnp.where(unsolvable, 0.0, t_init)
     x0 = jnp.where(unsolvable, problem.src, src_pts)
-    consts = jax.lax.stop_gradient((src_pixels, dst_pixels, w_sqrt))
 
-    weight = use.astype(dtype)
-    pix_src_c = tuple(consts[0][:, c] for c in range(3))
-    pix_dst_c = tuple(consts[1][:, c] for c in range(3))
-
-    def blocks(r, t, x):  # x: (3, n), the points per component
-        return _lm_blocks(camera, consts[2], r, t, pix_src_c, pix_dst_c, x, weight)
-
-    def total_cost(r, t, x):
-        return _reprojection_cost(camera, consts[2], r, t, pix_src_c, pix_dst_c, x, weight)
-
-    def cond(s):
-        return ~s.done & (s.step < max_steps)
-
-    def body(s):
-        u, w, v, gm, gx = blocks(s.rotation, s.translation, s.points)
-        dm, dx, _ = _lm_step(u, w, v, gm, gx, s.damping)
-        r_new = so3_exp(dm[:3]) @ s.rotation
-        t_new = s.translation + dm[3:]
-        x_new = s.points + weight * jnp.stack(dx)
-        c_new = total_cost(r_new, t_new, x_new)
-        accept = jnp.isfinite(c_new) & (c_new < s.cost)
-        small = accept & ((s.cost - c_new) <= rtol * s.cost + atol)
-        return _LMState(
-            rotation=jnp.where(accept, r_new, s.rotation),
-            translation=jnp.where(accept, t_new, s.translation),
-            points=jnp.where(accept, x_new, s.points),
-            cost=jnp.where(accept, c_new, s.cost),
-            damping=jnp.where(accept, s.damping / 10, s.damping * 10),
-            step=s.step + 1,
-            done=small | (s.damping > 1e12) | (s.cost <= 0),
-        )
-
-    r0s, t0s, x0s = jax.lax.stop_gradient((r0, t0, x0.T))
-    state = _LMState(
-        r0s,
-        t0s,
-        x0s,
-        total_cost(r0s, t0s, x0s),
-        jnp.asarray(1e-3, dtype),
-        jnp.array(0),
-        jnp.array(False),
-    )
-    state = jax.lax.while_loop(cond, body, state)
+    state = _levenberg_marquardt(camera, jax.lax.stop_gradient(w_sqrt), src_pixels, dst_pixels,
+                                 weight, r0, t0, x0, max_steps=max_steps, rtol=rtol,
+                                 atol=atol)  # fmt: skip
     lm_result = RESULTS.where(state.done, RESULTS.successful, RESULTS.max_steps_reached)
     result = RESULTS.where(result == RESULTS.successful, lm_result, result)
-
-    # Exact-Newton step on stop_gradient-ed optimum: implicit derivatives w.r.t. the pixels.
-    r_bar, t_bar, x_bar = jax.lax.stop_gradient((state.rotation, state.translation, state.points))
-    pix_src_live = jnp.where(unsolvable, stand_px, src_pixels)
-    pix_dst_live = jnp.where(unsolvable, stand_px, dst_pixels)
-    live = (tuple(pix_src_live[:, c] for c in range(3)), tuple(pix_dst_live[:, c] for c in range(3)))
-    exact = _exact_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
-    gn = _lm_blocks(camera, w_sqrt, r_bar, t_bar, *live, x_bar, weight)
-    # exact curvature where it is positive definite (it is at a well-posed optimum), else GN
-    dm_try, _, _ = _lm_step(*jax.lax.stop_gradient(exact), 0.0)
-    ok = jnp.all(jnp.isfinite(dm_try))
-    u, w, v, gm, gx = jax.tree.map(lambda a, b: jnp.where(ok, a, b), exact, gn)
-    dm, _, _ = _lm_step(u, w, v, gm, gx, 0.0)
-    _, _, reduced_gn = _lm_step(*jax.lax.stop_gradient(gn), 0.0)
-    rotation = small_matmul(so3_exp(dm[:3]), r_bar)
-    translation = t_bar + dm[3:]
-    covariance = psd_inv(reduced_gn)
+    rotation, translation, x_bar, covariance = _implicit_step(camera, w_sqrt, src_pixels,
+                                                              dst_pixels, weight, state)  # fmt: skip
     cost = jax.lax.stop_gradient(state.cost)
     return finalize(
         objective,
