@@ -71,7 +71,7 @@ def fused_sums(terms: list[Float[Array, "n"]]) -> list[Float[Array, ""]]:
 
     `[jnp.sum(t) for t in terms]` becomes one reduction per term, each re-reading (and
     recomputing) its inputs; here XLA fuses every term's producers into a single loop over
-    the elements (28 moments of 100 point pairs under `vmap`: ~4× faster, measured).
+    the elements.
     Differentiable (the tangents are plain sums).
     """
     zeros = [jnp.zeros((), t.dtype) for t in terms]
@@ -95,9 +95,9 @@ def small_matmul(a: Float[Array, "... m k"], b: Float[Array, "... k n"]) -> Floa
 
     XLA's CPU backend runs batched tiny `dot`s (3×3 rotations applied to many points, under
     `vmap` and inside optimisation loops) as one small matrix product per batch element; as
-    elementwise arithmetic they fuse with their neighbours and vectorise over the batch (the
-    joint ML solve ran 1.6× faster). A sum over the contraction axis compiles faster than `k`
-    unrolled multiply-adds and runs as fast (measured).
+    elementwise arithmetic they fuse with their neighbours and vectorise over the batch. A sum
+    over the contraction axis compiles faster than `k` unrolled multiply-adds and runs as
+    fast.
     """
     k = a.shape[-1]
     if b.shape[-2] != k:

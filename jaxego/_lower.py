@@ -28,7 +28,7 @@ def rotated_lower(rotation: Float[Array, "3 3"], c: Float[Array, "n 3 3"]) -> di
 
     Per component over the points, not on `(n, 3, 3)` blocks: XLA's CPU backend vectorises
     this form over `n` but not the blockwise one (RANSAC's MSAC scoring and the joint
-    registration's whitening were 1.15–1.6× faster, measured).
+    registration's whitening use it).
     """
     return rotate_lower(rotation, lower_entries(c))
 

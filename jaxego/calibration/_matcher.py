@@ -217,8 +217,7 @@ def tune_matcher(
 
     One compiled program. The loss is not convex: the lattice quantises the response, and κ
     trades off against the clip, so a local search from a poor start can stop in a poor
-    basin (measured: from κ = 4, ℓ = 0.9 on 12 pairs BFGS stopped at 4.35 while a grid had
-    4.07). So the loss is first evaluated on a grid of `grid_points` per field around the
+    basin. So the loss is first evaluated on a grid of `grid_points` per field around the
     start (± `grid_spread` in the unconstrained coordinates: κ × or ÷ e^1.5 ≈ 4.5, the logit
     of ℓ ± 1.5), and optimistix BFGS (`rtol`, `atol` on those coordinates) runs from the
     best grid point, with gradients through `scan_match` — the predicted views, the clipped

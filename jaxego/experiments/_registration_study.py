@@ -199,8 +199,7 @@ def registration_study(
     runs as fast, with the same tables. The cells run on
     `workers` host threads at once (default: one per CPU core, at most 4): XLA's CPU runtime
     keeps a single call's small kernels on about one core, and the cells are independent, so
-    two threads ran the study's cells ~1.5× faster on a 2-core CPU (results identical: each
-    cell is the same compiled call). All trials use `throw=False`; failures are counted in
+    threads keep more cores busy (results identical: each cell is the same compiled call). All trials use `throw=False`; failures are counted in
     `failure_rate`.
 
     With a `mesh` (`trial_mesh`: the devices of this host, or of every host after

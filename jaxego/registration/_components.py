@@ -4,8 +4,7 @@ The iterative solvers evaluate $S_i(R)$, its Cholesky factor $L_i$ and $L_i^{-1}
 point at every step, and the covariances need $S_i^{-1}$, $W_i C_i W_i$ and
 $\sum_i J_i^T G_i J_i$. Written over `(n,)` arrays — the lower entries `(i, j)`, $i \ge j$, of the
 symmetric matrices as a dict of `(n,)` arrays, vectors as tuples of three — XLA's CPU backend
-vectorises the arithmetic over the points; on `(n, 3, 3)` blocks it does not (the joint solve
-ran 2.3–2.6× faster, measured). ML and Mahalanobis are written out; any other objective's
+vectorises the arithmetic over the points; on `(n, 3, 3)` blocks it does not. ML and Mahalanobis are written out; any other objective's
 `innovation_covariance` is evaluated blockwise and then split into components.
 """
 

@@ -15,7 +15,7 @@ Layout: the residual is computed *per component* over `(n,)` arrays (points, inn
 the lower entries of the covariances extracted once per solve; `_components`) and returned as `(3, n)`, so
 that every operation of a Gauss–Newton step — the residual, its six tangents and the normal
 equations' sums — runs over contiguous arrays of points. XLA's CPU backend vectorises that,
-but not the same algebra on `(n, 3)` / `(n, 3, 3)` blocks (measured in `bench_registration.py`).
+but not the same algebra on `(n, 3)` / `(n, 3, 3)` blocks.
 """
 
 import jax
@@ -48,7 +48,7 @@ class NormalCholesky(lx.AbstractLinearSolver):
     whole $3n \times 6$ matrix (optimistix's default). A singular Gram matrix gives
     `lx.RESULTS.singular`. The Gram matrix squares the condition number, so the joint solve
     uses it in float64 only (there the scaled tangent keeps it harmless: the same steps and
-    optimum as QR to 1e-12, measured), and QR in float32.
+    optimum as QR to rounding), and QR in float32.
     """
 
     def init(self, operator, options):
@@ -104,8 +104,8 @@ def solve_joint(
     weights = component_weights(objective, aux)
 
     if least_squares_solver is None:
-        # float32: QR, since the Gram matrix squares the condition number (with it, ~1 % of
-        # float32 ML problems cycled to the step cap on rounding noise; measured)
+        # float32: QR, since the Gram matrix squares the condition number (with it, float32
+        # ML problems can cycle to the step cap on rounding noise)
         wide = jnp.dtype(problem.src.dtype) == jnp.float64
         least_squares_solver = optx.GaussNewton(
             rtol=rtol, atol=atol, linear_solver=NormalCholesky() if wide else lx.QR()

@@ -7,7 +7,7 @@ matrices $C_{ss}, C_{dd}, C_{sd}$. They are taken in **one fused pass** over the
 variadic XLA reduction), after which only 3×3 and 4×4 algebra on a few numbers remains. The
 general path (`solve_closed_form` + `finalize`) walks the points about ten times: it validates
 them, centres them twice, checks both sets for collinearity, and re-evaluates the innovations
-for the cost, the residual and the covariance (measured: ~3× slower under `vmap`).
+for the cost, the residual and the covariance.
 
 Accuracy. The points are shifted by the first valid correspondence before they are summed, so
 the scatters lose only $\log_{10}(|\bar s - s_0|^2/\mathrm{spread}^2)$ digits (not the distance

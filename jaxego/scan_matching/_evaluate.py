@@ -122,8 +122,8 @@ def diff_sums(
 
     def one_position(item):
         pos, first = item
-        # the phases' views as one batch (vmap), not one set of kernels each: a refinement
-        # pass (1 shift, 5 phases) ran ~1.4× slower per match as a Python loop
+        # the phases' views as one batch (vmap), not one set of kernels each (a Python loop
+        # over the phases)
         sums, counts = jax.vmap(lambda ph: one_view(pos, theta_centre + ph, first))(phase_offsets)
         return sums.T.reshape(-1), counts.T.reshape(-1)
 

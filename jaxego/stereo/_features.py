@@ -144,7 +144,7 @@ def ratio_matches(
     if n == 0 or m == 0:
         return np.zeros(0, int), np.zeros(0, int)
     rows = np.arange(n)
-    if m > 1:  # the two smallest per row: a partition, not a sort (~6× faster at 726²)
+    if m > 1:  # the two smallest per row: a partition, not a sort
         two = np.argpartition(dist2, 1, axis=1)[:, :2]
         d_two = np.take_along_axis(dist2, two, axis=1)
         first = np.argmin(d_two, axis=1)  # the lower index among ties, like argmin

@@ -65,8 +65,8 @@ def _k_smallest(d2: Float[Array, "m m"], k: int) -> tuple[Int[Array, "m k"], Flo
     """Column indices of each row's `k` smallest entries (ascending) and those entries, by `k`
     argmin passes (an entry is `inf` once a row has fewer than `k` finite ones left).
 
-    `jax.lax.top_k` lowers to a full sort of every row on CPU: 89 ms of a 140 ms ICP on 810
-    points (measured); `k` = 8 passes are ~6× cheaper.
+    `jax.lax.top_k` lowers to a full sort of every row on CPU, which would dominate an ICP's
+    cost; `k` argmin passes are far cheaper for the small `k` used.
     """
     cols = jnp.arange(d2.shape[1])
     idx, val = [], []

@@ -92,7 +92,7 @@ def sample_without_replacement(
     taken (in increasing order), are a uniform draw of distinct ranks; the $r$-th entry
     of the pool is where its running count first exceeds $r$. $O(\text{size} \cdot n)$
     comparisons, no sort: `jax.random.choice(..., replace=False, p=...)` sorts $n$ Gumbel
-    keys per draw, which took 60 % of a 256-hypothesis RANSAC (measured).
+    keys per draw, which would dominate a RANSAC's cost.
     """
     count = jnp.sum(pool.astype(jnp.int32))
     running = jnp.cumsum(pool.astype(jnp.int32))
