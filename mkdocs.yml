@@ -49,6 +49,7 @@ nav:
   - Reproductions: reproductions.md
   - Results on real logs: results/laser-logs.md
   - Coarse-to-fine search: results/scan-match.md
+  - The matcher out of the box: results/matcher-defaults.md
   - Performance: performance.md
   - Data and licences: data.md
   - Test suite: test-suite.md

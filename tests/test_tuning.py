@@ -133,3 +133,24 @@ def test_bad_input():
     loss, ok = matcher_nll(cur, blind, *data[2:], sensor=sensor, lattice_shape=SHAPE,
                            params=params)  # fmt: skip
     assert float(loss) == 0.0 and not np.any(np.asarray(ok))
+
+
+def test_pairs_in_batches_give_the_loss_and_gradient_of_all_at_once():
+    """`matcher_nll(batch_size=b)` maps the pairs b at a time, recomputed in the backward
+    pass: the loss and its gradient in (κ, χ² level) are those of all pairs at once (7 pairs:
+    batches of 3 leave a remainder)."""
+    data, sensor = _pairs(1, 7)
+
+    def loss(theta, batch_size):
+        params = jaxego.MatchParameters(**{**START, "kappa": theta[0], "chi2_level": theta[1]})
+        return matcher_nll(*data, sensor=sensor, lattice_shape=SHAPE, params=params,
+                           batch_size=batch_size)[0]  # fmt: skip
+
+    theta = jnp.asarray([3.0, 0.93])
+    whole = jax.jit(jax.value_and_grad(loss), static_argnums=1)(theta, None)
+    batched = jax.jit(jax.value_and_grad(loss), static_argnums=1)(theta, 3)
+    np.testing.assert_allclose(batched[0], whole[0], rtol=1e-12)
+    np.testing.assert_allclose(batched[1], whole[1], rtol=1e-9)
+    assert np.all(np.abs(np.asarray(whole[1])) > 1e-6)  # a gradient that can differ
+    with raises_bad_input("batch_size must be a positive int"):
+        loss(theta, 0)

@@ -81,6 +81,10 @@ def gaussian_nll(covariance: Float[Array, "3 3"], error: Float[Array, "3"]) -> F
     )
 
 
+#: pairs a loss evaluation matches at once (`matcher_nll`'s `batch_size`)
+PAIRS_PER_BATCH = 4
+
+
 @compiled
 def matcher_nll(
     current: RangeProfile,
@@ -93,6 +97,7 @@ def matcher_nll(
     lattice_shape: LatticeShape,
     params: MatchParameters,
     mesh: Mesh | None = None,
+    batch_size: int | None = PAIRS_PER_BATCH,
 ) -> tuple[Float[Array, ""], Bool[Array, " N"]]:
     """Mean NLL of `truth` under `scan_match`'s Gaussians over N pairs, and which matched.
 
@@ -103,6 +108,9 @@ def matcher_nll(
         truth: `(N, 3)` true relative poses.
         sensor, lattice_shape, params: as for `scan_match` (traced fields differentiable).
         mesh: `None`, or a `trial_mesh` to split the pairs over its devices.
+        batch_size: pairs matched at once (static). Each batch is recomputed in the
+            backward pass (`jax.checkpoint`), so a gradient holds the intermediates of one
+            batch, not of every pair; `None` matches all pairs at once (memory grows with N).
 
     Returns:
         `(loss, matched)`: the mean over successful matches with a finite truth (0 if none)
@@ -124,8 +132,14 @@ def matcher_nll(
         # a flagged match carries the prior (finite): its NLL is computed and masked
         return gaussian_nll(r.covariance, e.at[2].set(wrap_angle(e[2]))), ok
 
-    nll, ok = map_trials_sharded(one, (current, previous, prior_mean, prior_cov, truth), sensor,
-                                 params, mesh=mesh, vectorize=True)  # fmt: skip
+    if batch_size is not None and not (isinstance(batch_size, int) and batch_size >= 1):
+        raise ValueError(f"batch_size must be a positive int or None, got {batch_size!r}")
+    pairs = (current, previous, prior_mean, prior_cov, truth)
+    if batch_size is None:
+        nll, ok = map_trials_sharded(one, pairs, sensor, params, mesh=mesh, vectorize=True)
+    else:
+        nll, ok = map_trials_sharded(jax.checkpoint(one), pairs, sensor, params, mesh=mesh,
+                                     batch_size=batch_size)  # fmt: skip
     count = jnp.sum(ok)
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(count, 1).astype(nll.dtype), ok
 
@@ -212,6 +226,7 @@ def tune_matcher(
     rtol: float = 1e-5,
     atol: float = 1e-5,
     mesh: Mesh | None = None,
+    batch_size: int | None = PAIRS_PER_BATCH,
 ) -> MatcherTuning:
     """Tune `fields` of the matcher by minimising `matcher_nll` over N pairs with the truth.
 
@@ -236,6 +251,8 @@ def tune_matcher(
         rtol, atol: BFGS tolerances on the unconstrained coordinates.
         mesh: `None`, or a `trial_mesh`: every loss evaluation splits the pairs over its
             devices (the same tuning to rounding).
+        batch_size: pairs matched at once in each loss evaluation (`matcher_nll`): the
+            memory of a gradient is that of one batch.
 
     Returns:
         `MatcherTuning`.
@@ -265,16 +282,18 @@ def tune_matcher(
     grid = jnp.asarray(z0 + offsets, dtype)
     data = (current, previous, jnp.asarray(prior_mean), jnp.asarray(prior_cov),
             jnp.asarray(truth))  # fmt: skip
-    settings = dict(max_steps=max_steps, rtol=rtol, atol=atol, mesh=mesh)
+    settings = dict(max_steps=max_steps, rtol=rtol, atol=atol, mesh=mesh, batch_size=batch_size)
     return _tune(grid, data, params, sensor, fields=fields, lattice_shape=lattice_shape,
                  **settings)  # fmt: skip
 
 
 @compiled
-def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol, mesh):
+def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol, atol, mesh,
+          batch_size):  # fmt: skip
     def loss(z, data):
         p, s = _with_values(fields, _from_unconstrained(fields, z), params, sensor)
-        return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p, mesh=mesh)[0]
+        return matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p, mesh=mesh,
+                           batch_size=batch_size)[0]  # fmt: skip
 
     grid_loss = jax.lax.map(lambda z: loss(z, data), grid)
     seed = grid[jnp.argmin(grid_loss)]
@@ -283,7 +302,7 @@ def _tune(grid, data, params, sensor, *, fields, lattice_shape, max_steps, rtol,
     values = _from_unconstrained(fields, sol.value)
     p, s = _with_values(fields, values, params, sensor)
     final, matched = matcher_nll(*data, sensor=s, lattice_shape=lattice_shape, params=p,
-                                 mesh=mesh)  # fmt: skip
+                                 mesh=mesh, batch_size=batch_size)  # fmt: skip
     return MatcherTuning(
         params=p,
         sensor=s,
