@@ -238,6 +238,10 @@ def test_icp_recovers_a_small_motion_without_correspondences():
     assert float(rotation_angle(res.rotation.T @ jnp.asarray(rotation))) < np.radians(0.1)
     assert float(res.rms) < 3.0 and int(res.pairs.sum()) > 0.9 * len(pts)
     np.testing.assert_array_equal(np.asarray(res.correspondence)[:20], np.argsort(perm)[:20])
+    # jaxego's tangent order: translation (mm², ~σ²/n) first, rotation (rad², ~σ²/(n r²) at
+    # 2–3 m) last
+    var = np.diag(np.asarray(res.covariance))
+    assert np.all(var[:3] > 1e4 * var[3:].max()), var
 
 
 def test_lab_circle_steps_are_the_papers_table_2_motions():
