@@ -79,7 +79,7 @@ def agree(value):
                         multihost_utils.broadcast_one_to_all(value))  # fmt: skip
 
 
-def _pad(xs, n: int, total: int):
+def pad_trials(xs, n: int, total: int):
     """`xs` (leading axis n) padded to `total` by repeating its last entry."""
     if total == n:
         return xs
@@ -117,7 +117,7 @@ def map_trials_sharded(f: Callable, xs, *consts, mesh: Mesh | None,
     # check_vma=False: the solvers' loops start from replicated constants and carry
     # per-device values (the kernels are not written for shard_map's type checks)
     out = jax.shard_map(mapped, mesh=mesh, in_specs=(spec, PartitionSpec()), out_specs=spec,
-                        check_vma=False)(_pad(xs, n, total), consts)  # fmt: skip
+                        check_vma=False)(pad_trials(xs, n, total), consts)  # fmt: skip
     # gathered onto every device, then trimmed: the result is an ordinary replicated array
     everywhere = NamedSharding(mesh, PartitionSpec())
     return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, everywhere)[:n], out)

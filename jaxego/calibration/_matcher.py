@@ -34,7 +34,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._angles import wrap_angle
 from .._compiled import compiled
 from .._results import RESULTS
-from .._sharding import map_trials_sharded
+from .._sharding import map_trials_sharded, pad_trials
 from ..scan_matching import LatticeShape, MatchParameters, scan_match
 from ..scan_matching._lattice import _check_psd
 from ..sensors import AbstractSensorModel, RangeProfile
@@ -138,8 +138,14 @@ def matcher_nll(
     if batch_size is None:
         nll, ok = map_trials_sharded(one, pairs, sensor, params, mesh=mesh, vectorize=True)
     else:
-        nll, ok = map_trials_sharded(jax.checkpoint(one), pairs, sensor, params, mesh=mesh,
+        # whole batches only (the last pair repeated, its copies dropped): `lax.map`'s
+        # remainder path, a second vmapped copy of the match, is avoided
+        n = current.values.shape[0]
+        whole = batch_size * (1 if mesh is None else mesh.devices.size)
+        padded = pad_trials(pairs, n, -(-n // whole) * whole)
+        nll, ok = map_trials_sharded(jax.checkpoint(one), padded, sensor, params, mesh=mesh,
                                      batch_size=batch_size)  # fmt: skip
+        nll, ok = nll[:n], ok[:n]
     count = jnp.sum(ok)
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(count, 1).astype(nll.dtype), ok
 
