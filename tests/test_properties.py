@@ -160,7 +160,11 @@ def test_registration_crlb_is_a_bound_or_an_error(data):
     except eqx.EquinoxRuntimeError as e:
         assert "registration_crlb:" in str(e)
         return
-    assert np.all(np.isfinite(bound)) and np.all(np.linalg.eigvalsh(bound) > 0)
+    assert np.all(np.isfinite(bound))
+    # positive definite, tested scale-free: a corrupted point set can spread the bound's
+    # entries over many orders of magnitude, beyond what eigvalsh resolves in float64
+    d = np.sqrt(np.diag(bound))
+    assert np.all(d > 0) and np.all(np.linalg.eigvalsh(bound / np.outer(d, d)) > 0)
 
 
 def _carmen_lines():
