@@ -7,7 +7,7 @@ the largest translation difference and whether the Gauss–Newton step counts ag
 not CPU time: XLA's CPU runtime keeps idle pool threads spinning, so `process_time` counts
 ~4× the wall time here. The old revision is imported as `jaxego_old` (`paired_scan_match.py`).
 
-Usage: python benchmarks/paired_registration.py REV [--rounds 9] [--objectives ml,mahalanobis]
+Usage: python tools/paired_registration.py REV [--rounds 9] [--objectives ml,mahalanobis]
 """
 
 import argparse

@@ -7,7 +7,7 @@ The old revision's `jaxego/` is extracted with `git archive` into a temporary fo
 imported as `jaxego_old` (the package uses relative imports only). The step is the one of
 `bench_scan_match.py`: M = 360, a 15 × 15 × 31 lattice, vmapped over k + 1 = 6 profiles.
 
-Usage: python benchmarks/paired_scan_match.py REV [--dtype float32|float64] [--rounds 20]
+Usage: python tools/paired_scan_match.py REV [--dtype float32|float64] [--rounds 20]
 """
 
 import argparse

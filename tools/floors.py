@@ -1,4 +1,4 @@
-"""Throughput floors of this CPU under XLA, next to the issues' performance targets.
+"""Throughput floors of this CPU under XLA, next to the performance targets they bound.
 
 Each floor is the least work the exact computation cannot skip, timed alone on random data in
 the layout the library uses, with nothing else around it. When a floor alone exceeds a
@@ -20,11 +20,14 @@ target's budget, no arrangement of the rest of the kernel meets that target on t
    against the per-step budget that 100× scipy leaves, scipy timed in the same run; and
    `solver="newton"`, interleaved with it.
 
-Usage: python benchmarks/floors.py [--repeats 21]
+Usage: python tools/floors.py [--repeats 21]
 """
 
 import argparse
+import pathlib
+import sys
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import _timing
 import jax
 
@@ -108,9 +111,7 @@ def closed_form_floor(repeats: int, n: int = 100, batch: int = 500) -> dict:
     """Median seconds a problem: the moment pass alone, `register`, Open3D (if installed)."""
     pairs = _problems(n, batch)
     src, dst, mask = pairs.src, pairs.dst, pairs.mask
-    moments = jax.jit(
-        jax.vmap(lambda a, b: (a.sum(0), b.sum(0), jnp.einsum("ni,nj->ij", a, b)))
-    )
+    moments = jax.jit(jax.vmap(lambda a, b: (a.sum(0), b.sum(0), jnp.einsum("ni,nj->ij", a, b))))
     closed = jax.jit(jax.vmap(lambda a, b, m: jaxego.register(a, b, mask=m, throw=False)))
     fns = {
         "moments": lambda: jax.block_until_ready(moments(src, dst)),
@@ -156,10 +157,13 @@ def ml_step_budget(n: int = 100, batch: int = 500) -> dict:
     host = [np.asarray(x) for x in args[:4]]
     loop = 20
     inits = [br.numpy_svd(host[0][i], host[1][i]) for i in range(loop)]
-    t_scipy = _timing.median_time(
-        lambda: [br.scipy_ml(*(x[i] for x in host), *inits[i]) for i in range(loop)],
-        repeats=3,
-    ) / loop
+    t_scipy = (
+        _timing.median_time(
+            lambda: [br.scipy_ml(*(x[i] for x in host), *inits[i]) for i in range(loop)],
+            repeats=3,
+        )
+        / loop
+    )
     steps = float(np.median(np.asarray(out.num_steps)))
     return {"ml": t_ml, "newton": t_newton, "scipy": t_scipy, "steps": steps}
 
@@ -196,8 +200,10 @@ def main():
     print(f"   jaxego {ml['ml'] * 1e6:.0f} µs ({ml['steps']:.0f} median GN steps: "
           f"{per_step * 1e6:.1f} µs a step, validation and covariance included); "
           f"scipy {ml['scipy'] * 1e3:.2f} ms ({ml['scipy'] / ml['ml']:.0f}×)")  # fmt: skip
-    print(f"   100× scipy leaves {budget * 1e6:.1f} µs a step for 100 points; ours takes "
-          f"{per_step / budget:.1f}× that")
+    print(
+        f"   100× scipy leaves {budget * 1e6:.1f} µs a step for 100 points; ours takes "
+        f"{per_step / budget:.1f}× that"
+    )
     print(f"   solver='newton' (the same optimum, ~5 cheaper steps): {ml['newton'] * 1e6:.0f} µs "
           f"({ml['scipy'] / ml['newton']:.0f}× scipy)")  # fmt: skip
 

@@ -6,20 +6,22 @@ Prints the first calls' times (compile and run), result codes, step histograms, 
 differences of the optima, and the medians a registration with their paired ratio (vmapped
 batch, float64, CPU).
 
-Usage: python benchmarks/paired_ml_newton.py PIXEL_VARIANCE NUM_POINTS [BATCH]
+Usage: python tools/paired_ml_newton.py PIXEL_VARIANCE NUM_POINTS [BATCH]
        e.g. 0.5 100 500
 """
 
+import pathlib
 import sys
 import time
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import jax
+from bench_registration import batched_ml
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from bench_registration import batched_ml
 
 import jaxego
 from jaxego import result_index
@@ -49,12 +51,13 @@ def main():
     steps = lambda s: np.bincount(np.asarray(s.num_steps)).tolist()  # noqa: E731
     print("result codes: joint", codes(old), "newton", codes(new))
     print("steps (histogram): joint", steps(old), "newton", steps(new))
+    scale = jnp.abs(old.covariance).max()
+    covariance_change = jnp.abs(old.covariance - new.covariance).max() / scale
     print(
         f"max |ΔT| {float(jnp.abs(old.translation - new.translation).max()):.2e} mm, "
         f"max |ΔR| {float(jnp.abs(old.rotation - new.rotation).max()):.2e}, "
         f"max relative Δcost {float((jnp.abs(old.cost - new.cost) / old.cost).max()):.2e}, "
-        f"max relative Δcovariance "
-        f"{float(jnp.abs(old.covariance - new.covariance).max() / jnp.abs(old.covariance).max()):.2e}"
+        f"max relative Δcovariance {float(covariance_change):.2e}"
     )
     fns = {"joint": lambda: jax.block_until_ready(joint(*args)),
            "newton": lambda: jax.block_until_ready(newton(*args))}  # fmt: skip
