@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from jaxego.cli import main
-from jaxego.experiments import check_paper_claims, registration_study
-from jaxego.experiments._concurrency import run_concurrently
-from jaxego.experiments._registration_study import map_trials
+from jaxego.experiments import _concurrency, check_paper_claims, registration_study
+from jaxego.experiments._concurrency import check_workers, run_concurrently
+from jaxego.experiments._registration_study import map_trials, paper_b_motion, registration_trial
+from jaxego.sensors import bumblebee
 
 
 def test_registration_study_aggregates_and_claims():
@@ -94,6 +95,50 @@ def test_cells_on_threads_equal_serial_cells():
         run_concurrently(fails_on_two, [0, 1, 2, 3], workers=2)
     with pytest.raises(ValueError, match="workers"):
         run_concurrently(fails_on_two, [0], workers=0)
+
+
+def _lapack_batches(batch_size):
+    """{LAPACK custom call: batch sizes} in the lowered program of a registration-study cell."""
+    import re
+
+    rotation, translation = paper_b_motion()
+    trial = functools.partial(registration_trial, camera=bumblebee(), rotation=rotation,
+                              translation=translation, max_points=12)  # fmt: skip
+    kernel = jax.jit(functools.partial(map_trials, trial, batch_size=batch_size))
+    text = kernel.lower(jr.split(jr.PRNGKey(0), 8), jnp.asarray(12), jnp.asarray(0.5)).as_text()
+    batches = {}
+    for target, shape in re.findall(r"custom_call @(lapack_\w+)\(.*?\(tensor<([0-9x]+)x?f", text):
+        dims = [int(d) for d in shape.strip("x").split("x")]
+        batches.setdefault(target, set()).add(int(np.prod(dims[:-2], dtype=int)))
+    return batches
+
+
+def test_study_cells_on_threads_hold_no_batched_lapack_call():
+    """Threads may run the registration study's cells at once only when no cell holds a
+    batched LAPACK call (jaxlib >= 0.10 deadlocks on two at once, `_concurrency`): true of the
+    default `batch_size=1` (`lax.map`, every LAPACK call on one matrix), false of vmapped
+    chunks, which the study therefore runs one at a time there."""
+    unbatched = _lapack_batches(1)
+    assert {"lapack_dpotrf_ffi", "lapack_dtrsm_ffi"} <= set(unbatched)  # lineax's solves
+    assert set().union(*unbatched.values()) == {1}
+    chunked = _lapack_batches(4)
+    assert 4 in set().union(*chunked.values())
+
+
+def test_workers_refused_where_batched_lapack_calls_would_deadlock(monkeypatch):
+    monkeypatch.setattr(_concurrency, "lapack_batches_on_thread_pool", lambda: True)
+    assert check_workers(3) == 3 and check_workers(3, batched_lapack=False) == 3
+    assert check_workers(None, batched_lapack=True) == 1
+    assert check_workers(1, batched_lapack=True) == 1
+    with pytest.raises(ValueError, match="deadlock"):
+        check_workers(2, batched_lapack=True)
+    with pytest.raises(ValueError, match="deadlock"):  # before the compile
+        registration_study(jr.PRNGKey(2), num_trials=5, batch_size=2, workers=2, progress=False)
+    with pytest.raises(ValueError, match="workers"):
+        check_workers(0)
+    monkeypatch.setattr(_concurrency, "lapack_batches_on_thread_pool", lambda: False)
+    assert check_workers(2, batched_lapack=True) == 2
+    assert check_workers(None, batched_lapack=True) == _concurrency.default_workers()
 
 
 def test_cli_registration_study_writes_figures_and_tables(tmp_path):

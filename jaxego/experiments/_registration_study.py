@@ -20,7 +20,7 @@ from ..geometry import from_euler, so3_log
 from ..registration import register, register_pixels, registration_crlb
 from ..sensors import StereoCamera, bumblebee
 from ..sim import simulate_stereo_pair
-from ._concurrency import run_concurrently
+from ._concurrency import check_workers, run_concurrently
 
 #: (label, objective, solver) of every method in the study; "pixels" is the image-space ML.
 REGISTRATION_METHODS: tuple[tuple[str, str, str], ...] = (
@@ -199,7 +199,10 @@ def registration_study(
     runs as fast, with the same tables. The cells run on
     `workers` host threads at once (default: one per CPU core, at most 4): XLA's CPU runtime
     keeps a single call's small kernels on about one core, and the cells are independent, so
-    threads keep more cores busy (results identical: each cell is the same compiled call). All trials use `throw=False`; failures are counted in
+    threads keep more cores busy (results identical: each cell is the same compiled call).
+    With `batch_size > 1` under jaxlib 0.10 or later the cells run one at a time, and
+    `workers > 1` is refused: two vmapped solves at once deadlock that jaxlib's CPU thread
+    pool (`experiments._concurrency`). All trials use `throw=False`; failures are counted in
     `failure_rate`.
 
     With a `mesh` (`trial_mesh`: the devices of this host, or of every host after
@@ -222,8 +225,8 @@ def registration_study(
     )
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if workers is not None and workers < 1:  # checked here, not after the ~30 s compile
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    # checked here, not after the ~30 s compile; vmapped trials hold batched LAPACK calls
+    workers = check_workers(workers, batched_lapack=batch_size > 1 and mesh is None)
     batched = jax.jit(functools.partial(map_trials, trial, batch_size=min(batch_size, num_trials),
                                         mesh=mesh))  # fmt: skip
     keys = jr.split(key, (len(pixel_variances), len(point_counts), num_trials))

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._compiled import compiled
-from .._linalg import psd_inv
+from .._linalg import is_positive_definite3, psd_inv, symmetrize
 from ._components import inverse_lower, normal_matrix, propagated_lower
 from ._problem import check_mask, check_points
 from ._solution import translation_first
@@ -63,8 +63,9 @@ def registration_crlb(
     eps = jnp.finfo(dtype).eps
     covs = jnp.concatenate([jnp.asarray(src_cov), jnp.asarray(dst_cov)])
     both = jnp.concatenate([mask, mask])
-    eig = jnp.linalg.eigvalsh(jnp.where(both[:, None, None], 0.5 * (covs + jnp.swapaxes(covs, 1, 2)),
-                                        jnp.eye(3, dtype=dtype)))  # fmt: skip
+    # leading minors, not a batched `eigvalsh` (one LAPACK call per 3×3 covariance)
+    spd = is_positive_definite3(jnp.where(both[:, None, None], symmetrize(covs),
+                                          jnp.eye(3, dtype=dtype)))  # fmt: skip
     rot = jnp.asarray(rotation, dtype)
     ortho = jnp.max(jnp.abs(rot.T @ rot - jnp.eye(3, dtype=dtype))) < 1e3 * eps
     ortho = ortho & (jnp.linalg.det(rot) > 0)
@@ -75,7 +76,7 @@ def registration_crlb(
     finite_in = jnp.all(jnp.where(mask[:, None], jnp.isfinite(src_points), True)) & jnp.all(
         jnp.where(both[:, None, None], jnp.isfinite(covs), True))
     index = jnp.select(
-        [jnp.sum(mask) < 3, ~finite_in, jnp.any(eig[:, 0] <= 0), ~ortho,
+        [jnp.sum(mask) < 3, ~finite_in, ~jnp.all(spd), ~ortho,
          ~(jnp.all(jnp.isfinite(ev)) & (ev[0] > 1e3 * eps * ev[-1]))],
         [1, 2, 3, 4, 5], 0)  # fmt: skip
     info = eqx.branched_error_if(info, index > 0, index - 1, CRLB_ERRORS)
