@@ -253,3 +253,26 @@ def test_local_map_first_match_is_a_plain_scan_match():
     # the prior is 36 mm and 0.02 rad off; every estimate is far closer to the truth
     assert np.all(np.hypot(err[:, 0], err[:, 1]) < 0.8 * math.hypot(30.0, 20.0)), err
     assert np.all(np.abs(err[:, 2]) < 0.6 * 0.02), err
+
+
+def test_a_rematch_is_kept_only_where_the_profiles_agree_significantly_better():
+    """`agrees_better` is the one-sided two-proportion z-test at 5 %: against scipy's normal
+    tail on the pooled z statistic, over agreements from a handful to all of 361 bearings."""
+    from scipy.stats import norm
+
+    from jaxego.filtering._local_map_odometry import agrees_better
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        n1, n0 = rng.integers(1, 362, size=2)
+        k1, k0 = rng.integers(0, n1 + 1), rng.integers(0, n0 + 1)
+        p = (k1 + k0) / (n1 + n0)
+        se = np.sqrt(p * (1 - p) * (1 / n1 + 1 / n0))
+        z = (k1 / n1 - k0 / n0) / se if se > 0 else 0.0
+        expected = se > 0 and norm.sf(z) < 0.05
+        got = bool(agrees_better((k1, n1), (k0, n0), dtype=jnp.float64))
+        assert got == expected, (k1, n1, k0, n0, z)
+    # the alias of a wide search on few common bearings is not kept; a clear win is
+    assert not agrees_better((7, 11), (16, 29), dtype=jnp.float64)
+    assert agrees_better((167, 173), (157, 173), dtype=jnp.float64)
+    assert not agrees_better((0, 0), (0, 0), dtype=jnp.float64)

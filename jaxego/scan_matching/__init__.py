@@ -14,6 +14,7 @@ from ._lattice import (
 from ._local_map import fused_reference as fused_reference
 from ._match import (
     MatchSolution as MatchSolution,
+    agreement as agreement,
     match_response as match_response,
     scan_match as scan_match,
     scan_match_diff as scan_match_diff,

@@ -114,6 +114,26 @@ def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Floa
     return jnp.sum(jnp.where(lattice_rim(weights.shape, n_theta), weights, 0.0))
 
 
+def agreement(
+    current: RangeProfile,
+    previous: RangeProfile,
+    pose: Float[Array, "3"],
+    *,
+    sensor: AbstractSensorModel,
+    params: MatchParameters,
+) -> tuple[Int[Array, ""], Int[Array, ""]]:
+    """`(inliers, common)`: of the `common` bearings valid in `current` and in the view of
+    `previous` from `pose`, how many have a normalised squared difference within the χ²
+    clip τ."""
+    view = predicted_view(previous, pose[:2], pose[2], sensor=sensor, max_gap=params.max_gap,
+                          gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
+    both = current.valid & view.valid
+    var = sensor.measurement_variance(current.values) + view.variance
+    d = (current.values - view.values) ** 2 / var
+    inside = both & (d < chi2_threshold(params.chi2_level))
+    return jnp.sum(inside), jnp.sum(both)
+
+
 def inlier_fraction(
     current: RangeProfile,
     previous: RangeProfile,
@@ -123,14 +143,10 @@ def inlier_fraction(
     params: MatchParameters,
 ) -> Float[Array, ""]:
     """Fraction of the bearings common to `current` and the view of `previous` from `pose`
-    whose normalised squared difference is within the χ² clip τ."""
-    view = predicted_view(previous, pose[:2], pose[2], sensor=sensor, max_gap=params.max_gap,
-                          gap_ratio=params.gap_ratio, max_hole_bins=params.max_hole_bins)  # fmt: skip
-    both = current.valid & view.valid
-    var = sensor.measurement_variance(current.values) + view.variance
-    d = (current.values - view.values) ** 2 / var
-    inside = both & (d < chi2_threshold(params.chi2_level))
-    return jnp.sum(inside).astype(d.dtype) / jnp.maximum(jnp.sum(both), 1).astype(d.dtype)
+    whose normalised squared difference is within the χ² clip τ (`agreement`)."""
+    inside, both = agreement(current, previous, pose, sensor=sensor, params=params)
+    dtype = current.values.dtype
+    return inside.astype(dtype) / jnp.maximum(both, 1).astype(dtype)
 
 
 def finish_match(
