@@ -255,24 +255,26 @@ def test_local_map_first_match_is_a_plain_scan_match():
     assert np.all(np.abs(err[:, 2]) < 0.6 * 0.02), err
 
 
-def test_a_rematch_is_kept_only_where_the_profiles_agree_significantly_better():
-    """`agrees_better` is the one-sided two-proportion z-test at 5 %: against scipy's normal
-    tail on the pooled z statistic, over agreements from a handful to all of 361 bearings."""
-    from scipy.stats import norm
 
-    from jaxego.filtering._local_map_odometry import agrees_better
+def test_agreement_counts_the_bearings_a_pose_explains():
+    """`scan_matching.agreement` (the re-match's overlap check against the odometry): at the true
+    motion of a simulated pair nearly every common bearing lies within the χ² clip, at a
+    heading 20° off far fewer do; its ratio is `inlier_fraction`."""
+    from jaxego.scan_matching import agreement
+    from jaxego.scan_matching._match import inlier_fraction
 
-    rng = np.random.default_rng(5)
-    for _ in range(300):
-        n1, n0 = rng.integers(1, 362, size=2)
-        k1, k0 = rng.integers(0, n1 + 1), rng.integers(0, n0 + 1)
-        p = (k1 + k0) / (n1 + n0)
-        se = np.sqrt(p * (1 - p) * (1 / n1 + 1 / n0))
-        z = (k1 / n1 - k0 / n0) / se if se > 0 else 0.0
-        expected = se > 0 and norm.sf(z) < 0.05
-        got = bool(agrees_better((k1, n1), (k0, n0), dtype=jnp.float64))
-        assert got == expected, (k1, n1, k0, n0, z)
-    # the alias of a wide search on few common bearings is not kept; a clear win is
-    assert not agrees_better((7, 11), (16, 29), dtype=jnp.float64)
-    assert agrees_better((167, 173), (157, 173), dtype=jnp.float64)
-    assert not agrees_better((0, 0), (0, 0), dtype=jnp.float64)
+    sensor = jaxego.LaserSensor(10.0)
+    scene = sim.cluttered_room_scene(jr.PRNGKey(7), sensor=sensor)
+    pair = sim.simulate_scan_pair(jr.PRNGKey(3), scene)
+    params = jaxego.MatchParameters()
+    fit = dict(sensor=sensor, params=params)
+    truth = pair.truth
+    off = truth.at[2].add(math.radians(20.0))
+    (k_true, n_true), (k_off, n_off) = (agreement(pair.current, pair.previous, p, **fit)
+                                        for p in (truth, off))  # fmt: skip
+    k_true, n_true, k_off = int(k_true), int(n_true), int(k_off)
+    assert n_true > 0.5 * pair.current.num_bearings
+    assert k_true > 0.9 * n_true
+    assert k_off < 0.5 * k_true
+    np.testing.assert_allclose(inlier_fraction(pair.current, pair.previous, truth, **fit),
+                               k_true / n_true, rtol=1e-12)  # fmt: skip

@@ -10,10 +10,10 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
   alike, up to `max_rematches` times, the last searching at least ±45° (`"rematched"`). A
   heading error in the odometry, a logging gap or a slip is recovered this way, not
   clipped. A re-match says the odometry is wrong, and a wide search can also find an alias
-  (a symmetric room, a corridor seen at another heading), so it is kept only when the
-  profiles agree at its estimate clearly better than at the odometry's: more of the common
-  bearings within the χ² clip (`scan_matching.agreement`), by a one-sided two-proportion
-  z-test at `REMATCH_Z`. Otherwise the step takes the odometry (`"odometry"`).
+  where the scans barely overlap, so it is kept only where the map's view from its
+  estimate shares at least half as many bearings with the current scan as the view from
+  the odometry's pose (`scan_matching.agreement`). Otherwise the step takes the odometry
+  (`"odometry"`).
 - **No agreement, too little data.** A match flagged for any other reason (the profiles
   disagree at the estimate, too few bearings, no candidate) is skipped: the odometry is the
   step's motion (`"odometry"`).
@@ -38,7 +38,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from .._angles import wrap_angle
 from .._results import RESULTS, result_index
@@ -113,24 +113,6 @@ def fuse_degenerate(
 
 #: the last re-match searches at least this far in θ either side (rad)
 WIDE_THETA = math.pi / 4
-#: a re-match is kept when its agreement beats the odometry's by this many standard errors
-#: (one-sided two-proportion z-test at the 5 % level)
-REMATCH_Z = 1.645
-
-
-def agrees_better(better: tuple, than: tuple, z: float = REMATCH_Z,
-                  dtype=jnp.float32) -> Bool[Array, ""]:  # fmt: skip
-    r"""Whether agreement `better = (inliers, common)` exceeds `than` by `z` standard errors:
-    $\hat p_1 - \hat p_0 > z \sqrt{\bar p (1 - \bar p)(1/n_1 + 1/n_0)}$, $\bar p$ pooled
-    (computed in `dtype`)."""
-    (k1, n1), (k0, n0) = better, than
-    k1, n1, k0, n0 = (jnp.asarray(v).astype(dtype) for v in (k1, n1, k0, n0))
-    n1s, n0s = jnp.maximum(n1, 1.0), jnp.maximum(n0, 1.0)
-    pooled = (k1 + k0) / (n1s + n0s)
-    se = jnp.sqrt(pooled * (1.0 - pooled) * (1.0 / n1s + 1.0 / n0s))
-    return (n1 > 0) & (k1 / n1s - k0 / n0s > z * se)
-
-
 def rematch_lattices(shape, growth: float, bearing_step: float, levels: int) -> list:
     r"""The lattices of the re-matches: the planned shape with its θ shifts widened by
     $\sqrt{growth}$ a level, as the prior's standard deviation grows; the last level covers
@@ -191,11 +173,10 @@ def local_map_step(
         needed = result_index(res.result) == edge
         res = jax.lax.cond(needed, lambda r, i=i: wider(i, r), lambda r: r, res)
         rematches = rematches + needed.astype(jnp.int32)
-    # a re-match replaces the odometry only where the profiles agree clearly better there
+    # a re-match replaces the odometry only where its view overlaps the scan (module docs)
     fit = dict(sensor=sensor, params=params)
-    kept = agrees_better(agreement(current, reference, res.mean, **fit),
-                         agreement(current, reference, prior_mean, **fit),
-                         dtype=current.values.dtype)  # fmt: skip
+    kept = (2 * agreement(current, reference, res.mean, **fit)[1]
+            >= agreement(current, reference, prior_mean, **fit)[1])
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
     # whether the data constrain a direction is the likelihood's shape, before the split
     # calibration scales it
