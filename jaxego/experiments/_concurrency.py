@@ -10,7 +10,7 @@ also those inside lineax and optimistix) splits its batch over XLA's CPU thread 
 blocks the pool thread that runs it until the pieces finish. Two such calls running at once
 can hold every pool thread waiting for pieces that no free thread is left to run: the process
 stops at 0 % CPU. Calls that `vmap` a solver over trials therefore run one at a time there
-(`batched_lapack=True`); unbatched calls (a `lax.map` over trials) are unaffected.
+(`check_workers(..., batched_lapack=True)`); unbatched calls (a `lax.map` over trials) are unaffected.
 `tools/lapack_thread_deadlock.py` reproduces the deadlock in a few lines.
 """
 
@@ -80,16 +80,14 @@ def run_concurrently(
     progress: bool = False,
     desc: str | None = None,
     unit: str = "cell",
-    batched_lapack: bool = False,
 ) -> list[Result]:
     """`[fn(c) for c in cells]`, evaluated on `workers` threads (default `default_workers()`).
 
     Results come back in the order of `cells`; the first exception of any cell is raised
     after the running cells finish (cells not started yet are cancelled). `workers=1` runs
     in the calling thread. `progress` shows a tqdm bar that advances as cells finish.
-    `batched_lapack`: the calls hold batched LAPACK calls (`check_workers`).
     """
-    workers = check_workers(workers, batched_lapack=batched_lapack)
+    workers = check_workers(workers)
     bar = None
     if progress:
         from tqdm.auto import tqdm

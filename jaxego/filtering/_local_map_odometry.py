@@ -113,6 +113,8 @@ def fuse_degenerate(
 
 #: the last re-match searches at least this far in θ either side (rad)
 WIDE_THETA = math.pi / 4
+
+
 def rematch_lattices(shape, growth: float, bearing_step: float, levels: int) -> list:
     r"""The lattices of the re-matches: the planned shape with its θ shifts widened by
     $\sqrt{growth}$ a level, as the prior's standard deviation grows; the last level covers
@@ -174,9 +176,14 @@ def local_map_step(
         res = jax.lax.cond(needed, lambda r, i=i: wider(i, r), lambda r: r, res)
         rematches = rematches + needed.astype(jnp.int32)
     # a re-match replaces the odometry only where its view overlaps the scan (module docs)
+    # (two more predicted views, computed only for a re-matched scan)
     fit = dict(sensor=sensor, params=params)
-    kept = (2 * agreement(current, reference, res.mean, **fit)[1]
-            >= agreement(current, reference, prior_mean, **fit)[1])
+    kept = jax.lax.cond(
+        rematches > 0,
+        lambda: (2 * agreement(current, reference, res.mean, **fit)[1]
+                 >= agreement(current, reference, prior_mean, **fit)[1]),
+        lambda: jnp.ones((), bool),
+    )  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
     # whether the data constrain a direction is the likelihood's shape, before the split
     # calibration scales it
