@@ -75,10 +75,14 @@ def compose(a, b):
     return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
 
 
-def sample_pairs(seed: int, num_pairs: int, *, num_bearings=360, bf=1e4, sigma=1.0):
+def sample_pairs(seed: int, num_pairs: int, *, num_bearings=360, bf=1e4, sigma=1.0,
+                 sensor="omnistereo"):
     """Scan pairs in one box room (seeded).
 
-    Returns a dict of NumPy arrays: `previous`, `current` `(N, M)` disparities (px),
+    `sensor`: `"omnistereo"` measures disparities `bf / r` + σ N(0, 1) (px); `"laser"`
+    measures ranges `r` + σ N(0, 1) (mm, `bf` unused).
+
+    Returns a dict of NumPy arrays: `previous`, `current` `(N, M)` measurements,
     `previous_valid`, `current_valid` `(N, M)`, `truth` `(N, 3)` (the current pose in the
     previous frame), `prior_mean` `(N, 3)`, `prior_cov` `(3, 3)`, and `bearings` `(M,)`.
     """
@@ -99,9 +103,11 @@ def sample_pairs(seed: int, num_pairs: int, *, num_bearings=360, bf=1e4, sigma=1
         for key, pose in (("previous", a), ("current", b)):
             r = raycast(segments, pose, bearings)
             hit = np.isfinite(r)
-            disparity = bf / np.where(hit, r, 1.0) + sigma * rng.normal(size=r.shape)
-            ok = hit & (disparity > 0)  # a non-positive disparity is no measurement
-            out[key].append(np.where(ok, disparity, 1.0))
+            clean = np.where(hit, r, 1.0)
+            value = (bf / clean if sensor == "omnistereo" else clean) + sigma * rng.normal(
+                size=r.shape)
+            ok = hit & (value > 0)  # a non-positive disparity is no measurement
+            out[key].append(np.where(ok, value, 1.0))
             out[key + "_valid"].append(ok)
         out["truth"].append(motion)
         out["prior_mean"].append(motion + rng.multivariate_normal(np.zeros(3), cov))

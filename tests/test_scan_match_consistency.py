@@ -22,7 +22,12 @@ from jaxego.experiments import (
     summarize_trials,
 )
 
+from . import box_room
+
 NUM_TRIALS = 200
+#: pairs of the independent simulator in the default covariance's check
+PAIRS = 40
+CHI2_3_95 = 7.814727903251178  # the 95 % level of χ²(3)
 
 
 @pytest.mark.slow
@@ -102,3 +107,48 @@ def test_trials_from_evaluated_lattices_equal_full_matches_for_every_kappa():
         jaxego.scan_matching.scan_match_diff(pair.current, pair.previous, pair.prior_mean,
                                              pair.prior_cov, sensor=scene.sensor,
                                              lattice_shape=shape, params=refined)  # fmt: skip
+
+
+
+@pytest.mark.parametrize("sensor_name", ["omnistereo", "laser"])
+def test_the_default_covariance_is_consistent_on_an_independent_simulator(sensor_name):
+    """The default matcher's covariance (the split-sample calibration, no tuning) against the
+    truth of the independent simulator (`tests/box_room.py`, no jaxego code): `PAIRS` pairs in
+    a box room, omnistereo (σ_D = 1 px) or laser (σ = 10 mm). The NEES of a consistent
+    covariance is χ²(3): its median 2.37, 95 % of it below 7.81. Over 40 pairs the sample
+    median lies within [1.2, 3.6] (± 3 of its standard errors, 0.4); the errors' tail is heavier
+    than a Gaussian's (a few matches on ambiguous geometry), so 85 % within the 95 % level
+    is asked. The likelihood's own covariance is too narrow (its median NEES is above 3), so
+    the calibration is what the test checks; matching each class against the other scan's
+    opposite class (sparse, interpolated over 8 bearings) gave the laser a median of 0.8."""
+    p = box_room.sample_pairs(2, PAIRS, sensor=sensor_name,
+                              sigma=1.0 if sensor_name == "omnistereo" else 10.0)  # fmt: skip
+    step = float(p["bearings"][1] - p["bearings"][0])
+    sensor = (jaxego.OmniStereoSensor(100.0, 100.0, 1.0) if sensor_name == "omnistereo"
+              else jaxego.LaserSensor(10.0))  # fmt: skip
+    shape = jaxego.plan_lattice(p["prior_cov"], bearing_step=step)
+    prior_cov = jnp.asarray(p["prior_cov"])
+
+    def profile(values, valid):
+        return jaxego.RangeProfile(jnp.asarray(values), jnp.asarray(valid), bearing_min=0.0,
+                                   bearing_step=step)  # fmt: skip
+
+    match = jax.jit(jax.vmap(lambda c, q, m: jaxego.scan_match(
+        c, q, m, prior_cov, sensor=sensor, lattice_shape=shape, throw=False)))
+    r = match(profile(p["current"], p["current_valid"]),
+              profile(p["previous"], p["previous_valid"]), jnp.asarray(p["prior_mean"]))
+    ok = np.asarray(jaxego.result_index(r.result)) == 0
+    assert ok.sum() >= 0.85 * PAIRS, np.asarray(jaxego.result_index(r.result))
+    e = np.asarray(r.mean)[ok] - p["truth"][ok]
+    e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+
+    def nees(cov):
+        return np.einsum("ni,nij,nj->n", e, np.linalg.inv(np.asarray(cov)[ok]), e)
+
+    calibrated, likelihood = nees(r.covariance), nees(r.likelihood_covariance)
+    print(sensor_name, np.median(calibrated), np.mean(calibrated <= CHI2_3_95),
+          np.median(likelihood))  # fmt: skip
+    assert 1.2 <= np.median(calibrated) <= 3.6, np.median(calibrated)
+    assert np.mean(calibrated <= CHI2_3_95) >= 0.85, np.sort(calibrated)
+    # the calibration widens the likelihood's covariance where the likelihood is too narrow
+    assert np.median(likelihood) > max(np.median(calibrated), 3.0), np.median(likelihood)

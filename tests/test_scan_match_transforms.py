@@ -58,8 +58,20 @@ def test_gradients_match_finite_differences(matcher):
     g = np.asarray(grad(theta))
     assert np.all(np.isfinite(g))
     fd = finite_difference_grad(loss, theta, eps=1e-6)
-    # the discrete bin assignment is locally constant: the loss is smooth in every parameter
-    np.testing.assert_allclose(g, fd, rtol=2e-4, atol=1e-6 * np.abs(fd).max())
+    # the discrete bin assignment is locally constant: the loss is smooth in every parameter,
+    # except at the discrete switches of the passes (a refinement pass is skipped once its
+    # response is resolved, in each of the 2K split matches too). Where one lies within eps
+    # of θ the central difference jumps, and the gradient is checked on the other side.
+    atol = 1e-6 * np.abs(fd).max()
+    close = np.isclose(g, fd, rtol=2e-4, atol=atol)
+    base = float(loss(theta))
+    for i in np.flatnonzero(~close):
+        step = np.zeros(theta.shape)
+        step[i] = 1e-6
+        sides = [(float(loss(theta + sign * step)) - base) / (sign * 1e-6) for sign in (1, -1)]
+        close[i] = any(np.isclose(g[i], d, rtol=1e-3, atol=atol) for d in sides)
+        print(f"parameter {i}: central {fd[i]}, one-sided {sides}, gradient {g[i]}")
+    assert np.all(close), (g, fd)
     # every parameter matters
     assert np.all(np.abs(g) > 1e-6 * np.abs(g).max()), g
 

@@ -163,11 +163,13 @@ def local_map_step(
         again = scan_match(current, reference, res.best_pose, cov, lattice_shape=wides[i], **kw)
         # the planned lattice's per-cell arrays stay: only the estimate and its summary change
         return eqx.tree_at(
-            lambda r: (r.mean, r.covariance, r.best_pose, r.num_valid_bearings, r.edge_mass,
-                       r.inlier_fraction, r.covariance_inflation, r.result),
+            lambda r: (r.mean, r.covariance, r.likelihood_covariance, r.best_pose,
+                       r.num_valid_bearings, r.edge_mass, r.inlier_fraction,
+                       r.covariance_inflation, r.result),
             res,
-            (again.mean, again.covariance, again.best_pose, again.num_valid_bearings,
-             again.edge_mass, again.inlier_fraction, again.covariance_inflation, again.result),
+            (again.mean, again.covariance, again.likelihood_covariance, again.best_pose,
+             again.num_valid_bearings, again.edge_mass, again.inlier_fraction,
+             again.covariance_inflation, again.result),
         )  # fmt: skip
 
     res, rematches = first, jnp.zeros((), jnp.int32)
@@ -186,10 +188,10 @@ def local_map_step(
     )  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
     # whether the data constrain a direction is the likelihood's shape, before the split
-    # calibration scales it
-    likelihood_cov = res.covariance / (res.covariance_inflation * params.covariance_scale)
+    # calibration
     fused, fused_cov, n_degenerate = fuse_degenerate(res.mean, res.covariance, prior_mean,
-                                                     prior_cov, decision_cov=likelihood_cov)  # fmt: skip
+                                                     prior_cov,
+                                                     decision_cov=res.likelihood_covariance)  # fmt: skip
     # after a re-match the odometry was wrong: none of it is fused
     fused = jnp.where(rematches > 0, res.mean, fused)
     fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)

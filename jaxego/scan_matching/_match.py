@@ -17,14 +17,21 @@ A match runs in three steps (all in one compiled program):
    independent bearings is far sharper than the real error of a match: neighbouring
    predictions share the previous scan's readings, whose noise makes its surfaces jagged, and
    the current scan's errors are correlated along surfaces. None of that shows in the
-   residuals at the optimum. The data themselves measure it: the bearings are split into
-   $K$ interleaved classes and class $k$ of the current scan is matched against class
-   $k + K/2$ of the previous one — $K$ estimates from disjoint data. Their sample covariance
-   over $K$ is the covariance of an estimate from all the data, and
-   $s = \max(1, \mathrm{tr}(\Sigma_p^{-1}\hat\Sigma)/3)$ is how much the likelihood's
-   covariance $\Sigma_p$ understates it. The estimate stays the likelihood's (its accuracy);
-   its covariance is $s\,\Sigma_p$ — the covariance of a likelihood tempered by $1/s$ —
-   times `covariance_scale`.
+   residuals at the optimum. The data themselves measure it. The current scan's bearings are
+   split into $K$ interleaved classes, and each class is matched against the whole previous
+   scan: the spread of these $K$ estimates, over $K$, is the covariance $\hat V_c$ that the
+   current scan's noise gives the estimate from all its bearings. The previous scan's classes
+   matched against the whole current scan give $\hat V_p$ the same way, and the two scans'
+   noise is independent: $\hat V = \hat V_c + \hat V_p$, with $2(K - 1)$ degrees of freedom.
+   (Each class is matched against a whole scan, so the sparse class's interpolation error
+   does not enter the spread.) Whitened by the likelihood's covariance $\Sigma_p$,
+   $W = \Sigma_p^{-1}\hat V$ is shrunk toward its mean eigenvalue
+   $\bar s = \mathrm{tr}(W)/3$ by the oracle approximating shrinkage of Chen et al. (2010),
+   whose weight $\rho$ follows from $W$ and the degrees of freedom alone:
+   $\Sigma = \rho\,\max(\bar s, 1)\,\Sigma_p + (1-\rho)\,\hat V$. A few estimates give a
+   noisy $\hat V$, so $\rho$ leans on the likelihood's shape; many give it the measured
+   one. The estimate stays the likelihood's (its accuracy); its covariance is $\Sigma$ times
+   `covariance_scale`.
 """
 
 import equinox as eqx
@@ -33,6 +40,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._angles import wrap_angle
+from ..geometry import se2_inverse
 from .._compiled import compiled
 from .._results import RESULTS
 from ..sensors import AbstractSensorModel, RangeProfile
@@ -55,7 +63,11 @@ class MatchSolution(eqx.Module):
     Attributes:
         mean: `(3,)` pose $p_{t,t-i}$ of the current frame in the previous frame (θ not
             wrapped: the prior's θ plus an offset).
-        covariance: `(3, 3)` its covariance $\Sigma_p$.
+        covariance: `(3, 3)` its covariance (the split-sample calibration of the
+            likelihood's, times `covariance_scale`).
+        likelihood_covariance: `(3, 3)` $\Sigma_p$, the covariance of the (refined) likelihood
+            response before that calibration: its shape says which directions the data
+            constrain.
         best_pose: `(3,)` the lattice pose with the smallest energy (also when the match's
             own checks flag it; the prior when the input is bad).
         diff: `(n_u, n_v, num_thetas)` Diff per candidate of the planned lattice (τ, the
@@ -71,8 +83,9 @@ class MatchSolution(eqx.Module):
             outside the lattice.
         inlier_fraction: the fraction of common bearings within the χ² clip at `mean` (0
             for the baselines, which do not compute it).
-        covariance_inflation: the split-sample factor $s \ge 1$ (1 with
-            `covariance="response"`).
+        covariance_inflation: $\mathrm{tr}(\Sigma_p^{-1}\Sigma)/3$ of the split-sample
+            covariance $\Sigma$: how much wider it is than the likelihood's, on average over
+            directions (1 with `covariance="response"`).
         cells_evaluated: the first lattice's cell evaluations (all its cells, or the
             coarse-to-fine search's coarse, fine and fallback ones).
         result: `RESULTS.successful`, or why the match fell back to the prior.
@@ -80,6 +93,7 @@ class MatchSolution(eqx.Module):
 
     mean: Float[Array, "3"]
     covariance: Float[Array, "3 3"]
+    likelihood_covariance: Float[Array, "3 3"]
     best_pose: Float[Array, "3"]
     diff: Float[Array, "n_u n_v num_thetas"]
     response: Float[Array, "n_u n_v num_thetas"]
@@ -190,6 +204,7 @@ def finish_match(
     sol = MatchSolution(
         mean=jnp.where(ok, mean, prior_mean),
         covariance=jnp.where(ok, cov * params.covariance_scale, fallback_cov),
+        likelihood_covariance=jnp.where(ok, cov, fallback_cov),
         best_pose=jnp.where(ok, best_pose, prior_mean),
         diff=diff,
         response=weights,
@@ -253,35 +268,72 @@ def _refine(current, previous, mean, cov, *, kappa, sensor, params, chunk):
     return mean, cov
 
 
-def _split_inflation(current, previous, mean, cov, prior_cov, *, kappa, sensor, params):
-    """The split-sample factor $s$ (module docs, step 3) of the estimate `(mean, cov)`."""
+def _class_estimates(first, second, mean, prior_cov, *, kappa, sensor, params):
+    """`(K, 3)` estimates of the pose of `first`'s frame in `second`'s, each from one of the
+    `split_classes` interleaved classes of `first`'s bearings against all of `second`, and
+    `(K,)` whether each had a valid candidate."""
     k = params.split_classes
-    classes = jnp.arange(current.num_bearings) % k
+    classes = jnp.arange(first.num_bearings) % k
     chunk = min(32, SPLIT_LATTICE.num_positions)
 
     def one(c):
-        mine = RangeProfile(current.values, current.valid & (classes == c),
-                            current.bearing_min, current.bearing_step)  # fmt: skip
-        theirs = RangeProfile(previous.values, previous.valid & (classes == (c + k // 2) % k),
-                              previous.bearing_min, previous.bearing_step)  # fmt: skip
-        e = evaluate_lattice(mine, theirs, mean, prior_cov, RESULTS.successful, SPLIT_LATTICE,
+        mine = RangeProfile(first.values, first.valid & (classes == c), first.bearing_min,
+                            first.bearing_step)  # fmt: skip
+        e = evaluate_lattice(mine, second, mean, prior_cov, RESULTS.successful, SPLIT_LATTICE,
                              theta_scaled=True, sensor=sensor, params=params, chunk=chunk)  # fmt: skip
         good = jnp.any(e.valid)
         _, m, c2 = _moments(e, params, kappa, good)
-        m, _ = _refine(mine, theirs, m, c2, kappa=kappa, sensor=sensor, params=params,
+        m, _ = _refine(mine, second, m, c2, kappa=kappa, sensor=sensor, params=params,
                        chunk=chunk)  # fmt: skip
         return m, good
 
-    estimates, good = jax.vmap(one)(jnp.arange(k))
-    n = jnp.sum(good)
-    w = good.astype(mean.dtype)
-    nf = n.astype(mean.dtype)
-    centre = jnp.sum(w[:, None] * estimates, axis=0) / jnp.maximum(nf, 1.0)
+    return jax.vmap(one)(jnp.arange(k))
+
+
+def _spread_of_mean(estimates, good):
+    """`(3, 3)` covariance of the mean of the good estimates (θ differences wrapped), and their
+    degrees of freedom `n - 1`."""
+    w = good.astype(estimates.dtype)
+    n = jnp.sum(w)
+    centre = jnp.sum(w[:, None] * estimates, axis=0) / jnp.maximum(n, 1.0)
     d = estimates - centre
     d = d.at[:, 2].set(wrap_angle(d[:, 2])) * w[:, None]
-    spread = d.T @ d / jnp.maximum(nf * (nf - 1), 1.0)  # covariance of the mean of n
-    ratio = jnp.trace(jnp.linalg.solve(cov, spread)) / 3.0
-    return jnp.where(n >= 3, jnp.maximum(ratio, 1.0), 1.0)
+    return d.T @ d / jnp.maximum(n * (n - 1), 1.0), n - 1
+
+
+def split_covariance(current, previous, mean, cov, prior_cov, *, kappa, sensor, params):
+    r"""The split-sample covariance of the estimate `(mean, cov)` (module docs, step 3).
+
+    Returns `(covariance, inflation)`: $\rho\,\max(\bar s, 1)\,\Sigma_p + (1-\rho)\,\hat V$
+    and $\mathrm{tr}(\Sigma_p^{-1}\,\cdot)/3$ of it; $\Sigma_p$ = `cov` where fewer than 3
+    classes of either scan had a valid candidate."""
+    forward, good_f = _class_estimates(current, previous, mean, prior_cov, kappa=kappa,
+                                       sensor=sensor, params=params)  # fmt: skip
+    # the previous scan's classes against the whole current scan: estimates of the inverse
+    jac = jax.jacfwd(se2_inverse)(mean)
+    inverse, good_b = _class_estimates(previous, current, se2_inverse(mean),
+                                       jac @ prior_cov @ jac.T, kappa=kappa, sensor=sensor,
+                                       params=params)  # fmt: skip
+    backward = jax.vmap(se2_inverse)(inverse)
+    backward = backward.at[:, 2].set(mean[2] + wrap_angle(backward[:, 2] - mean[2]))
+    v_f, dof_f = _spread_of_mean(forward, good_f)
+    v_b, dof_b = _spread_of_mean(backward, good_b)
+    v = v_f + v_b  # the two scans' noise is independent
+    dof = dof_f + dof_b
+    # shrink the measured covariance, whitened by the likelihood's, toward its mean eigenvalue
+    # (oracle approximating shrinkage, Chen et al. 2010; p = 3)
+    m = jnp.linalg.solve(cov, v)
+    tr = jnp.trace(m)
+    tr2 = jnp.trace(m @ m)
+    s_bar = tr / 3.0
+    num = tr2 / 3.0 + tr**2
+    den = (dof + 1.0 / 3.0) * (tr2 - tr**2 / 3.0)
+    safe = den > 1e-12 * jnp.maximum(num, 1e-300)
+    rho = jnp.where(safe, jnp.clip(num / jnp.where(safe, den, 1.0), 0.0, 1.0), 1.0)
+    out = rho * jnp.maximum(s_bar, 1.0) * cov + (1.0 - rho) * v
+    usable = (dof_f >= 2) & (dof_b >= 2)
+    inflation = rho * jnp.maximum(s_bar, 1.0) + (1.0 - rho) * s_bar
+    return jnp.where(usable, out, cov), jnp.where(usable, inflation, 1.0)
 
 
 @compiled
@@ -353,11 +405,11 @@ def scan_match(
     weights, m, c = _moments(e, params, params.kappa, ok)
     m, c = _refine(current, previous, m, c, kappa=params.kappa, **fit)
     inflation = jnp.ones((), m.dtype)
+    likelihood_cov = c
     if params.covariance == "split":
-        inflation = _split_inflation(current, previous, m, c, cov, kappa=params.kappa,
-                                     sensor=sensor, params=params)  # fmt: skip
+        c, inflation = split_covariance(current, previous, m, c, cov, kappa=params.kappa,
+                                        sensor=sensor, params=params)  # fmt: skip
         inflation = jnp.where(ok, inflation, 1.0)
-        c = inflation * c
     base = finish_match(e.diff, e.sums, e.counts, e.valid, e.num_reference, e.lattice, mean,
                         cov, code, params, n_theta=lattice_shape.n_theta, throw=False,
                         cells_evaluated=e.cells_evaluated)  # fmt: skip
@@ -376,11 +428,12 @@ def scan_match(
     )  # fmt: skip
     good = code == RESULTS.successful
     sol = eqx.tree_at(
-        lambda r: (r.mean, r.covariance, r.best_pose, r.response, r.edge_mass,
-                   r.inlier_fraction, r.covariance_inflation, r.result),
+        lambda r: (r.mean, r.covariance, r.likelihood_covariance, r.best_pose, r.response,
+                   r.edge_mass, r.inlier_fraction, r.covariance_inflation, r.result),
         base,
         (jnp.where(good, m, mean),
          jnp.where(good, c * params.covariance_scale, cov + lattice_floor(e.lattice)),
+         jnp.where(good, likelihood_cov, cov + lattice_floor(e.lattice)),
          base.best_pose, weights, rim, inliers, inflation, code),
     )  # fmt: skip
     if throw:

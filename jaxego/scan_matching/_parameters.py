@@ -54,11 +54,13 @@ class MatchParameters(eqx.Module):
             \tau) + \text{missing}])$, the likelihood of independent clipped $\chi^2(1)$
             differences. `"paper"` uses $\exp(-\kappa\,\mathrm{Diff})$ on the *mean*
             difference (paper A eq. 9).
-        covariance: `"split"` (default) calibrates the covariance on the match itself:
-            `split_classes` disjoint halves of the data are matched, their spread scales
-            the covariance, and the response is tempered by the same factor (see
-            `scan_match`). `"response"` returns the response's moments as they are (paper).
-        split_classes: K ≥ 2 interleaved bearing classes of the split (default 8).
+        covariance: `"split"` (default) calibrates the covariance on the match itself: each
+            of `split_classes` interleaved classes of one scan's bearings is matched against
+            the whole other scan, in both directions, and the spread of these estimates is
+            the covariance, shrunk toward the likelihood's shape (see `scan_match`).
+            `"response"` returns the response's moments as they are (paper).
+        split_classes: K ≥ 2 interleaved bearing classes of each scan in the split (default
+            8; 2K small matches).
         max_edge_mass: a match whose response peaks on the lattice's rim with more than this
             of its mass there is flagged `lattice_edge` (default 0.5; 1 never flags).
         min_inlier_fraction: a match where fewer than this fraction of the common bearings

@@ -75,7 +75,8 @@ def symmetric_scan_match(
 
     Returns:
         A `MatchSolution` whose `mean`, `covariance` and `result` are the symmetric ones; its
-        lattice fields (`diff`, `response`, `best_pose`, …) are the forward match's.
+        lattice fields (`diff`, `response`, `best_pose`, `likelihood_covariance`, …) are the
+        forward match's.
     """
     check_profiles(current, previous, batched=False)
     prior_mean, prior_cov = check_prior(prior_mean, prior_cov)  # before inverting the prior
