@@ -106,7 +106,7 @@ def sample_pairs(seed: int, num_pairs: int, *, num_bearings=360, bf=1e4, sigma=1
             clean = np.where(hit, r, 1.0)
             value = (bf / clean if sensor == "omnistereo" else clean) + sigma * rng.normal(
                 size=r.shape)
-            ok = hit & (value > 0)  # a non-positive disparity is no measurement
+            ok = hit & (value > 0)  # a non-positive disparity or range is no measurement
             out[key].append(np.where(ok, value, 1.0))
             out[key + "_valid"].append(ok)
         out["truth"].append(motion)

@@ -255,7 +255,6 @@ def test_local_map_first_match_is_a_plain_scan_match():
     assert np.all(np.abs(err[:, 2]) < 0.6 * 0.02), err
 
 
-
 def test_agreement_counts_the_bearings_a_pose_explains():
     """`scan_matching.agreement` (the re-match's overlap check against the odometry): at the true
     motion of a simulated pair nearly every common bearing lies within the χ² clip, at a

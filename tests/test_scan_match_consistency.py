@@ -109,7 +109,6 @@ def test_trials_from_evaluated_lattices_equal_full_matches_for_every_kappa():
                                              lattice_shape=shape, params=refined)  # fmt: skip
 
 
-
 @pytest.mark.parametrize("sensor_name", ["omnistereo", "laser"])
 def test_the_default_covariance_is_consistent_on_an_independent_simulator(sensor_name):
     """The default matcher's covariance (the split-sample calibration, no tuning) against the

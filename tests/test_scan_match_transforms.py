@@ -69,7 +69,7 @@ def test_gradients_match_finite_differences(matcher):
         step = np.zeros(theta.shape)
         step[i] = 1e-6
         sides = [(float(loss(theta + sign * step)) - base) / (sign * 1e-6) for sign in (1, -1)]
-        close[i] = any(np.isclose(g[i], d, rtol=1e-3, atol=atol) for d in sides)
+        close[i] = any(np.isclose(g[i], d, rtol=2e-4, atol=atol) for d in sides)
         print(f"parameter {i}: central {fd[i]}, one-sided {sides}, gradient {g[i]}")
     assert np.all(close), (g, fd)
     # every parameter matters

@@ -40,9 +40,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .._angles import wrap_angle
-from ..geometry import se2_inverse
 from .._compiled import compiled
 from .._results import RESULTS
+from ..geometry import se2_inverse
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._checks import check_lattice, first_failure, prepare
 from ._evaluate import LatticeDiff, evaluate_coarse_to_fine, evaluate_lattice, response_energy
@@ -268,6 +268,13 @@ def _refine(current, previous, mean, cov, *, kappa, sensor, params, chunk):
     return mean, cov
 
 
+def _inverted(mean: Float[Array, "3"], cov: Float[Array, "3 3"]):
+    r"""$\ominus p$ and its first-order covariance."""
+    jac = jax.jacfwd(se2_inverse)(mean)
+    c = jac @ cov @ jac.T
+    return se2_inverse(mean), 0.5 * (c + c.T)
+
+
 def _class_estimates(first, second, mean, prior_cov, *, kappa, sensor, params):
     """`(K, 3)` estimates of the pose of `first`'s frame in `second`'s, each from one of the
     `split_classes` interleaved classes of `first`'s bearings against all of `second`, and
@@ -310,10 +317,8 @@ def split_covariance(current, previous, mean, cov, prior_cov, *, kappa, sensor, 
     forward, good_f = _class_estimates(current, previous, mean, prior_cov, kappa=kappa,
                                        sensor=sensor, params=params)  # fmt: skip
     # the previous scan's classes against the whole current scan: estimates of the inverse
-    jac = jax.jacfwd(se2_inverse)(mean)
-    inverse, good_b = _class_estimates(previous, current, se2_inverse(mean),
-                                       jac @ prior_cov @ jac.T, kappa=kappa, sensor=sensor,
-                                       params=params)  # fmt: skip
+    inverse, good_b = _class_estimates(previous, current, *_inverted(mean, prior_cov),
+                                       kappa=kappa, sensor=sensor, params=params)  # fmt: skip
     backward = jax.vmap(se2_inverse)(inverse)
     backward = backward.at[:, 2].set(mean[2] + wrap_angle(backward[:, 2] - mean[2]))
     v_f, dof_f = _spread_of_mean(forward, good_f)
@@ -328,7 +333,7 @@ def split_covariance(current, previous, mean, cov, prior_cov, *, kappa, sensor, 
     s_bar = tr / 3.0
     num = tr2 / 3.0 + tr**2
     den = (dof + 1.0 / 3.0) * (tr2 - tr**2 / 3.0)
-    safe = den > 1e-12 * jnp.maximum(num, 1e-300)
+    safe = den > 1e-12 * num  # den = 0: W is a multiple of the identity (or 0), ρ = 1
     rho = jnp.where(safe, jnp.clip(num / jnp.where(safe, den, 1.0), 0.0, 1.0), 1.0)
     out = rho * jnp.maximum(s_bar, 1.0) * cov + (1.0 - rho) * v
     usable = (dof_f >= 2) & (dof_b >= 2)

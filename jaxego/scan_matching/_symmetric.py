@@ -33,19 +33,12 @@ from jaxtyping import Array, Float
 from .._angles import wrap_angle
 from .._compiled import compiled
 from .._results import RESULTS, result_index
-from ..geometry import se2_between, se2_inverse
+from ..geometry import se2_between
 from ..sensors import AbstractSensorModel, RangeProfile
 from ._checks import check_prior, check_profiles
 from ._lattice import LatticeShape
-from ._match import MatchSolution, scan_match
+from ._match import MatchSolution, _inverted, scan_match
 from ._parameters import MatchParameters
-
-
-def _inverted(mean: Float[Array, "3"], cov: Float[Array, "3 3"]):
-    r"""$\ominus p$ and its first-order covariance."""
-    jac = jax.jacfwd(se2_inverse)(mean)
-    c = jac @ cov @ jac.T
-    return se2_inverse(mean), 0.5 * (c + c.T)
 
 
 @compiled
