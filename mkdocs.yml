@@ -50,6 +50,7 @@ nav:
   - Results on real logs: results/laser-logs.md
   - Coarse-to-fine search: results/scan-match.md
   - The matcher out of the box: results/matcher-defaults.md
+  - Ego-motion out of the box: results/egomotion-defaults.md
   - Performance: performance.md
   - Data and licences: data.md
   - Test suite: test-suite.md

@@ -7,8 +7,8 @@ such log in `../shared/data`, so this simulates them: `jaxego.sim.simulate_laser
 the study room's clear loop path (5 × 3 m, 55 mm steps at 10 Hz, the Intel log's median, with
 the studies' odometry slip) for `--laps` laps and logs the same run at each beam count. Each
 log then goes through `jaxego.pipelines.laser_odometry` with its defaults, as
-`jaxego laser-odometry LOG` runs it: the noise calibration, the lattice plan, k = 5 with lags
-(1, 6), 4 refinement passes. Both logs see the same world, trajectory and odometry.
+`jaxego laser-odometry LOG` runs it: the noise calibration, the lattice plan and the
+`LocalMap` method. Both logs see the same world, trajectory and odometry.
 
 Printed per beam count: the lattice, the first run (with compilation) and the median of two
 compiled runs, in ms a scan; and the mean translational and rotational error of the relative
@@ -26,7 +26,6 @@ import _timing
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from study_laser_keyframes import loop_controls  # one lap of the room's clear loop path
 
 from jaxego import sim
 from jaxego.experiments import study_room
@@ -57,9 +56,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     print(_timing.environment())
-    controls = jnp.concatenate([loop_controls()] * args.laps)
+    controls = jnp.concatenate([sim.loop_controls(55.0)] * args.laps)  # laps of the clear path
     robot = sim.DifferentialDrive(**STUDY_ROBOT)
-    start = jnp.asarray([-2500.0, -1500.0, 0.0])
+    start = jnp.asarray(sim.room_loop()[0])
     rows = {}
     for beams in (int(b) for b in args.beams.split(",")):
         log, truth = sim.simulate_laser_log(jr.PRNGKey(args.seed), study_room(), start, controls,

@@ -43,8 +43,9 @@ class RESULTS(optx.RESULTS):
     )
     invalid_sensor = "A sensor-model parameter (σ, baseline, focal length) is not finite and > 0."
     lattice_edge = (
-        "The response peaks on the lattice's rim, with more than `MatchParameters.max_edge_mass` "
-        "of it there: the truth may lie outside the lattice (re-match on a wider or re-centred "
+        "The truth may lie outside the lattice: the response peaks on its rim, with more than "
+        "`MatchParameters.max_edge_mass` of it there, and the refined estimate lies beyond the "
+        "outermost cells or the profiles disagree there (re-match on a wider or re-centred "
         "one)."
     )
     poor_agreement = (

@@ -92,6 +92,48 @@ def test_corridor_run_recovers_the_trajectory_despite_the_odometry_error(method)
         np.testing.assert_array_equal(np.asarray(sol.match_used).sum(1), [0] + [1] * 8)
 
 
+def test_an_odometry_error_beyond_the_lattice_is_rematched_and_confirmed():
+    """A bump of 120 mm forward and 4° at one step, far outside the odometry's 3σ lattice
+    (its forward σ is 6 mm): the default window filter re-matches that step on wider
+    lattices, the older scans confirm it, and the step's ego-motion is the truth's to a few
+    mm where the odometry is off by the bump; `max_rematches=0` (the paper) keeps the
+    odometry there."""
+    jax.config.update("jax_enable_x64", True)
+    steps, at = 7, 4
+    bump = jnp.zeros((steps, 3)).at[at - 1].set(jnp.asarray([120.0, 0.0, math.radians(4.0)]))
+    sensor = jaxego.sensors.paper_a_omnistereo()
+    run = sim.simulate_run(
+        jr.PRNGKey(3), study_room(), jnp.asarray(sim.room_loop()[0]),
+        sim.straight_controls(steps, 150.0), sensor,
+        sim.DifferentialDrive(wheel_slip=0.7, lateral_slip=2.0), injected_errors=bump,
+        num_bearings=M,
+    )  # fmt: skip
+    truth = np.asarray(jaxego.geometry.se2_between(run.true_poses[:-1], run.true_poses[1:]))
+    assert np.hypot(*(np.asarray(run.odometry[at, :2]) - truth[at - 1, :2])) > 110.0
+    args = (run.profiles, run.odometry, run.odometry_cov)
+    sol = jaxego.run_egomotion(*args, sensor=sensor, method=jaxego.WindowFilter(k=3))
+    actions = [jaxego.filtering.ACTIONS[a] for a in np.asarray(sol.actions)]
+    assert actions[at] == "rematched", actions
+    err = np.asarray(sol.ego_motions[1:]) - truth
+    # every step's ego-motion, the bump's included, to the matcher's accuracy on 3° bins
+    # (measured at most 23 mm and 0.84°)
+    assert np.hypot(err[:, 0], err[:, 1]).max() < 30.0, err
+    assert np.abs(err[:, 2]).max() < math.radians(1.5), err
+    assert np.all(np.asarray(sol.match_used[at]))  # every match, with the re-match's priors
+    paper = jaxego.run_egomotion(*args, sensor=sensor,
+                                 method=jaxego.WindowFilter(k=3, max_rematches=0))  # fmt: skip
+    assert jaxego.filtering.ACTIONS[int(paper.actions[at])] == "odometry"
+    np.testing.assert_allclose(np.asarray(paper.ego_motions[at]), np.asarray(run.odometry[at]))
+    final = lambda s: np.hypot(*(np.asarray(s.poses[-1, :2] - run.true_relative[-1, :2])))  # noqa: E731
+    # final position error: measured 31 mm with the re-match, 124 mm without
+    assert final(sol) < 45.0 < 100.0 < final(paper), (final(sol), final(paper))
+    # and well below [7]'s (measured 121 mm) and dead reckoning's (168 mm)
+    ref7 = jaxego.run_egomotion(*args, sensor=sensor, method=jaxego.WithoutUncertainty())
+    dead = np.asarray(sim.dead_reckoning(jnp.zeros(3), run.odometry[1:]))
+    assert final(sol) < 0.5 * final(ref7), (final(sol), final(ref7))
+    assert final(sol) < 0.5 * np.hypot(*(dead[-1, :2] - np.asarray(run.true_relative[-1, :2])))
+
+
 @pytest.mark.heavy  # compile-heavy: `pytest -m heavy`
 def test_match_lags_all_equal_the_paper_and_two_lags_leave_the_rest_out():
     run = _run()
@@ -298,6 +340,9 @@ def test_bad_input():
     for make in (jaxego.WindowFilter, jaxego.WithoutKalman):
         with raises_bad_input("window size k"):
             make(k=0)
+    for bad in (-1, 1.5, True):
+        with raises_bad_input("max_rematches must be an int >= 0"):
+            jaxego.WindowFilter(max_rematches=bad)
     for lags in ((1, 3), (0, 4), (4, 4), (1.0, 4), (1, 5), ()):
         with raises_bad_input("match_lags must be"):
             jaxego.WindowFilter(k=3, match_lags=lags)

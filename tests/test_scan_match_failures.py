@@ -153,6 +153,26 @@ def test_the_match_flags_a_truth_outside_its_lattice_and_disagreeing_profiles():
     assert paper.result == RESULTS.successful  # the paper's matcher has no such checks
 
 
+def test_lattice_edge_means_a_truth_beyond_the_lattice_not_a_heavy_rim():
+    """On a 3-point axis two thirds of the cells are rim: a truth 1.5σ off the prior along
+    it puts most of a sharp response there, yet the refined estimate is inside the lattice,
+    agrees with the profiles and is right — successful. A truth 8σ off along that axis is
+    `lattice_edge`, with the prior returned."""
+    cur, prev, truth, sensor = scan_pair("laser")
+    cov = jnp.diag(jnp.asarray([60.0, 15.0, 0.02]) ** 2)  # minor axis: y
+    shape = jaxego.LatticeShape(9, 3, 5, n_sigma=3.0)
+    match = jitted_scan_match(shape)
+    params = jaxego.MatchParameters(**PARAMS)
+    inside = match(cur, prev, truth - jnp.asarray([0.0, 1.5 * 15.0, 0.0]), cov, sensor, params)
+    assert float(inside.edge_mass) > 0.5  # the response does lean on the rim
+    assert inside.result == RESULTS.successful
+    np.testing.assert_allclose(np.asarray(inside.mean[:2]), np.asarray(truth[:2]), atol=10.0)
+    far = truth - jnp.asarray([0.0, 8 * 15.0, 0.0])
+    out = match(cur, prev, far, cov, sensor, params)
+    assert out.result == RESULTS.lattice_edge
+    np.testing.assert_allclose(np.asarray(out.mean), np.asarray(far))
+
+
 def test_one_bad_trial_does_not_break_a_batch():
     cases = _cases()
     names = ["successful", "NaN prior", "empty current", "NaN reading"]

@@ -90,10 +90,12 @@ def _agree_npz(path: Path) -> dict:
 
 def study_method(name: str, k: int = 5, match_correlation=0.0) -> AbstractEgoMotionMethod:
     """The studies' estimator of each of paper A's methods: `WindowFilter` with window `k`
-    and match correlation ρ for `"proposed"`, `WithoutKalman(k)` for `"without_kalman"`,
-    `WithoutUncertainty()` for `"without_uncertainty"`."""
+    and match correlation ρ for `"proposed"` (the paper's filter: no re-matches),
+    `WithoutKalman(k)` for `"without_kalman"`, `WithoutUncertainty()` for
+    `"without_uncertainty"`."""
     if name == "proposed":
-        return WindowFilter(k=k, settings=FilterSettings(match_correlation=match_correlation))
+        return WindowFilter(k=k, settings=FilterSettings(match_correlation=match_correlation),
+                            max_rematches=0)  # fmt: skip
     if name == "without_kalman":
         return WithoutKalman(k=k)
     if name == "without_uncertainty":

@@ -11,7 +11,11 @@ method), its baselines `WithoutUncertainty` (ref. [7]) and `WithoutKalman` (ref.
   and the odometry covariance, fused by `window_step`. With keyframes, a scan enters the
   window and the history only once its estimated motion from the last keyframe reaches a
   threshold; with `match_lags` only some of the window's matches are computed (the others
-  are masked observations).
+  are masked observations). When the match against scan t-1 leaves its lattice or
+  disagrees at its estimate (`lattice_edge`, `poor_agreement`: the odometry may be wrong by
+  more than the lattice covers), it is repeated on wider lattices (`_rematch.rematch`); all
+  k + 1 matches run again with priors from a successful re-match, which replaces the odometry
+  for the step where most of them succeed (`WindowFilter.max_rematches`).
 - `WithoutUncertainty`: the lattice pose minimising the summed Diff against the last 5
   profiles, at their poses from the method's own accumulated estimates, the lattice around
   dead reckoning; poses are accumulated (covariance: the odometry's, propagated).
@@ -47,7 +51,13 @@ from ..scan_matching import (
     symmetric_scan_match,
 )
 from ..sensors import AbstractSensorModel, RangeProfile
-from ._local_map_odometry import ACTIONS as ACTIONS, MATCHED, ODOMETRY, local_map_step
+from ._local_map_odometry import (
+    ACTIONS as ACTIONS,
+    MATCHED,
+    ODOMETRY,
+    REMATCHED,
+    local_map_step,
+)
 from ._methods import (
     WITHOUT_UNCERTAINTY_SCANS,
     AbstractEgoMotionMethod,
@@ -56,6 +66,7 @@ from ._methods import (
     WithoutUncertainty,
     egomotion_method,
 )
+from ._rematch import rematch
 from ._window_filter import check_motion_inputs, flag_motion_inputs, init_window, window_step
 
 
@@ -251,24 +262,71 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
                     .at[pos].set(result_index(res.result)),
                     jax.tree_util.tree_map(lambda a: a[0], res))  # fmt: skip
 
+        def all_matches(state, hist, cur, u, uc):
+            """The step's matches with the priors from odometry `(u, uc)`: `(means, covs,
+            ok, codes, newest)`."""
+            mean, cov = priors(state, u, uc)
+            hv, hok, hex_ = hist
+            if match_lags is not None:
+                return sparse_matches(state, hist, mean, cov, cur)
+            # the paper: all k + 1 matches
+            prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
+            res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(prev, mean, cov)
+            ok = hex_[: k + 1] & (res.result == RESULTS.successful)
+            return (res.mean, res.covariance, ok, result_index(res.result),
+                    jax.tree_util.tree_map(lambda a: a[0], res))  # fmt: skip
+
+        def available(state, hist):
+            """`(k + 1,)` which positions hold a computed match against a real scan."""
+            hex_ = hist[2]
+            if match_lags is None:
+                return hex_[: k + 1]
+            pos = jnp.minimum(jnp.asarray(match_lags) - 1, jnp.sum(state.active))
+            return jnp.zeros((k + 1,), bool).at[pos].set(hex_[pos])
+
+        # the re-match needs the match against scan t-1 (lag 1)
+        rematches = method.max_rematches if match_lags is None or 1 in match_lags else 0
+
         def body(carry, x):
             state, hist = carry
             cur_v, cur_ok, u, uc = x
             cur = RangeProfile(cur_v, cur_ok, *grid)
-            mean, cov = priors(state, u, uc)
-            hv, hok, hex_ = hist
-            if match_lags is None:  # the paper: all k + 1 matches
-                prev = RangeProfile(hv[: k + 1], hok[: k + 1], *grid)
-                res = jax.vmap(lambda p, mu, c: match(cur, p, mu, c, **match_kw))(
-                    prev, mean, cov
-                )
-                ok = hex_[: k + 1] & (res.result == RESULTS.successful)
-                means, covs, codes = res.mean, res.covariance, result_index(res.result)
-                newest = jax.tree_util.tree_map(lambda a: a[0], res)
-            else:
-                means, covs, ok, codes, newest = sparse_matches(state, hist, mean, cov, cur)
+            found = all_matches(state, hist, cur, u, uc)
+            redone = jnp.zeros((), bool)
+            if rematches:  # the odometry is wrong beyond the lattice: search wider (docs)
+                newest = found[-1]
+                previous = RangeProfile(hist[0][0], hist[1][0], *grid)
+
+                def recover(found):
+                    res, _, kept = rematch(cur, previous, newest, u, uc, sensor=sensor,
+                                           lattice_shape=lattice_shape, params=params,
+                                           levels=rematches, on_poor_agreement=True)  # fmt: skip
+                    good = (res.result == RESULTS.successful) & kept
+
+                    def confirmed():
+                        # kept only when most of the step's matches, redone with priors
+                        # from it, succeed: the older scans confirm it (an alias of scan
+                        # t-1 alone, or a scan that matches nothing, is not taken)
+                        again = all_matches(state, hist, cur, res.mean, res.covariance)
+                        yes = 2 * jnp.sum(again[2]) > jnp.sum(available(state, hist))
+                        return jax.tree_util.tree_map(
+                            lambda a, b: jnp.where(yes, a, b), again, found), yes
+
+                    again, yes = jax.lax.cond(good, confirmed,
+                                              lambda: (found, jnp.zeros((), bool)))  # fmt: skip
+                    return (again, jnp.where(yes, res.mean, u),
+                            jnp.where(yes, res.covariance, uc), yes)  # fmt: skip
+
+                code = result_index(newest.result)
+                wrong = ((code == result_index(RESULTS.lattice_edge))
+                         | (code == result_index(RESULTS.poor_agreement)))  # fmt: skip
+                found, u, uc, redone = jax.lax.cond(
+                    wrong, recover, lambda found: (found, u, uc, redone), found
+                )  # fmt: skip
+            means, covs, ok, codes, newest = found
             new, out = window_step(state, means, covs, ok, u, uc, method.settings)
-            action = jnp.where(out.initialised_from_odometry, ODOMETRY, MATCHED)
+            action = jnp.where(out.initialised_from_odometry, ODOMETRY,
+                               jnp.where(redone, REMATCHED, MATCHED))  # fmt: skip
             y = ScanStep(out.ego_motion, out.ego_covariance, out.window_ego_motions, out.pose,
                          out.pose_covariance, codes, out.used[: k + 1],
                          out.initialised_from_odometry, jnp.asarray(True), out.innovation_nis,
@@ -511,7 +569,7 @@ def run_egomotion(
     if isinstance(method, WindowFilter):  # traced settings as arrays: one program serves all
         method = WindowFilter(method.k, method.settings.checked(method.k, dtype),
                               method.checked_keyframes(dtype), method.match_lags,
-                              method.symmetric_matches)  # fmt: skip
+                              method.symmetric_matches, method.max_rematches)  # fmt: skip
     grid = (profiles.bearing_min, profiles.bearing_step)
     config = dict(grid=grid, sensor=sensor, method=method, params=params,
                   lattice_shape=lattice_shape)  # fmt: skip

@@ -4,16 +4,13 @@ The current scan is matched once, against a local map — the last scans fused i
 profile at their estimated poses (`scan_matching.fused_reference`) — with the odometry as the
 prior. What the match says about itself decides what the step does (`ACTIONS`):
 
-- **Truth outside the lattice.** A response whose mass sits on the lattice's rim is flagged
-  `lattice_edge` by `scan_match`; the match is repeated on a lattice re-centred on the
-  response's best cell with a prior covariance `growth` times larger and its θ range widened
-  alike, up to `max_rematches` times, the last searching at least ±45° (`"rematched"`). A
-  heading error in the odometry, a logging gap or a slip is recovered this way, not
-  clipped. A re-match says the odometry is wrong, and a wide search can also find an alias
-  where the scans barely overlap, so it is kept only where the map's view from its
-  estimate shares at least half as many bearings with the current scan as the view from
-  the odometry's pose (`scan_matching.agreement`). Otherwise the step takes the odometry
-  (`"odometry"`).
+- **Truth outside the lattice.** A match whose response sits on the lattice's rim (more
+  than `max_edge_mass` of it there, flagged `lattice_edge` or not) is repeated on wider
+  lattices (`_rematch.rematch`: re-centred on the response's best cell, the prior
+  covariance `growth` times larger a level, up to `max_rematches` levels, the last
+  searching at least ±45°; `"rematched"`). A heading error in the odometry, a logging gap
+  or a slip is recovered this way, not clipped. A re-match is kept only where its view overlaps the
+  scan (see `rematch`); otherwise the step takes the odometry (`"odometry"`).
 - **No agreement, too little data.** A match flagged for any other reason (the profiles
   disagree at the estimate, too few bearings, no candidate) is skipped: the odometry is the
   step's motion (`"odometry"`).
@@ -32,17 +29,15 @@ The estimated motion is composed onto the newest map scan's pose; the map is the
 with the current scan.
 """
 
-import dataclasses
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._angles import wrap_angle
-from .._results import RESULTS, result_index
-from ..scan_matching import MatchSolution, agreement, scan_match
+from .._results import RESULTS
+from ..scan_matching import MatchSolution, scan_match
+from ._rematch import REMATCH_GROWTH, REMATCH_LEVELS, rematch
 
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
@@ -111,24 +106,6 @@ def fuse_degenerate(
     return fused_mean, 0.5 * (fused_cov + fused_cov.T), jnp.sum(~keep).astype(jnp.int32)
 
 
-#: the last re-match searches at least this far in θ either side (rad)
-WIDE_THETA = math.pi / 4
-
-
-def rematch_lattices(shape, growth: float, bearing_step: float, levels: int) -> list:
-    r"""The lattices of the re-matches: the planned shape with its θ shifts widened by
-    $\sqrt{growth}$ a level, as the prior's standard deviation grows; the last level covers
-    at least ±`WIDE_THETA` (a heading error of the odometry, a logging gap)."""
-    half = (shape.n_theta - 1) // 2
-    out = []
-    for level in range(1, levels + 1):
-        wider = max(half + 1, math.ceil(half * math.sqrt(growth) ** level))
-        if level == levels:
-            wider = max(wider, math.ceil(WIDE_THETA / bearing_step))
-        out.append(dataclasses.replace(shape, n_theta=2 * wider + 1))
-    return out
-
-
 def local_map_step(
     current,
     reference,
@@ -138,8 +115,8 @@ def local_map_step(
     sensor,
     lattice_shape,
     params,
-    max_rematches: int = 2,
-    growth: float = 4.0,
+    max_rematches: int = REMATCH_LEVELS,
+    growth: float = REMATCH_GROWTH,
 ) -> LocalMapStep:
     """Match `current` against the map `reference` and decide (module docs).
 
@@ -152,40 +129,12 @@ def local_map_step(
         max_rematches: static, wider lattices tried after a `lattice_edge` flag.
         growth: the prior covariance's factor per re-match.
     """
-    kw = dict(sensor=sensor, params=params, throw=False)
     first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
-                       **kw)  # fmt: skip
-    edge = result_index(RESULTS.lattice_edge)
-    wides = rematch_lattices(lattice_shape, growth, current.bearing_step, max_rematches)
-
-    def wider(i, res):
-        cov = prior_cov * jnp.asarray(growth, prior_cov.dtype) ** (i + 1)
-        again = scan_match(current, reference, res.best_pose, cov, lattice_shape=wides[i], **kw)
-        # the planned lattice's per-cell arrays stay: only the estimate and its summary change
-        return eqx.tree_at(
-            lambda r: (r.mean, r.covariance, r.likelihood_covariance, r.best_pose,
-                       r.num_valid_bearings, r.edge_mass, r.inlier_fraction,
-                       r.covariance_inflation, r.result),
-            res,
-            (again.mean, again.covariance, again.likelihood_covariance, again.best_pose,
-             again.num_valid_bearings, again.edge_mass, again.inlier_fraction,
-             again.covariance_inflation, again.result),
-        )  # fmt: skip
-
-    res, rematches = first, jnp.zeros((), jnp.int32)
-    for i in range(max_rematches):  # a branch per re-match (gradients need fixed steps)
-        needed = result_index(res.result) == edge
-        res = jax.lax.cond(needed, lambda r, i=i: wider(i, r), lambda r: r, res)
-        rematches = rematches + needed.astype(jnp.int32)
-    # a re-match replaces the odometry only where its view overlaps the scan (module docs)
-    # (two more predicted views, computed only for a re-matched scan)
-    fit = dict(sensor=sensor, params=params)
-    kept = jax.lax.cond(
-        rematches > 0,
-        lambda: (2 * agreement(current, reference, res.mean, **fit)[1]
-                 >= agreement(current, reference, prior_mean, **fit)[1]),
-        lambda: jnp.ones((), bool),
-    )  # fmt: skip
+                       sensor=sensor, params=params, throw=False)  # fmt: skip
+    res, rematches, kept = rematch(current, reference, first, prior_mean, prior_cov,
+                                   sensor=sensor, lattice_shape=lattice_shape, params=params,
+                                   levels=max_rematches, growth=growth, on_rim_mass=True,
+                                   reach_step=False)  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
     # whether the data constrain a direction is the likelihood's shape, before the split
     # calibration

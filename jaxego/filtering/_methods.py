@@ -81,12 +81,21 @@ class WindowFilter(AbstractEgoMotionMethod):
         symmetric_matches: static; each match is `scan_matching.symmetric_scan_match` —
             both scans in turn as the current one, the midpoint of the two estimates — at
             twice the matching cost (beyond the paper).
+        max_rematches: static, ≥ 0 (default 2; 0: the paper). When the match against
+            scan t-1 is flagged `lattice_edge` or `poor_agreement` — the odometry may be
+            wrong by more than the lattice covers (a slip, a bump) — it is repeated on up to
+            this many wider lattices (`_rematch.rematch`). The step's matches are redone with
+            priors from a successful re-match, and if most of them succeed (the older scans
+            confirm it) the re-match takes the odometry's place for the step (those priors
+            and the prediction): the step's action is `"rematched"`.
+            Costs nothing on steps without the flags in a run; under `vmap` both branches
+            run.
 
     Raises:
         ValueError: at construction, k < 1, match lags that are not distinct ints in
             1..k + 1 including k + 1, keyframes that are not two finite non-negative numbers,
-            a non-bool `symmetric_matches` (traced keyframe thresholds are checked in the
-            run, `eqx.error_if`).
+            a non-bool `symmetric_matches`, a negative `max_rematches` (traced keyframe
+            thresholds are checked in the run, `eqx.error_if`).
     """
 
     k: int = eqx.field(static=True, default=5)
@@ -95,9 +104,13 @@ class WindowFilter(AbstractEgoMotionMethod):
     match_lags: tuple[int, ...] | None = eqx.field(static=True, default=None,
                                                    converter=lambda v: _sorted_lags(v))
     symmetric_matches: bool = eqx.field(static=True, default=False)
+    max_rematches: int = eqx.field(static=True, default=2)
 
     def __check_init__(self):
         _positive_int("window size k", self.k)
+        m = self.max_rematches
+        if not isinstance(m, (int, np.integer)) or isinstance(m, bool) or m < 0:
+            raise ValueError(f"max_rematches must be an int >= 0, got {m!r}")
         if not isinstance(self.settings, FilterSettings):
             raise ValueError(f"settings must be a FilterSettings, got {self.settings!r}")
         if not isinstance(self.symmetric_matches, bool):

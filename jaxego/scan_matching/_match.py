@@ -128,6 +128,22 @@ def edge_mass(weights: Float[Array, "n_u n_v num_thetas"], n_theta: int) -> Floa
     return jnp.sum(jnp.where(lattice_rim(weights.shape, n_theta), weights, 0.0))
 
 
+def outside_lattice(lattice: Lattice, shape: LatticeShape, pose: Float[Array, "3"]) -> Bool[Array, ""]:
+    """Whether `pose` lies beyond the region the lattice's cells cover: more than half a step
+    beyond its outermost points along either principal axis, or — with more than two θ
+    shifts — more than half a θ step beyond its outermost orientations."""
+    centre = lattice.positions[(shape.n_u - 1) // 2, (shape.n_v - 1) // 2]
+    cells = ((pose[:2] - centre) @ lattice.axes) / lattice.steps
+    half = jnp.asarray([shape.n_u, shape.n_v], pose.dtype) / 2
+    outside = jnp.any(jnp.abs(cells) > half)
+    if shape.n_theta > 2:
+        offsets = lattice.theta_offsets
+        half_step = 0.5 * (offsets[-1] - offsets[0]) / (offsets.shape[0] - 1)
+        d_theta = wrap_angle(pose[2] - lattice.theta_centre)
+        outside = outside | (d_theta < offsets[0] - half_step) | (d_theta > offsets[-1] + half_step)
+    return outside
+
+
 def agreement(
     current: RangeProfile,
     previous: RangeProfile,
@@ -377,8 +393,9 @@ def scan_match(
         as covariance — finite values and gradients: bad input (`invalid_prior`,
         `invalid_measurement`, `invalid_parameters`, `invalid_sensor`), too little data
         (`too_few_bearings`, `no_valid_candidate`), and the match's own checks
-        (`lattice_edge`: the response peaks on the lattice's rim; `poor_agreement`: the
-        profiles do not agree at the estimate). `edge_mass`, `inlier_fraction` and
+        (`lattice_edge`: the truth lies beyond the lattice — the response leans on its rim
+        and the refined estimate lies beyond its outermost cells or the profiles disagree
+        there; `poor_agreement`: the profiles do not agree at the estimate). `edge_mass`, `inlier_fraction` and
         `covariance_inflation` are reported for every match.
 
     Raises:
@@ -423,11 +440,16 @@ def scan_match(
     rim = jnp.where(ok, edge_mass(weights, lattice_shape.n_theta), 0.0)
     peak_on_rim = lattice_rim(weights.shape, lattice_shape.n_theta).reshape(-1)[
         jnp.argmax(weights.reshape(-1))]
-    # the match's own checks: the response peaks inside the lattice, the profiles agree
+    # the match's own checks: the response does not lean on the lattice's rim toward a truth
+    # beyond it (with refinement: the refined estimate left the lattice, or the profiles
+    # disagree there), the profiles agree
+    on_rim = peak_on_rim & (rim > params.max_edge_mass)
+    if params.refinement_passes:
+        on_rim = on_rim & (outside_lattice(e.lattice, lattice_shape, m)
+                           | (inliers < params.min_inlier_fraction))  # fmt: skip
     code = first_failure(
         code,
-        RESULTS.where(peak_on_rim & (rim > params.max_edge_mass), RESULTS.lattice_edge,
-                      RESULTS.successful),
+        RESULTS.where(on_rim, RESULTS.lattice_edge, RESULTS.successful),
         RESULTS.where(inliers < params.min_inlier_fraction, RESULTS.poor_agreement,
                       RESULTS.successful),
     )  # fmt: skip

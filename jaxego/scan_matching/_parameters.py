@@ -62,7 +62,9 @@ class MatchParameters(eqx.Module):
         split_classes: K ≥ 2 interleaved bearing classes of each scan in the split (default
             8; 2K small matches).
         max_edge_mass: a match whose response peaks on the lattice's rim with more than this
-            of its mass there is flagged `lattice_edge` (default 0.5; 1 never flags).
+            of its mass there, and (with refinement passes) whose refined estimate lies
+            beyond the lattice's outermost cells or disagrees with the profiles
+            (`min_inlier_fraction`), is flagged `lattice_edge` (default 0.5; 1 never flags).
         min_inlier_fraction: a match where fewer than this fraction of the common bearings
             lie within the χ² clip at the estimate is flagged `poor_agreement` (default
             0.5: a random profile can reach a third at its best pose; 0 never flags).

@@ -34,6 +34,7 @@ from ._scan_pairs import (
     ScanScene as ScanScene,
     cluttered_room_scene as cluttered_room_scene,
     corridor_scene as corridor_scene,
+    loop_controls as loop_controls,
     room_loop as room_loop,
     simulate_scan_pair as simulate_scan_pair,
 )

@@ -92,6 +92,23 @@ def room_loop(size=(8000.0, 6000.0), inset: float = 1500.0, num: int = 96) -> np
     return np.asarray(out)
 
 
+def loop_controls(
+    step: float = 150.0, *, turn_step: float = math.radians(10.0), turn_length: float = 20.0,
+    size=(8000.0, 6000.0), inset: float = 1500.0,
+) -> Float[Array, "T 2"]:  # fmt: skip
+    """Arc controls `(T, 2)` (distance, turn) of one lap of `room_loop`'s rectangle from its
+    first pose, `room_loop(size, inset)[0]`: straight sides in steps of about `step`, each
+    corner a quarter turn in steps of `turn_step` over `turn_length` (a robot turning on the
+    spot, not in one step)."""
+    sides = (size[0] - 2 * inset, size[1] - 2 * inset) * 2
+    out = []
+    for side in sides:
+        n = max(1, int(round(side / step)))
+        out += [(side / n, 0.0)] * n
+        out += [(turn_length, turn_step)] * int(round(math.pi / 2 / turn_step))
+    return jnp.asarray(out, dtype=jnp.result_type(float))
+
+
 def cluttered_room_scene(
     key: PRNGKeyArray, *, sensor: AbstractSensorModel | None = None, **kwargs
 ) -> ScanScene:
