@@ -35,8 +35,9 @@ SHAPE = jaxego.LatticeShape(7, 7, 9)
 
 
 def _method(name, k=3, match_lags=None, symmetric=False, map_scans=None):
-    if name == "proposed":
-        return jaxego.WindowFilter(k=k, match_lags=match_lags, symmetric_matches=symmetric)
+    if name == "proposed":  # the paper's filter (the re-match has its own test below)
+        return jaxego.WindowFilter(k=k, match_lags=match_lags, symmetric_matches=symmetric,
+                                   max_rematches=0)  # fmt: skip
     if name == "without_kalman":
         return jaxego.WithoutKalman(k=k)
     if name == "local_map":
