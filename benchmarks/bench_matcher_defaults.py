@@ -186,8 +186,9 @@ def main(argv=None):
         ratio = default["median translation error (mm)"] / best["median translation error (mm)"]
         text = "\n\n".join([
             "# The scan matcher out of the box",
-            "Written by `python benchmarks/bench_matcher_defaults.py --markdown "
-            "docs/results/matcher-defaults.md` (its docstring describes the simulators): "
+            f"Written by `python benchmarks/bench_matcher_defaults.py --pairs {args.pairs} "
+            f"--tune-pairs {args.tune_pairs} --markdown docs/results/matcher-defaults.md` (its "
+            "docstring describes the simulators): "
             f"{args.pairs} pairs a row. NEES is of the 3-dof pose error under the returned "
             "covariance (3 is consistent; the 95 % level of χ²(3) is 7.81).",
             f"environment: {env}",
