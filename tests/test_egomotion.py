@@ -201,7 +201,7 @@ def _jitted_robust(k=3, match_lags=(1, 4)):
         lambda nu, c, profiles, odo, cov: jaxego.run_egomotion(
             profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
             method=jaxego.WindowFilter(k=k, match_lags=match_lags, settings=jaxego.FilterSettings(
-                robust_dof=nu, robust_scale=c)),
+                robust_dof=nu, robust_scale=c), max_rematches=0),
             params=params, lattice_shape=SHAPE,
         )
     )  # fmt: skip
@@ -378,7 +378,8 @@ def _jitted_keyframes(k=3):
     return jax.jit(
         lambda profiles, odo, cov, distance, angle: jaxego.run_egomotion(
             profiles, odo, cov, sensor=jaxego.sensors.paper_a_omnistereo(),
-            method=jaxego.WindowFilter(k=k, keyframes=(distance, angle)), params=params,
+            method=jaxego.WindowFilter(k=k, keyframes=(distance, angle), max_rematches=0),
+            params=params,
             lattice_shape=SHAPE,
         )
     )  # fmt: skip

@@ -20,7 +20,7 @@ from jaxego.calibration import (
 from jaxego.calibration._laser_log import _features, _irls, fit_mount
 from jaxego.cli import main
 from jaxego.experiments import study_room
-from jaxego.filtering import ACTIONS
+from jaxego.filtering import ACTIONS, INFORMATION_MARGIN, LocalMap
 from jaxego.geometry import se2_between, se2_compose
 from jaxego.pipelines import Checkpoint, laser_odometry, scan_poses
 
@@ -115,19 +115,21 @@ def _run(log, **kw):
 
 
 def test_corridor_heading_and_walls_from_the_scans():
-    """In a featureless corridor the matches fix the heading and the distance to the walls:
-    across the corridor and in heading the estimate beats the odometry by far, and the final
-    pose's heading and lateral position are right. The self-calibration finds nothing to
-    change on a log that barely turns: the line poses and no lever arm. (Along the corridor
-    the predicted view's plain binning of grazing readings pulls the matches toward zero
-    motion; that direction is not asserted here.)"""
+    """In a featureless corridor, with the local map's surface-information decision
+    (`LocalMap(information_margin=INFORMATION_MARGIN)`), the matches fix the heading and the
+    distance to the walls: across the corridor and in heading the estimate beats the
+    odometry by far, and the final pose's heading and lateral position are right. Along the
+    corridor the scans know nothing (their Fisher information there is nil), so the
+    odometry is used: the estimate is no worse than the odometry there (a response sharpened
+    by noise would otherwise put a random or zero motion in). The self-calibration finds
+    nothing to change on a log that barely turns: the line poses and no lever arm."""
     steps = 60
     controls = jnp.asarray([(60.0, 0.0)] * steps)
     robot = sim.DifferentialDrive(wheel_slip=0.8, lateral_slip=1.5)
     log, truth = sim.simulate_laser_log(jr.PRNGKey(11), _straight_corridor(),
                                         jnp.asarray([0.0, -2000.0, math.pi / 2]), controls,
                                         robot=robot)  # fmt: skip
-    res = _run(log)
+    res = _run(log, method=LocalMap(information_margin=INFORMATION_MARGIN))
     assert res.calibration.source.kind == "line" and res.calibration.mount == (0.0, 0.0)
     rel_est, rel_odo, rel_true = (_relative(p, 10) for p in (res.poses, log.laser_poses, truth))
     across = lambda r: np.abs(r[:, 1] - rel_true[:, 1]).mean()  # noqa: E731
@@ -136,6 +138,13 @@ def test_corridor_heading_and_walls_from_the_scans():
     assert turn(rel_est) < 0.1 * turn(rel_odo), (turn(rel_est), turn(rel_odo))
     final = np.asarray(se2_between(jnp.asarray(truth[-1]), jnp.asarray(res.poses[-1])))
     assert abs(final[2]) < math.radians(0.5) and abs(final[1]) < 0.02, final
+    # along the corridor (the robot's x): the odometry's error, not more (10 % and 5 mm of
+    # slack for the directions' small tilt from the corridor)
+    along = lambda r: np.abs(r[:, 0] - rel_true[:, 0]).mean()  # noqa: E731
+    assert along(rel_est) < 1.1 * along(rel_odo) + 0.005, (along(rel_est), along(rel_odo))
+    final_odo = np.asarray(se2_between(jnp.asarray(truth[-1]), jnp.asarray(log.laser_poses[-1])))
+    assert abs(final[0]) < abs(final_odo[0]) + 0.02, (final, final_odo)
+    assert res.health()["actions"]["fused"] >= steps // 2  # the corridor's steps say so
 
 
 def _room_log(key=3, heading_error=0.0, at=40):

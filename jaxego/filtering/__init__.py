@@ -7,6 +7,7 @@ from ._egomotion import (
     run_egomotion as run_egomotion,
 )
 from ._local_map_odometry import (
+    INFORMATION_MARGIN as INFORMATION_MARGIN,
     LocalMapStep as LocalMapStep,
     fuse_degenerate as fuse_degenerate,
     local_map_step as local_map_step,

@@ -17,13 +17,23 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
 - **Degenerate directions.** In a corridor the match constrains the motion across the walls
   and the heading but not along the corridor, where its response is as wide as the lattice.
   Whitened by the odometry's covariance Σ, the likelihood's covariance (the match's before
-  its split-sample calibration: whether the data constrain a direction is the likelihood's
-  shape) has eigenvalues $\lambda_i$; where $\lambda_i \ge 1$ the match knows that
-  direction no better than the odometry, and the odometry's value and variance are used
-  there (`"fused"`). Elsewhere the
-  match is used alone: odometry errors are correlated over time (slip, a miscalibrated wheel),
-  so fusing them where the scans constrain the motion would accumulate their bias. After a
-  re-match the odometry has been shown wrong, and none of it is fused.
+  its split-sample calibration) has eigenvalues $\lambda_i$; where $\lambda_i \ge 1$ the
+  match knows that direction no better than the odometry, and the odometry's value and
+  variance are used there (`"fused"`). Elsewhere the match is used alone: odometry errors
+  are correlated over time (slip, a miscalibrated wheel), so fusing them where the scans
+  constrain the motion would accumulate their bias. After a re-match the odometry has
+  been shown wrong, and none of it is fused.
+- **A featureless corridor** (`information_margin`, off by default). The response need not
+  show the missing direction: its clipped energy is noisy along a flat valley, so it can
+  have a sharp, random peak there, and a corridor's steps then come out with a random or
+  zero motion along it. With a margin $m$ the decision is made on the calibrated
+  (split-sample) covariance plus the Cramér–Rao bound of the scan's own surfaces
+  (`scan_matching.surface_information`, divided by $m$: a direction counts as constrained
+  only where the surfaces give $m$ times the odometry's information), after a re-match
+  too. On a simulated corridor this keeps the estimate along it at the odometry's error;
+  on cluttered real logs the surfaces' information estimate is too conservative (few
+  readings have a long enough same-surface window) and the odometry would be fused on
+  most scans, so it is not the default.
 
 The estimated motion is composed onto the newest map scan's pose; the map is then renewed
 with the current scan.
@@ -36,11 +46,17 @@ from jaxtyping import Array, Float, Int
 
 from .._angles import wrap_angle
 from .._results import RESULTS
-from ..scan_matching import MatchSolution, scan_match
+from ..scan_matching import MatchSolution, scan_match, surface_information
 from ._rematch import REMATCH_GROWTH, REMATCH_LEVELS, rematch
 
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
+#: a margin for `information_margin`: the scans constrain a direction only where their
+#: Fisher information there is at least this many times the odometry's (the information
+#: counts every reading as independent and comes from fitted normals, whose errors shared
+#: by neighbouring readings it cannot average out: a simulated corridor's spurious
+#: information along it reaches a few times the prior's)
+INFORMATION_MARGIN = 10.0
 MATCHED, FUSED, REMATCHED, ODOMETRY = range(4)
 
 
@@ -74,12 +90,17 @@ def fuse_degenerate(
     prior_cov: Float[Array, "3 3"],
     *,
     decision_cov: Float[Array, "3 3"] | None = None,
+    information: Float[Array, "3 3"] | None = None,
 ) -> tuple[Float[Array, "3"], Float[Array, "3 3"], Int[Array, ""]]:
     r"""The match `(mean, cov)` with the prior's value and variance in the directions where
     the match is no more certain than the prior (module docs).
 
     The directions are the eigenvectors of `decision_cov` (default `cov`) whitened by the
-    prior's covariance; those with eigenvalue $\ge 1$ take the prior. The covariance is
+    prior's covariance — plus, with `information` (the scans' Fisher information $F$,
+    `scan_matching.surface_information`, divided by a margin if wanted), the whitened
+    Cramér–Rao bound $(L^T F L + 10^{-3} I)^{-1}$, $LL^T$ the prior's covariance: a
+    direction the surfaces do not constrain is degenerate whatever the match reports. Those
+    with eigenvalue $\ge 1$ take the prior. The covariance is
     `cov` (whitened) projected onto the kept directions plus the prior's (identity, whitened)
     on the others. Returns `(mean, cov, number of directions replaced)`. The eigenvectors are
     held fixed for differentiation (`stop_gradient`), so gradients stay finite at repeated
@@ -92,6 +113,9 @@ def fuse_degenerate(
     solve = lambda b: jax.scipy.linalg.solve_triangular(chol, b, lower=True)  # noqa: E731
     white = lambda c: 0.5 * (solve(solve(c).T) + solve(solve(c).T).T)  # noqa: E731
     decide = white(cov if decision_cov is None else decision_cov)
+    if information is not None:
+        whitened_info = chol.T @ information @ chol
+        decide = decide + jnp.linalg.inv(whitened_info + 1e-3 * jnp.eye(3, dtype=dtype))
     _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(decide))
     lam = jnp.einsum("ij,ik,kj->j", vec, decide, vec)
     keep = lam < 1.0
@@ -117,6 +141,7 @@ def local_map_step(
     params,
     max_rematches: int = REMATCH_LEVELS,
     growth: float = REMATCH_GROWTH,
+    information_margin: float | None = None,
 ) -> LocalMapStep:
     """Match `current` against the map `reference` and decide (module docs).
 
@@ -128,6 +153,10 @@ def local_map_step(
         sensor, lattice_shape, params: as `scan_match`.
         max_rematches: static, wider lattices tried after a `lattice_edge` flag.
         growth: the prior covariance's factor per re-match.
+        information_margin: static; `None` (default): degenerate directions are decided on
+            the likelihood's covariance, and not after a re-match. A number $m$ (e.g.
+            `INFORMATION_MARGIN`): on the calibrated covariance and the surfaces' Fisher
+            information divided by $m$, after a re-match too (module docs).
     """
     first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
                        sensor=sensor, params=params, throw=False)  # fmt: skip
@@ -136,15 +165,23 @@ def local_map_step(
                                    levels=max_rematches, growth=growth, on_rim_mass=True,
                                    reach_step=False)  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
-    # whether the data constrain a direction is the likelihood's shape, before the split
-    # calibration
-    fused, fused_cov, n_degenerate = fuse_degenerate(res.mean, res.covariance, prior_mean,
-                                                     prior_cov,
-                                                     decision_cov=res.likelihood_covariance)  # fmt: skip
-    # after a re-match the odometry was wrong: none of it is fused
-    fused = jnp.where(rematches > 0, res.mean, fused)
-    fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)
-    n_degenerate = jnp.where(rematches > 0, 0, n_degenerate)
+    # whether the data constrain a direction is the calibrated covariance's verdict: the
+    # split-sample spread, not the likelihood's shape (a noisy energy along a corridor gives a
+    # sharp but random peak); after a re-match too, against the odometry's own covariance
+    if information_margin is None:
+        # whether the data constrain a direction is the likelihood's shape, before the split
+        # calibration; after a re-match the odometry was wrong, and none of it is fused
+        fused, fused_cov, n_degenerate = fuse_degenerate(
+            res.mean, res.covariance, prior_mean, prior_cov, decision_cov=res.likelihood_covariance)
+        fused = jnp.where(rematches > 0, res.mean, fused)
+        fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)
+        n_degenerate = jnp.where(rematches > 0, 0, n_degenerate)
+    else:
+        # the calibrated covariance and the surfaces' Cramér–Rao bound decide, after a
+        # re-match too (module docs)
+        info = surface_information(current, sensor=sensor, params=params, theta=res.mean[2])
+        fused, fused_cov, n_degenerate = fuse_degenerate(
+            res.mean, res.covariance, prior_mean, prior_cov, information=info / information_margin)
     d = res.mean - prior_mean
     d = d.at[2].set(wrap_angle(d[2]))
     nis = d @ jnp.linalg.solve(res.covariance + prior_cov, d)

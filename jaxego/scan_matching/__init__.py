@@ -5,6 +5,7 @@ from ._baselines import (
     match_without_uncertainty as match_without_uncertainty,
 )
 from ._evaluate import LatticeDiff as LatticeDiff
+from ._information import surface_information as surface_information
 from ._lattice import (
     Lattice as Lattice,
     LatticeShape as LatticeShape,
