@@ -13,6 +13,8 @@ from jaxego.geometry import se2_compose
 from jaxego.scan_matching import MatchParameters, surface_information
 from jaxego.sensors import LaserSensor, RangeProfile
 
+from .helpers import raises_bad_input
+
 SIGMA = 5.0  # mm
 M, STEP = 360, math.radians(0.5)
 BEARING_MIN = -0.5 * (M - 1) * STEP  # a 180° laser
@@ -109,3 +111,10 @@ def test_information_turns_with_the_motion_and_has_no_gradient():
 
     grad = jax.grad(loss)(prof.values)
     assert np.all(np.asarray(grad) == 0.0)
+    stacked = RangeProfile(jnp.stack([prof.values] * 2), jnp.stack([prof.valid] * 2),
+                           prof.bearing_min, prof.bearing_step)  # fmt: skip
+    with raises_bad_input(r"one RangeProfile of shape \(num_bearings,\)"):
+        surface_information(stacked, **kw)
+    for bad in (1, 2.5, True):
+        with raises_bad_input("half_window must be an int >= 2"):
+            surface_information(prof, half_window=bad, **kw)

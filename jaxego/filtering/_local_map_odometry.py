@@ -165,9 +165,6 @@ def local_map_step(
                                    levels=max_rematches, growth=growth, on_rim_mass=True,
                                    reach_step=False)  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
-    # whether the data constrain a direction is the calibrated covariance's verdict: the
-    # split-sample spread, not the likelihood's shape (a noisy energy along a corridor gives a
-    # sharp but random peak); after a re-match too, against the odometry's own covariance
     if information_margin is None:
         # whether the data constrain a direction is the likelihood's shape, before the split
         # calibration; after a re-match the odometry was wrong, and none of it is fused

@@ -80,8 +80,17 @@ def surface_information(
         sensor: its measurement model.
         params: the same-surface rule (`max_gap`, `gap_ratio`).
         theta: the turn of the output frame.
-        half_window: static, readings on either side in a normal's fit.
+        half_window: static, readings on either side in a normal's fit (≥ 2).
+
+    Raises:
+        ValueError: not one `RangeProfile` `(M,)`, or a bad `half_window`.
     """
+    if not isinstance(profile, RangeProfile) or profile.values.ndim != 1:
+        shape = getattr(getattr(profile, "values", None), "shape", None)
+        raise ValueError(f"profile must be one RangeProfile of shape (num_bearings,), got {shape}; "
+                         "batch with jax.vmap")  # fmt: skip
+    if not (isinstance(half_window, int) and not isinstance(half_window, bool) and half_window >= 2):
+        raise ValueError(f"half_window must be an int >= 2, got {half_window!r}")
     profile = jax.lax.stop_gradient(profile)
     dtype = profile.values.dtype
     phi = jnp.asarray(profile.host_bearings, dtype)
