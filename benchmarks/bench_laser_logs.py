@@ -5,8 +5,12 @@ For each log (every `*.clf*` / `*.log*` under `--data`, default the project's
 time, the relation errors (all, local ≤ 5 s, rotation) of the estimate and of the raw
 odometry where a relations file sits beside the log, the published sequential scan-matching
 figure of Kümmerle et al. 2009 where there is one, and the 5 s heading consistency against
-the raw odometry (the largest |Δθ_estimate − Δθ_odometry| over every 5 s span, and how many
-spans exceed 20°) — the check for logs without relations.
+the odometry the run used (the calibrated source: `ODOM` interpolated at the scans' times,
+or the laser lines' own poses; the largest |Δθ_estimate − Δθ_odometry| over every 5 s span,
+and how many spans exceed 20°) — the check for logs without relations. Where the run used
+`ODOM` and the laser lines carry poses too, the same check against those poses is printed
+beside it: a line pose is the last odometry the logger had, so across a logging gap it is
+stale, and the check then measures the line poses, not the estimate.
 
     python benchmarks/bench_laser_logs.py [--data DIR] [--markdown docs/results/laser-logs.md]
 """
@@ -46,10 +50,14 @@ def run_log(path: Path, figure: Path | None = None) -> dict:
     res = laser_odometry(log)
     seconds = time.perf_counter() - start
     raw = log.laser_poses if log.has_line_poses else res.odometry_poses
-    worst, jumps = heading_consistency(log.timestamps, res.poses, raw)
+    worst, jumps = heading_consistency(log.timestamps, res.poses, res.odometry_poses)
+    line = None
+    if log.has_line_poses and res.calibration.source.kind != "line":
+        line = heading_consistency(log.timestamps, res.poses, log.laser_poses)
     health = res.health()
     row = dict(log=path.name, scans=log.num_scans, seconds=seconds,
                ms_per_scan=1e3 * seconds / log.num_scans, heading_max=worst, heading_jumps=jumps,
+               heading_line=line,
                source=res.calibration.source.kind, latency=res.calibration.source.latency,
                sigma_mm=1e3 * res.calibration.sigma, mount=res.calibration.mount,
                actions=health["actions"],
@@ -78,7 +86,8 @@ def run_log(path: Path, figure: Path | None = None) -> dict:
 
 def markdown(rows: list[dict]) -> str:
     out = ["| log | scans | estimate: all / local (m), rotation (°) | raw odometry: all / local "
-           "(m), rotation (°) | published SSM (m) | 5 s heading vs odometry: max (°), spans > 20° "
+           "(m), rotation (°) | published SSM (m) | 5 s heading vs the run's odometry: max (°), "
+           "spans > 20° "
            "| run time (ms/scan) |",
            "|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
@@ -89,8 +98,11 @@ def markdown(rows: list[dict]) -> str:
                f"{r['odometry']['rotation']:.2f}" if "odometry" in r else "—")  # fmt: skip
         pub = published(r["log"])
         pub = f"{pub[0]:.3f} ± {pub[1]:.3f}" if pub else "—"
+        line = r.get("heading_line")
+        line = f" (line poses: {line[0]:.1f}, {line[1]})" if line else ""
         out.append(f"| {r['log']} | {r['scans']} | {est} | {odo} | {pub} | "
-                   f"{r['heading_max']:.1f}, {r['heading_jumps']} | {r['ms_per_scan']:.1f} |")  # fmt: skip
+                   f"{r['heading_max']:.1f}, {r['heading_jumps']}{line} | "
+                   f"{r['ms_per_scan']:.1f} |")  # fmt: skip
     out += ["", "| log | odometry source | laser σ (mm) | mount (m) | scans matched / fused / "
             "re-matched / odometry | innovation Σ NIS / Σ dof |", "|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
