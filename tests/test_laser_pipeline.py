@@ -20,7 +20,7 @@ from jaxego.calibration import (
 from jaxego.calibration._laser_log import _features, _irls, fit_mount
 from jaxego.cli import main
 from jaxego.experiments import study_room
-from jaxego.filtering import ACTIONS, INFORMATION_MARGIN, LocalMap
+from jaxego.filtering import ACTIONS
 from jaxego.geometry import se2_between, se2_compose
 from jaxego.pipelines import Checkpoint, laser_odometry, scan_poses
 
@@ -115,13 +115,12 @@ def _run(log, **kw):
 
 
 def test_corridor_heading_and_walls_from_the_scans():
-    """In a featureless corridor, with the local map's surface-information decision
-    (`LocalMap(information_margin=INFORMATION_MARGIN)`), the matches fix the heading and the
+    """In a featureless corridor, with default settings, the matches fix the heading and the
     distance to the walls: across the corridor and in heading the estimate beats the
     odometry by far, and the final pose's heading and lateral position are right. Along the
-    corridor the scans know nothing (their Fisher information there is nil), so the
-    odometry is used: the estimate is no worse than the odometry there (a response sharpened
-    by noise would otherwise put a random or zero motion in). The self-calibration finds
+    corridor the scans know nothing (their Fisher information there is nil: the local map's
+    corridor test), so the odometry is used: the estimate is no worse than the odometry
+    there (a response sharpened by noise would otherwise put a random or zero motion in). The self-calibration finds
     nothing to change on a log that barely turns: the line poses and no lever arm."""
     steps = 60
     controls = jnp.asarray([(60.0, 0.0)] * steps)
@@ -129,7 +128,7 @@ def test_corridor_heading_and_walls_from_the_scans():
     log, truth = sim.simulate_laser_log(jr.PRNGKey(11), _straight_corridor(),
                                         jnp.asarray([0.0, -2000.0, math.pi / 2]), controls,
                                         robot=robot)  # fmt: skip
-    res = _run(log, method=LocalMap(information_margin=INFORMATION_MARGIN))
+    res = _run(log)
     assert res.calibration.source.kind == "line" and res.calibration.mount == (0.0, 0.0)
     rel_est, rel_odo, rel_true = (_relative(p, 10) for p in (res.poses, log.laser_poses, truth))
     across = lambda r: np.abs(r[:, 1] - rel_true[:, 1]).mean()  # noqa: E731

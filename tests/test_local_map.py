@@ -218,10 +218,6 @@ def test_fused_reference_and_local_map_refuse_bad_input():
     for bad in (0, 2.5, True):
         with raises_bad_input("map_scans must be a positive int"):
             jaxego.LocalMap(map_scans=bad)
-    for bad in (0.0, -1.0, math.inf, math.nan, True, "10"):
-        with raises_bad_input("information_margin must be None or a finite number > 0"):
-            jaxego.LocalMap(information_margin=bad)
-    assert jaxego.LocalMap(information_margin=10.0).information_margin == 10.0
     assert math.isclose(LOCAL_MAP_GATE, 9.0)
 
 

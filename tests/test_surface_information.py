@@ -118,3 +118,64 @@ def test_information_turns_with_the_motion_and_has_no_gradient():
     for bad in (1, 2.5, True):
         with raises_bad_input("half_window must be an int >= 2"):
             surface_information(prof, half_window=bad, **kw)
+
+
+def test_the_corridor_test_finds_a_corridor_and_its_axis_and_nothing_in_a_room():
+    """`filtering.corridor_axis`: in the two-wall corridor the weaker surface direction is the
+    corridor's axis (within 0.1°) and the scan is a corridor against a 10 mm odometry prior;
+    in the cluttered study room seen along its loop no scan is one; a larger prior (less
+    odometry information than the surfaces' along the axis) is not overruled."""
+    from jaxego.experiments import study_room
+    from jaxego.filtering import corridor_axis
+
+    kw = dict(sensor=LaserSensor(SIGMA), params=MatchParameters())
+    prior = jnp.diag(jnp.asarray([10.0, 10.0, 0.01]) ** 2)
+    world = sim.polygon_world([np.array([[-1000.0, -30000.0], [-1000.0, 30000.0]]),
+                               np.array([[1000.0, -30000.0], [1000.0, 30000.0]])],
+                              closed=False)  # fmt: skip
+    for key in range(2):
+        axis, corridor = corridor_axis(_scan(world, [0.0, 0.0, math.pi / 2 + 0.05], key),
+                                       prior, **kw)  # fmt: skip
+        axis = np.asarray(axis)
+        assert bool(corridor) and axis[2] == 0.0
+        tilt = math.degrees(math.acos(min(1.0, abs(axis[0] * math.cos(-0.05)
+                                                   + axis[1] * math.sin(-0.05)))))  # fmt: skip
+        assert tilt < 0.1, tilt
+    room = study_room()
+    for pose in sim.room_loop()[::12]:
+        _, corridor = corridor_axis(_scan(room, pose), prior, **kw)
+        assert not bool(corridor), pose
+
+
+def test_fuse_degenerate_takes_the_prior_along_an_unconstrained_direction():
+    """With `unconstrained=v` the fused estimate is the prior along v and the match across
+    it (a NumPy reference in the whitened frame); the zero vector changes nothing."""
+    import jaxego
+
+    jax.config.update("jax_enable_x64", True)
+    mean = jnp.asarray([40.0, -3.0, 0.01])
+    cov = jnp.diag(jnp.asarray([2.0, 2.0, 1e-3]) ** 2)
+    prior_mean = jnp.asarray([55.0, 1.0, 0.0])
+    prior_cov = jnp.diag(jnp.asarray([12.0, 12.0, 0.02]) ** 2)
+    fuse = jaxego.filtering.fuse_degenerate
+    base = fuse(mean, cov, prior_mean, prior_cov)
+    none = fuse(mean, cov, prior_mean, prior_cov, unconstrained=jnp.zeros(3))
+    for a, b in zip(base, none):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    assert int(base[2]) == 0
+    v = np.array([math.cos(0.3), math.sin(0.3), 0.0])
+    got, got_cov, n = fuse(mean, cov, prior_mean, prior_cov, unconstrained=jnp.asarray(v))
+    assert int(n) == 1
+    # reference: in the prior-whitened frame, replace the component along L⁻¹v by the prior's
+    L = np.linalg.cholesky(np.asarray(prior_cov))
+    u = np.linalg.solve(L, v)
+    u /= np.linalg.norm(u)
+    y = np.linalg.solve(L, np.asarray(mean - prior_mean))
+    want = np.asarray(prior_mean) + L @ (y - u * (u @ y))
+    # (the decision's eigenvectors are v's up to the match's whitened variance over 10³)
+    np.testing.assert_allclose(np.asarray(got), want, atol=1e-3)
+    along = np.linalg.solve(L, np.asarray(got) - np.asarray(prior_mean)) @ u
+    assert abs(along) < 1e-4
+    # the fused covariance is the prior's along v (whitened variance 1)
+    w = np.linalg.solve(L, np.linalg.solve(L, np.asarray(got_cov)).T)
+    np.testing.assert_allclose(u @ w @ u, 1.0, rtol=1e-4)

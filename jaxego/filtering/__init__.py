@@ -7,8 +7,10 @@ from ._egomotion import (
     run_egomotion as run_egomotion,
 )
 from ._local_map_odometry import (
+    CORRIDOR_ANISOTROPY as CORRIDOR_ANISOTROPY,
     INFORMATION_MARGIN as INFORMATION_MARGIN,
     LocalMapStep as LocalMapStep,
+    corridor_axis as corridor_axis,
     fuse_degenerate as fuse_degenerate,
     local_map_step as local_map_step,
 )

@@ -380,7 +380,7 @@ def egomotion_steps(carry, xs, *, grid, sensor, method: AbstractEgoMotionMethod,
             ref = fused_reference(RangeProfile(hv[:n], hok[:n], *grid), rel, sensor=sensor,
                                   params=params, history_mask=hex_[:n])  # fmt: skip
             step = local_map_step(cur, ref, u, uc, sensor=sensor, lattice_shape=lattice_shape,
-                                  params=params, information_margin=method.information_margin)  # fmt: skip
+                                  params=params)  # fmt: skip
             res = step.match
             ok = step.action != ODOMETRY
             codes = jnp.full((k + 1,), result_index(RESULTS.not_matched), jnp.int32)

@@ -23,17 +23,18 @@ prior. What the match says about itself decides what the step does (`ACTIONS`):
   are correlated over time (slip, a miscalibrated wheel), so fusing them where the scans
   constrain the motion would accumulate their bias. After a re-match the odometry has
   been shown wrong, and none of it is fused.
-- **A featureless corridor** (`information_margin`, off by default). The response need not
-  show the missing direction: its clipped energy is noisy along a flat valley, so it can
-  have a sharp, random peak there, and a corridor's steps then come out with a random or
-  zero motion along it. With a margin $m$ the decision is made on the calibrated
-  (split-sample) covariance plus the Cramér–Rao bound of the scan's own surfaces
-  (`scan_matching.surface_information`, divided by $m$: a direction counts as constrained
-  only where the surfaces give $m$ times the odometry's information), after a re-match
-  too. On a simulated corridor this keeps the estimate along it at the odometry's error;
-  on cluttered real logs the surfaces' information estimate is too conservative (few
-  readings have a long enough same-surface window) and the odometry would be fused on
-  most scans, so it is not the default.
+- **A featureless corridor.** The response need not show the missing direction: its
+  clipped energy is noisy along a flat valley, so it can have a sharp, random peak there,
+  and a corridor's steps would come out with a random or zero motion along it. So the
+  scan's own surfaces are asked too (`scan_matching.surface_information`, the Fisher
+  information $F$ of its fitted normals): where the weaker principal direction $v$ of $F$'s
+  position block holds less than `CORRIDOR_ANISOTROPY` of the stronger one's information
+  and less than `INFORMATION_MARGIN` times the odometry's along $v$
+  ($v^T F v < m\, v^T \Sigma^{-1} v$), the scan is a corridor: $v$ is declared
+  unconstrained (`fuse_degenerate(unconstrained=v)`) and takes the odometry, after a
+  re-match too (the re-match of a corridor is set off by the flat valley's rim mass, and
+  its peak along the valley is as random). On a cluttered scene the ratio stays far above
+  the threshold, so nothing changes there.
 
 The estimated motion is composed onto the newest map scan's pose; the map is then renewed
 with the current scan.
@@ -42,7 +43,7 @@ with the current scan.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .._angles import wrap_angle
 from .._results import RESULTS
@@ -51,12 +52,17 @@ from ._rematch import REMATCH_GROWTH, REMATCH_LEVELS, rematch
 
 #: what a step did with its match, by code (`EgoMotionSolution.actions`)
 ACTIONS = ("matched", "fused", "rematched", "odometry")
-#: a margin for `information_margin`: the scans constrain a direction only where their
-#: Fisher information there is at least this many times the odometry's (the information
+#: the corridor test's margin: the scans constrain a direction only where their Fisher
+#: information there is at least this many times the odometry's (the information
 #: counts every reading as independent and comes from fitted normals, whose errors shared
 #: by neighbouring readings it cannot average out: a simulated corridor's spurious
 #: information along it reaches a few times the prior's)
 INFORMATION_MARGIN = 10.0
+#: a scan is a corridor where its surfaces' weaker position direction holds less than this
+#: share of the stronger one's information (in simulation every scan of a two-wall corridor
+#: is below 1e-3, 87 % below 1e-4, and every scan of the cluttered study room's loop above
+#: 0.08; the threshold is the corridor's end of that gap, so it fires as rarely as it can)
+CORRIDOR_ANISOTROPY = 1e-3
 MATCHED, FUSED, REMATCHED, ODOMETRY = range(4)
 
 
@@ -90,17 +96,17 @@ def fuse_degenerate(
     prior_cov: Float[Array, "3 3"],
     *,
     decision_cov: Float[Array, "3 3"] | None = None,
-    information: Float[Array, "3 3"] | None = None,
+    unconstrained: Float[Array, "3"] | None = None,
 ) -> tuple[Float[Array, "3"], Float[Array, "3 3"], Int[Array, ""]]:
     r"""The match `(mean, cov)` with the prior's value and variance in the directions where
     the match is no more certain than the prior (module docs).
 
     The directions are the eigenvectors of `decision_cov` (default `cov`) whitened by the
-    prior's covariance — plus, with `information` (the scans' Fisher information $F$,
-    `scan_matching.surface_information`, divided by a margin if wanted), the whitened
-    Cramér–Rao bound $(L^T F L + 10^{-3} I)^{-1}$, $LL^T$ the prior's covariance: a
-    direction the surfaces do not constrain is degenerate whatever the match reports. Those
-    with eigenvalue $\ge 1$ take the prior. The covariance is
+    prior's covariance $LL^T$; those with eigenvalue $\ge 1$ take the prior. With
+    `unconstrained`, a direction $v$ `(3,)` known to be unconstrained (a corridor's axis,
+    `corridor_axis`; the zero vector for none), $v$ whitened ($L^{-1}v$) is given a whitened
+    variance of $10^3$ in the decision, so it takes the prior whatever the match says. The
+    covariance is
     `cov` (whitened) projected onto the kept directions plus the prior's (identity, whitened)
     on the others. Returns `(mean, cov, number of directions replaced)`. The eigenvectors are
     held fixed for differentiation (`stop_gradient`), so gradients stay finite at repeated
@@ -113,9 +119,11 @@ def fuse_degenerate(
     solve = lambda b: jax.scipy.linalg.solve_triangular(chol, b, lower=True)  # noqa: E731
     white = lambda c: 0.5 * (solve(solve(c).T) + solve(solve(c).T).T)  # noqa: E731
     decide = white(cov if decision_cov is None else decision_cov)
-    if information is not None:
-        whitened_info = chol.T @ information @ chol
-        decide = decide + jnp.linalg.inv(whitened_info + 1e-3 * jnp.eye(3, dtype=dtype))
+    if unconstrained is not None:
+        u = solve(jnp.asarray(unconstrained, dtype)[:, None])[:, 0]
+        n2 = u @ u
+        u = u / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))  # zero: no direction
+        decide = decide + 1e3 * jnp.outer(u, u)
     _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(decide))
     lam = jnp.einsum("ij,ik,kj->j", vec, decide, vec)
     keep = lam < 1.0
@@ -130,6 +138,23 @@ def fuse_degenerate(
     return fused_mean, 0.5 * (fused_cov + fused_cov.T), jnp.sum(~keep).astype(jnp.int32)
 
 
+def corridor_axis(
+    current, prior_cov: Float[Array, "3 3"], *, sensor, params, theta=0.0
+) -> tuple[Float[Array, "3"], Bool[Array, ""]]:
+    r"""The corridor test of a scan (module docs): `(v, is_corridor)`, $v$ `(3,)` the weaker
+    principal position direction of the scan's surface information (`surface_information`
+    at heading `theta`, held fixed for differentiation), with a zero θ entry, and whether it
+    holds less than `CORRIDOR_ANISOTROPY` of the stronger one's information and less than
+    `INFORMATION_MARGIN` times the prior's ($v^T \Sigma^{-1} v$, `prior_cov` $\Sigma$)."""
+    info = jax.lax.stop_gradient(surface_information(current, sensor=sensor, params=params,
+                                                     theta=theta))  # fmt: skip
+    w, vec = jnp.linalg.eigh(info[:2, :2])
+    axis = jnp.concatenate([vec[:, 0], jnp.zeros((1,), vec.dtype)])
+    prior_info = axis @ jnp.linalg.solve(jax.lax.stop_gradient(prior_cov), axis)
+    corridor = (w[0] < CORRIDOR_ANISOTROPY * w[1]) & (w[0] < INFORMATION_MARGIN * prior_info)
+    return axis, corridor
+
+
 def local_map_step(
     current,
     reference,
@@ -141,7 +166,6 @@ def local_map_step(
     params,
     max_rematches: int = REMATCH_LEVELS,
     growth: float = REMATCH_GROWTH,
-    information_margin: float | None = None,
 ) -> LocalMapStep:
     """Match `current` against the map `reference` and decide (module docs).
 
@@ -153,10 +177,6 @@ def local_map_step(
         sensor, lattice_shape, params: as `scan_match`.
         max_rematches: static, wider lattices tried after a `lattice_edge` flag.
         growth: the prior covariance's factor per re-match.
-        information_margin: static; `None` (default): degenerate directions are decided on
-            the likelihood's covariance, and not after a re-match. A number $m$ (e.g.
-            `INFORMATION_MARGIN`): on the calibrated covariance and the surfaces' Fisher
-            information divided by $m$, after a re-match too (module docs).
     """
     first = scan_match(current, reference, prior_mean, prior_cov, lattice_shape=lattice_shape,
                        sensor=sensor, params=params, throw=False)  # fmt: skip
@@ -165,20 +185,18 @@ def local_map_step(
                                    levels=max_rematches, growth=growth, on_rim_mass=True,
                                    reach_step=False)  # fmt: skip
     ok = (res.result == RESULTS.successful) & ((rematches == 0) | kept)
-    if information_margin is None:
-        # whether the data constrain a direction is the likelihood's shape, before the split
-        # calibration; after a re-match the odometry was wrong, and none of it is fused
-        fused, fused_cov, n_degenerate = fuse_degenerate(
-            res.mean, res.covariance, prior_mean, prior_cov, decision_cov=res.likelihood_covariance)
-        fused = jnp.where(rematches > 0, res.mean, fused)
-        fused_cov = jnp.where(rematches > 0, res.covariance, fused_cov)
-        n_degenerate = jnp.where(rematches > 0, 0, n_degenerate)
-    else:
-        # the calibrated covariance and the surfaces' Cramér–Rao bound decide, after a
-        # re-match too (module docs)
-        info = surface_information(current, sensor=sensor, params=params, theta=res.mean[2])
-        fused, fused_cov, n_degenerate = fuse_degenerate(
-            res.mean, res.covariance, prior_mean, prior_cov, information=info / information_margin)
+    # whether the data constrain a direction is the likelihood's shape, before the split
+    # calibration, and the surfaces' corridor test; after a re-match the odometry was wrong,
+    # and none of it is fused, but along a corridor
+    axis, corridor = corridor_axis(current, prior_cov, sensor=sensor, params=params,
+                                   theta=res.mean[2])  # fmt: skip
+    fused, fused_cov, n_degenerate = fuse_degenerate(
+        res.mean, res.covariance, prior_mean, prior_cov, decision_cov=res.likelihood_covariance,
+        unconstrained=jnp.where(corridor, axis, 0.0))  # fmt: skip
+    plain = (rematches > 0) & ~corridor
+    fused = jnp.where(plain, res.mean, fused)
+    fused_cov = jnp.where(plain, res.covariance, fused_cov)
+    n_degenerate = jnp.where(plain, 0, n_degenerate)
     d = res.mean - prior_mean
     d = d.at[2].set(wrap_angle(d[2]))
     nis = d @ jnp.linalg.solve(res.covariance + prior_cov, d)

@@ -18,7 +18,6 @@ Every method has a window `k` that sets the width of `EgoMotionSolution`'s per-m
 (`egomotion_method`).
 """
 
-import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -171,21 +170,13 @@ class LocalMap(AbstractEgoMotionMethod):
     """One match a scan against a local map of the newest previous scan and
     `map_scans − 1` older ones (static, ≥ 1), fused on scan t-1's grid at their estimated
     poses, with the odometry prior and `local_map_step`'s per-scan checks and actions;
-    accumulated with covariance propagation (a sequential scan-to-map matcher).
-    `information_margin` (static, default `None`): `local_map_step`'s decision of degenerate
-    directions from the scans' own surfaces, for featureless corridors (e.g.
-    `INFORMATION_MARGIN`)."""
+    accumulated with covariance propagation (a sequential scan-to-map matcher)."""
 
     map_scans: int = eqx.field(static=True, default=LOCAL_MAP_SCANS)
-    information_margin: float | None = eqx.field(static=True, default=None)
     k: ClassVar[int] = 1
 
     def __check_init__(self):
         _positive_int("map_scans", self.map_scans)
-        m = self.information_margin
-        if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool)
-                                  and math.isfinite(m) and m > 0):  # fmt: skip
-            raise ValueError(f"information_margin must be None or a finite number > 0, got {m!r}")
 
 
 #: the methods by name, with their default settings
